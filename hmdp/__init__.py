@@ -1,0 +1,39 @@
+"""hmdp: hierarchical MDPs (MAXQ task graphs) with numba-compiled sparse solvers.
+
+The planning half of the hmdp + chirl toolkit; it never imports torch or chirl.
+"""
+
+from hmdp._errors import (
+    AbstractionError,
+    ConvergenceError,
+    ConvergenceWarning,
+    ExecutionError,
+    HMDPError,
+    ModelError,
+    ModelTypeError,
+    SpaceError,
+    TaskGraphError,
+)
+from hmdp._mdp import TabularMDP
+from hmdp._smdp import SMDP
+from hmdp._space import FactoredSpace, State, Variable
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "SMDP",
+    "AbstractionError",
+    "ConvergenceError",
+    "ConvergenceWarning",
+    "ExecutionError",
+    "FactoredSpace",
+    "HMDPError",
+    "ModelError",
+    "ModelTypeError",
+    "SpaceError",
+    "State",
+    "TabularMDP",
+    "TaskGraphError",
+    "Variable",
+    "__version__",
+]

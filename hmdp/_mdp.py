@@ -1,0 +1,675 @@
+"""Finite MDPs in one internal form: state-action rows in CSR.
+
+A :class:`TabularMDP` holds
+
+- ``transitions``: ``T`` as a scipy CSR matrix of shape ``(S*A, S)``, row ``s*A + a``
+  (the layout of QuantEcon's ``DiscreteDP`` state-action-pair form);
+- ``rewards``: expected immediate reward ``R(s, a)``, shape ``(S, A)``;
+- ``terminal``: absorbing states, shape ``(S,)`` (value 0; their rows are empty);
+- ``available``: which actions can be taken where, shape ``(S, A)``;
+- ``initial``: start distribution, shape ``(S,)``;
+- ``gamma``, ``actions`` (names) and ``space`` (a :class:`~hmdp.FactoredSpace`).
+
+Every construction path (``from_step``, ``from_arrays``, ``from_table``,
+``from_gymnasium``, ``load``) ends in the same validating constructor. The
+solvers see the model through :meth:`TabularMDP.to_smdp`, the weight form
+``W = gamma * T`` shared with subtask SMDPs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Hashable, Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order
+
+from hmdp._errors import ModelError, ModelTypeError
+from hmdp._smdp import SMDP
+from hmdp._space import FactoredSpace, State
+
+__all__ = ["TabularMDP"]
+
+_ROW_TOL = 1e-8
+_FORMAT_VERSION = 1
+
+StepFunction = Callable[[State, str], Iterable[tuple[float, Any, float]]]
+
+
+class TabularMDP:
+    """A finite, discounted (or properly terminating) MDP.
+
+    Use the class methods to build one; the constructor takes the internal form
+    directly and validates it.
+
+    Parameters
+    ----------
+    transitions : sparse matrix, shape (S*A, S)
+        Transition probabilities, row ``s*A + a``.
+    rewards : array, shape (S, A)
+        Expected immediate rewards.
+    gamma : float
+        Discount in [0, 1); 1 only when every non-terminal state can reach a terminal one.
+    terminal : bool array, shape (S,), optional
+    initial : float array, shape (S,), optional
+        Start distribution; uniform over non-terminal states by default.
+    available : bool array, shape (S, A), optional
+        Action availability; all actions everywhere by default.
+    space : FactoredSpace, optional
+        Defaults to a single variable ``state`` of size S.
+    actions : sequence of str, optional
+        Action names; ``a0, a1, ...`` by default.
+    """
+
+    def __init__(
+        self,
+        transitions: sp.spmatrix | sp.sparray,
+        rewards: np.ndarray,
+        gamma: float,
+        *,
+        terminal: np.ndarray | None = None,
+        initial: np.ndarray | None = None,
+        available: np.ndarray | None = None,
+        space: FactoredSpace | None = None,
+        actions: Sequence[str] | None = None,
+    ) -> None:
+        R = np.array(rewards, dtype=np.float64)
+        if R.ndim != 2:
+            raise ModelError(f"rewards must have shape (S, A); got shape {R.shape}")
+        S, A = R.shape
+        if S == 0 or A == 0:
+            raise ModelError(f"an MDP needs at least one state and one action; got S={S}, A={A}")
+        self.rewards: np.ndarray = R  # [S, A]; set early so validation messages can describe pairs
+        self.space: FactoredSpace = space if space is not None else FactoredSpace([("state", S)])
+        if not isinstance(self.space, FactoredSpace):
+            raise ModelTypeError(f"space must be a FactoredSpace; got {type(space).__name__}")
+        if self.space.size != S:
+            raise ModelError(f"space has {self.space.size} states but rewards have {S} rows")
+        names = tuple(f"a{i}" for i in range(A)) if actions is None else tuple(actions)
+        if len(names) != A:
+            raise ModelError(f"{len(names)} action names given for {A} actions")
+        if any(not isinstance(n, str) for n in names) or len(set(names)) != A:
+            raise ModelError(f"action names must be distinct strings; got {names!r}")
+        self.actions: tuple[str, ...] = names
+        self._action_index = {n: i for i, n in enumerate(names)}
+
+        g = _check_gamma(gamma)
+        term = _bool_mask(terminal, (S,), "terminal")
+        avail = _bool_mask(available, (S, A), "available", default=True)
+
+        T = _as_csr(transitions, "transitions")
+        if T.shape != (S * A, S):
+            raise ModelError(f"transitions must have shape (S*A, S) = ({S * A}, {S}); got {T.shape}")
+        self._check_probabilities(T, term, avail)
+        # canonical form: terminal states and unavailable pairs have empty rows, zero reward
+        keep = (avail & ~term[:, None]).reshape(-1)
+        T = sp.csr_matrix(sp.diags(keep.astype(np.float64)) @ T)
+        T.eliminate_zeros()
+        T.sum_duplicates()
+        T.sort_indices()
+        self._check_rewards(R, term, avail)
+        R[~keep.reshape(S, A)] = 0.0
+
+        no_action = ~term & ~avail.any(axis=1)
+        if no_action.any():
+            s = int(np.flatnonzero(no_action)[0])
+            raise ModelError(f"{self._describe(s)} is not terminal and has no available action")
+
+        self.transitions: sp.csr_matrix = T
+        self.terminal: np.ndarray = term  # [S]
+        self.available: np.ndarray = avail  # [S, A]
+        self.gamma: float = g
+        self.initial: np.ndarray = self._check_initial(initial, term)  # [S]
+        if g == 1.0:
+            self._check_proper()
+        self._smdp: SMDP | None = None
+
+    # ---- basic properties ---------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        """Number of states S."""
+        return int(self.rewards.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return int(self.rewards.shape[1])
+
+    def action_index(self, action: str | int) -> int:
+        """Index of an action given by name (or index, validated)."""
+        if isinstance(action, (int, np.integer)) and not isinstance(action, bool):
+            if not 0 <= int(action) < self.n_actions:
+                raise ModelError(f"action index {action} out of range [0, {self.n_actions})")
+            return int(action)
+        try:
+            return self._action_index[action]  # type: ignore[index]  # str keys; bad kinds raise below
+        except (KeyError, TypeError):
+            raise ModelError(f"unknown action {action!r}; actions: {', '.join(self.actions)}") from None
+
+    def state_index(self, state: State | Sequence[Hashable] | int | np.integer) -> int:
+        """Index of a state given as a :class:`State`, a tuple of values or an index (validated)."""
+        if isinstance(state, (int, np.integer)) and not isinstance(state, bool):
+            if not 0 <= int(state) < self.n_states:
+                raise ModelError(f"state index {state} out of range [0, {self.n_states})")
+            return int(state)
+        return self.space.index(state)  # type: ignore[arg-type]  # State or tuple, validated there
+
+    def successors(self, state: int, action: int) -> tuple[np.ndarray, np.ndarray]:
+        """Successor indices and probabilities of ``(state, action)`` (empty for terminal states)."""
+        row = state * self.n_actions + action
+        lo, hi = self.transitions.indptr[row], self.transitions.indptr[row + 1]
+        return self.transitions.indices[lo:hi], self.transitions.data[lo:hi]
+
+    def to_smdp(self) -> SMDP:
+        """The weight form ``W = gamma * T`` used by every solver kernel (cached)."""
+        if self._smdp is None:
+            T = self.transitions
+            self._smdp = SMDP(
+                indptr=np.ascontiguousarray(T.indptr, dtype=np.int64),
+                indices=np.ascontiguousarray(T.indices, dtype=np.int32),
+                weights=np.ascontiguousarray(T.data * self.gamma, dtype=np.float64),
+                rewards=self.rewards,
+                terminal=self.terminal,
+                terminal_values=np.zeros(self.n_states),
+                available=self.available,
+            )
+        return self._smdp
+
+    def replace(self, **changes: Any) -> TabularMDP:
+        """A copy with some parts replaced (``rewards=``, ``gamma=``, ``initial=``, ...), revalidated."""
+        fields = dict(
+            transitions=self.transitions,
+            rewards=self.rewards,
+            gamma=self.gamma,
+            terminal=self.terminal,
+            initial=self.initial,
+            available=self.available,
+            space=self.space,
+            actions=self.actions,
+        )
+        unknown = set(changes) - set(fields)
+        if unknown:
+            raise ModelTypeError(f"unknown field(s) {', '.join(sorted(unknown))}; fields: {', '.join(fields)}")
+        fields.update(changes)
+        if "rewards" in changes:
+            fields["rewards"] = _expand_rewards(np.asarray(changes["rewards"], dtype=np.float64), self.n_actions)
+        return TabularMDP(**fields)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_smdp"] = None  # derived; rebuilt on demand
+        return state
+
+    def __repr__(self) -> str:
+        return (
+            f"TabularMDP(n_states={self.n_states}, n_actions={self.n_actions}, gamma={self.gamma}, "
+            f"nnz={self.transitions.nnz}, terminal={int(self.terminal.sum())})"
+        )
+
+    # ---- validation helpers --------------------------------------------------------------
+    def _describe(self, s: int) -> str:
+        if len(self.space.variables) == 1:
+            return f"state {s}"
+        return f"state {s} {self.space.state(s)!r}"
+
+    def _pair(self, row: int) -> str:
+        s, a = divmod(int(row), self.n_actions)
+        return f"{self._describe(s)}, action {self.actions[a]!r}"
+
+    def _check_probabilities(self, T: sp.csr_matrix, term: np.ndarray, avail: np.ndarray) -> None:
+        data = T.data
+        if data.size:
+            bad = ~np.isfinite(data) | (data < 0)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                row = int(np.searchsorted(T.indptr, k, side="right") - 1)
+                raise ModelError(
+                    f"{self._pair(row)}: transition probability to state {int(T.indices[k])} is {data[k]!r}"
+                )
+        keep = (avail & ~term[:, None]).reshape(-1)
+        sums = np.asarray(T.sum(axis=1)).ravel()
+        off = keep & (np.abs(sums - 1.0) > _ROW_TOL)
+        if off.any():
+            row = int(np.flatnonzero(off)[0])
+            raise ModelError(
+                f"{self._pair(row)}: transition probabilities sum to {sums[row]:.10g}, expected 1 "
+                f"({int(off.sum())} such state-action pairs)"
+            )
+
+    def _check_rewards(self, R: np.ndarray, term: np.ndarray, avail: np.ndarray) -> None:
+        keep = avail & ~term[:, None]
+        bad = ~np.isfinite(R) & keep
+        if bad.any():
+            s, a = np.argwhere(bad)[0]
+            raise ModelError(f"{self._pair(s * self.n_actions + a)}: reward is {R[s, a]!r}")
+
+    def _check_initial(self, initial: Any, term: np.ndarray) -> np.ndarray:
+        S = term.shape[0]
+        if initial is None:
+            if term.all():
+                raise ModelError("every state is terminal: no default start distribution")
+            d = (~term).astype(np.float64)
+            return d / d.sum()
+        if isinstance(initial, (int, np.integer, State, tuple)) and not isinstance(initial, bool):
+            d = np.zeros(S)
+            d[self.state_index(initial)] = 1.0
+            return d
+        d = np.array(initial, dtype=np.float64)
+        if d.shape != (S,):
+            raise ModelError(f"initial must have shape (S,) = ({S},); got {d.shape}")
+        if not np.all(np.isfinite(d)) or (d < 0).any():
+            s = int(np.flatnonzero(~np.isfinite(d) | (d < 0))[0])
+            raise ModelError(f"initial probability of {self._describe(s)} is {d[s]!r}")
+        if abs(d.sum() - 1.0) > 1e-8:
+            raise ModelError(f"initial distribution sums to {d.sum():.10g}, expected 1")
+        return d
+
+    def _check_proper(self) -> None:
+        """gamma = 1 needs every non-terminal state to reach a terminal state under some policy."""
+        S, A = self.n_states, self.n_actions
+        if not self.terminal.any():
+            raise ModelError("gamma = 1 needs terminal states (proper termination); this MDP has none")
+        T = self.transitions.tocoo()
+        # reversed graph s' -> s, searched from the terminal states
+        reached = _reachable(S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(self.terminal))
+        stuck = ~reached & ~self.terminal
+        if stuck.any():
+            s = int(np.flatnonzero(stuck)[0])
+            raise ModelError(
+                f"gamma = 1 needs proper termination, but {self._describe(s)} cannot reach a terminal "
+                f"state under any policy ({int(stuck.sum())} such states); use gamma < 1"
+            )
+
+    # ---- construction paths ----------------------------------------------------------------
+    @classmethod
+    def from_arrays(
+        cls,
+        P: np.ndarray | Sequence[sp.spmatrix | sp.sparray | np.ndarray],
+        R: np.ndarray,
+        gamma: float,
+        terminal: np.ndarray | None = None,
+        initial: np.ndarray | None = None,
+        *,
+        available: np.ndarray | None = None,
+        space: FactoredSpace | None = None,
+        actions: Sequence[str] | None = None,
+    ) -> TabularMDP:
+        """Build from per-action transition matrices.
+
+        Parameters
+        ----------
+        P : array, shape (A, S, S), or a list of A (sparse) matrices of shape (S, S)
+            ``P[a][s, s']`` is the probability of ``s -> s'`` under action ``a``.
+        R : array, shape (S, A), (S,) or (A, S, S)
+            Expected reward per pair, a state reward received in ``s`` (the same for every
+            action), or a reward per transition (pymdptoolbox's form; its expectation is used).
+        gamma, terminal, initial, available, space, actions
+            As for :class:`TabularMDP`. Rows of terminal states are ignored, whatever they hold.
+        """
+        if isinstance(P, np.ndarray) or (not isinstance(P, (list, tuple)) and hasattr(P, "shape")):
+            Pd = np.asarray(P, dtype=np.float64)
+            if Pd.ndim != 3 or Pd.shape[1] != Pd.shape[2]:
+                raise ModelError(f"dense P must have shape (A, S, S); got {Pd.shape}")
+            mats = [sp.csr_matrix(Pd[a]) for a in range(Pd.shape[0])]
+        elif isinstance(P, (list, tuple)):
+            if not P:
+                raise ModelError("P is empty: need at least one action")
+            mats = [_as_csr(m, f"P[{a}]") for a, m in enumerate(P)]
+        else:
+            raise ModelTypeError(f"P must be an array (A, S, S) or a list of matrices; got {type(P).__name__}")
+        A = len(mats)
+        S = mats[0].shape[0]
+        for a, m in enumerate(mats):
+            if m.shape != (S, S):
+                raise ModelError(f"P[{a}] has shape {m.shape}; expected ({S}, {S})")
+        # interleave to state-major rows s*A + a
+        stacked = sp.vstack(mats, format="csr")  # rows a*S + s
+        order = (np.arange(S)[:, None] + S * np.arange(A)[None, :]).reshape(-1)
+        T = stacked[order]
+        Rarr = np.asarray(R, dtype=np.float64)
+        if Rarr.ndim == 3:
+            if Rarr.shape != (A, S, S):
+                raise ModelError(f"R of ndim 3 must have shape (A, S, S) = ({A}, {S}, {S}); got {Rarr.shape}")
+            Rsa = np.stack([np.asarray(mats[a].multiply(Rarr[a]).sum(axis=1)).ravel() for a in range(A)], axis=1)
+        else:
+            Rsa = _expand_rewards(Rarr, A, S)
+        return cls(T, Rsa, gamma, terminal=terminal, initial=initial, available=available, space=space,
+                   actions=actions)
+
+    @classmethod
+    def from_table(
+        cls,
+        space: FactoredSpace,
+        actions: Sequence[str],
+        *,
+        state: np.ndarray,
+        action: np.ndarray,
+        next_state: np.ndarray,
+        probability: np.ndarray,
+        reward: np.ndarray,
+        gamma: float,
+        terminal: np.ndarray | None = None,
+        initial: np.ndarray | None = None,
+        available: np.ndarray | None = None,
+    ) -> TabularMDP:
+        """Vectorized construction from a table of transitions (one row per ``(s, a, s')``).
+
+        This is the fast path for domain models with millions of state-action pairs:
+        no Python loop over states.
+
+        Parameters
+        ----------
+        space : FactoredSpace
+        actions : sequence of str
+        state, action, next_state : int arrays, shape (n,)
+            Indices; repeated ``(s, a, s')`` entries are summed.
+        probability : float array, shape (n,)
+        reward : float array, shape (n,)
+            Reward of each transition; the model keeps its expectation ``sum p * r`` per pair.
+        gamma, terminal, initial, available
+            As for :class:`TabularMDP`.
+        """
+        S, A = space.size, len(actions)
+        s = np.asarray(state, dtype=np.int64).ravel()
+        a = np.asarray(action, dtype=np.int64).ravel()
+        s2 = np.asarray(next_state, dtype=np.int64).ravel()
+        p = np.asarray(probability, dtype=np.float64).ravel()
+        r = np.asarray(reward, dtype=np.float64).ravel()
+        n = s.size
+        for name, arr in (("action", a), ("next_state", s2), ("probability", p), ("reward", r)):
+            if arr.size != n:
+                raise ModelError(f"from_table: {name} has {arr.size} entries, state has {n}")
+        for name, arr, hi in (("state", s, S), ("action", a, A), ("next_state", s2, S)):
+            bad = (arr < 0) | (arr >= hi)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ModelError(f"from_table: {name}[{k}] = {int(arr[k])} out of range [0, {hi})")
+        bad_r = ~np.isfinite(r)
+        if bad_r.any():
+            k = int(np.flatnonzero(bad_r)[0])
+            raise ModelError(
+                f"from_table: reward of state {int(s[k])} {space.state(int(s[k]))!r}, action "
+                f"{actions[int(a[k])]!r} is {r[k]!r}"
+            )
+        rows = s * A + a
+        T = sp.csr_matrix((p, (rows, s2)), shape=(S * A, S))
+        Rsa = np.bincount(rows, weights=p * r, minlength=S * A).reshape(S, A)
+        return cls(T, Rsa, gamma, terminal=terminal, initial=initial, available=available, space=space,
+                   actions=actions)
+
+    @classmethod
+    def from_step(
+        cls,
+        space: FactoredSpace,
+        actions: Sequence[str],
+        step: StepFunction,
+        gamma: float,
+        terminal: Callable[[State], bool] | np.ndarray | None = None,
+        initial: np.ndarray | None = None,
+        *,
+        available: Callable[[State, str], bool] | np.ndarray | None = None,
+    ) -> TabularMDP:
+        """Build by calling a Python step function on every state and action.
+
+        Parameters
+        ----------
+        space : FactoredSpace
+        actions : sequence of str
+        step : callable ``(state, action_name) -> iterable of (probability, next_state, reward)``
+            ``next_state`` may be a :class:`State`, a tuple of values or an index.
+        gamma : float
+        terminal : callable ``state -> bool`` or bool array (S,), optional
+            Absorbing states (value 0; ``step`` is not called there).
+        initial : array (S,), optional
+        available : callable ``(state, action_name) -> bool`` or bool array (S, A), optional
+        """
+        if not isinstance(space, FactoredSpace):
+            raise ModelTypeError(f"space must be a FactoredSpace; got {type(space).__name__}")
+        actions = list(actions)
+        S, A = space.size, len(actions)
+        term = _predicate_mask(space, terminal, "terminal")
+        if callable(available):
+            avail = np.zeros((S, A), dtype=bool)
+            for i, st in enumerate(space):
+                for j, name in enumerate(actions):
+                    avail[i, j] = _as_bool(available(st, name), f"available({st!r}, {name!r})")
+        else:
+            avail = _bool_mask(available, (S, A), "available", default=True)
+        rows: list[int] = []
+        cols: list[int] = []
+        probs: list[float] = []
+        rsum = np.zeros(S * A)
+        for i, st in enumerate(space):
+            if term[i]:
+                continue
+            for j, name in enumerate(actions):
+                if not avail[i, j]:
+                    continue
+                row = i * A + j
+                for item in step(st, name):
+                    try:
+                        p, nxt, r = item
+                    except (TypeError, ValueError):
+                        raise ModelTypeError(
+                            f"step({st!r}, {name!r}) must yield (probability, next_state, reward); got {item!r}"
+                        ) from None
+                    k = nxt if isinstance(nxt, (int, np.integer)) else space.index(nxt)
+                    if not 0 <= int(k) < S:
+                        raise ModelError(f"step({st!r}, {name!r}): next state index {k} out of range [0, {S})")
+                    rf = float(r)
+                    if not np.isfinite(rf):
+                        raise ModelError(f"state {i} {st!r}, action {name!r}: reward is {rf!r}")
+                    rows.append(row)
+                    cols.append(int(k))
+                    probs.append(float(p))
+                    rsum[row] += float(p) * rf
+        T = sp.csr_matrix((np.asarray(probs, dtype=np.float64), (np.asarray(rows, dtype=np.int64),
+                                                                 np.asarray(cols, dtype=np.int64))),
+                          shape=(S * A, S))
+        return cls(T, rsum.reshape(S, A), gamma, terminal=term, initial=initial, available=avail,
+                   space=space, actions=actions)
+
+    @classmethod
+    def from_gymnasium(cls, env: Any, gamma: float) -> TabularMDP:
+        """Build from a gymnasium toy-text environment exposing ``env.unwrapped.P``.
+
+        ``P[s][a]`` is a list of ``(probability, next_state, reward, done)``. A state
+        entered by a ``done`` transition is terminal (the episode ends there). Taxi gets
+        its factored space (row, col, passenger, destination) and action names; grid
+        worlds with ``nrow/ncol`` or ``shape`` get (row, col).
+
+        Notes
+        -----
+        gymnasium's ``fickle_passenger`` Taxi changes the destination inside ``step()``,
+        outside ``P``: this model is then not the whole environment (use
+        :func:`hmdp.domains.taxi.make` with ``fickle=True`` for a true MDP).
+        """
+        u = getattr(env, "unwrapped", env)
+        P = getattr(u, "P", None)
+        if not isinstance(P, dict):
+            raise ModelTypeError(
+                f"from_gymnasium needs an environment with a transition table env.unwrapped.P; "
+                f"{type(u).__name__} has none"
+            )
+        S = len(P)
+        A = len(P[0])
+        space, actions = _gym_space_and_actions(u, S, A)
+        rows: list[int] = []
+        cols: list[int] = []
+        probs: list[float] = []
+        rsum = np.zeros(S * A)
+        done_into = np.zeros(S, dtype=bool)
+        notdone_into = np.zeros(S, dtype=bool)
+        for s in range(S):
+            if len(P[s]) != A:
+                raise ModelError(f"env.P[{s}] has {len(P[s])} actions; expected {A}")
+            for a in range(A):
+                for p, s2, r, done in P[s][a]:
+                    rows.append(s * A + a)
+                    cols.append(int(s2))
+                    probs.append(float(p))
+                    rsum[s * A + a] += float(p) * float(r)
+                    if p > 0:
+                        if done:
+                            done_into[int(s2)] = True
+                        else:
+                            notdone_into[int(s2)] = True
+        term = done_into
+        src = np.asarray(rows, dtype=np.int64) // A
+        cols_arr = np.asarray(cols, dtype=np.int64)
+        probs_arr = np.asarray(probs)
+        flags = np.asarray([d for s in range(S) for a in range(A) for (_, _, _, d) in P[s][a]], dtype=bool)
+        init = getattr(u, "initial_state_distrib", None)
+        initial = None if init is None else np.asarray(init, dtype=np.float64) / np.sum(init)
+        # A state entered both by done and by not-done transitions is terminal only on some
+        # entries: refuse it, unless the not-done entries come from states the episode can
+        # never reach (Taxi: passenger already at its destination, away from a landmark).
+        live = (probs_arr > 0) & ~term[src]
+        start = np.flatnonzero(initial > 0) if initial is not None else np.flatnonzero(~term)
+        reach = _reachable(S, src[live], cols_arr[live], start)
+        mixed = live & ~flags & term[cols_arr] & reach[src]
+        if mixed.any():
+            k = int(np.flatnonzero(mixed)[0])
+            raise ModelError(
+                f"state {int(cols_arr[k])} is entered both by done and by not-done transitions "
+                f"(e.g. from reachable state {int(src[k])}); a terminal state must end every episode "
+                f"that enters it"
+            )
+        T = sp.csr_matrix((probs_arr, (np.asarray(rows), cols_arr)), shape=(S * A, S))
+        return cls(T, rsum.reshape(S, A), gamma, terminal=term, initial=initial, space=space, actions=actions)
+
+    # ---- persistence ------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Save to a ``.npz`` file (no pickle: arrays plus a JSON header)."""
+        meta = {
+            "format": "hmdp.TabularMDP",
+            "version": _FORMAT_VERSION,
+            "gamma": self.gamma,
+            "actions": list(self.actions),
+            "space": self.space.to_spec(),
+        }
+        try:
+            header = json.dumps(meta)
+        except TypeError as exc:
+            raise ModelTypeError(f"space values must be JSON-serializable to save: {exc}") from exc
+        T = self.transitions
+        np.savez_compressed(
+            path,
+            header=np.array(header),
+            indptr=T.indptr,
+            indices=T.indices,
+            data=T.data,
+            rewards=self.rewards,
+            terminal=self.terminal,
+            initial=self.initial,
+            available=self.available,
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> TabularMDP:
+        """Load a model written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["header"]))
+            if meta.get("format") != "hmdp.TabularMDP":
+                raise ModelError(f"{os.fspath(path)!r} is not an hmdp.TabularMDP file")
+            S, A = z["rewards"].shape
+            T = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=(S * A, S))
+            space = FactoredSpace([(n, v) for n, v in meta["space"]])
+            return cls(T, z["rewards"], meta["gamma"], terminal=z["terminal"], initial=z["initial"],
+                       available=z["available"], space=space, actions=meta["actions"])
+
+
+# ---- module helpers ---------------------------------------------------------------------------
+def _reachable(S: int, src: np.ndarray, dst: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Bool mask (S,) of states reachable from ``start`` along edges ``src -> dst``."""
+    rows = np.concatenate([src, np.full(start.size, S)])
+    cols = np.concatenate([dst, start])
+    G = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(S + 1, S + 1))
+    out = np.zeros(S + 1, dtype=bool)
+    out[breadth_first_order(G, S, directed=True, return_predecessors=False)] = True
+    return out[:S]
+
+
+def _check_gamma(gamma: Any) -> float:
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float, np.floating, np.integer)):
+        raise ModelTypeError(f"gamma must be a number; got {type(gamma).__name__}")
+    g = float(gamma)
+    if not (0.0 <= g <= 1.0):
+        raise ModelError(f"gamma must lie in [0, 1) (1 only with proper termination); got {g}")
+    return g
+
+
+def _as_csr(m: Any, what: str) -> sp.csr_matrix:
+    if sp.issparse(m):
+        out = sp.csr_matrix(m, dtype=np.float64)
+    elif isinstance(m, np.ndarray) or isinstance(m, (list, tuple)):
+        arr = np.asarray(m, dtype=np.float64)
+        if arr.ndim != 2:
+            raise ModelError(f"{what} must be 2-D; got shape {arr.shape}")
+        out = sp.csr_matrix(arr)
+    else:
+        raise ModelTypeError(f"{what} must be a (sparse) matrix; got {type(m).__name__}")
+    return out
+
+
+def _bool_mask(mask: Any, shape: tuple[int, ...], what: str, default: bool = False) -> np.ndarray:
+    if mask is None:
+        return np.full(shape, default, dtype=bool)
+    arr = np.asarray(mask)
+    if arr.shape != shape:
+        raise ModelError(f"{what} must have shape {shape}; got {arr.shape}")
+    if arr.dtype != bool:
+        if arr.dtype.kind not in "iu" or not np.isin(arr, (0, 1)).all():
+            raise ModelTypeError(f"{what} must be a boolean mask; got dtype {arr.dtype}")
+    return arr.astype(bool).copy()
+
+
+def _as_bool(value: Any, where: str) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ModelTypeError(f"{where} must return a bool; got {value!r}")
+
+
+def _predicate_mask(space: FactoredSpace, pred: Any, what: str) -> np.ndarray:
+    if callable(pred):
+        return np.fromiter((_as_bool(pred(st), f"{what}({st!r})") for st in space), dtype=bool, count=space.size)
+    return _bool_mask(pred, (space.size,), what)
+
+
+def _expand_rewards(R: np.ndarray, A: int, S: int | None = None) -> np.ndarray:
+    if R.ndim == 1:
+        if S is not None and R.shape[0] != S:
+            raise ModelError(f"state reward R must have shape (S,) = ({S},); got {R.shape}")
+        return np.repeat(R[:, None], A, axis=1)
+    if R.ndim == 2:
+        if R.shape[1] != A or (S is not None and R.shape[0] != S):
+            raise ModelError(f"R must have shape (S, A) = ({S}, {A}); got {R.shape}")
+        return R
+    raise ModelError(f"R must have shape (S, A) or (S,); got {R.shape}")
+
+
+_GYM_ACTIONS = {
+    "TaxiEnv": ("south", "north", "east", "west", "pickup", "dropoff"),
+    "FrozenLakeEnv": ("left", "down", "right", "up"),
+    "CliffWalkingEnv": ("up", "right", "down", "left"),
+}
+
+
+def _gym_space_and_actions(u: Any, S: int, A: int) -> tuple[FactoredSpace, tuple[str, ...]]:
+    name = type(u).__name__
+    actions = _GYM_ACTIONS.get(name)
+    if actions is None or len(actions) != A:
+        actions = tuple(f"a{i}" for i in range(A))
+    if name == "TaxiEnv" and S == 500:
+        space = FactoredSpace([("row", 5), ("col", 5), ("passenger", ["R", "G", "Y", "B", "taxi"]),
+                               ("destination", ["R", "G", "Y", "B"])])
+    elif hasattr(u, "nrow") and hasattr(u, "ncol") and u.nrow * u.ncol == S:
+        space = FactoredSpace([("row", int(u.nrow)), ("col", int(u.ncol))])
+    elif hasattr(u, "shape") and len(u.shape) == 2 and u.shape[0] * u.shape[1] == S:
+        space = FactoredSpace([("row", int(u.shape[0])), ("col", int(u.shape[1]))])
+    else:
+        space = FactoredSpace([("state", S)])
+    return space, actions

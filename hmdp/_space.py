@@ -1,0 +1,414 @@
+"""Factored finite state spaces with a mixed-radix index.
+
+A :class:`FactoredSpace` is an ordered list of named variables, each with a
+finite domain given either as a size ``n`` (values ``0 .. n-1``) or as an
+explicit list of values. A state is one value per variable; its index is the
+mixed-radix number of its value *codes* (position of the value in its domain),
+last variable fastest::
+
+    index = ((c_0 * n_1 + c_1) * n_2 + c_2) * ... + c_{k-1}
+
+For Taxi, ``((row * 5 + col) * 5 + passenger) * 4 + destination``, which is
+gymnasium's own encoding.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Iterable, Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from hmdp._errors import ModelTypeError, SpaceError
+
+__all__ = ["FactoredSpace", "State", "Variable"]
+
+
+class Variable:
+    """One named variable of a :class:`FactoredSpace`.
+
+    Parameters
+    ----------
+    name : str
+        Variable name; must be a valid Python identifier (states expose it as an attribute).
+    domain : int or sequence of hashable
+        Either the number of values (values are ``0 .. n-1``) or the values themselves.
+    """
+
+    __slots__ = ("_codes", "name", "values")
+
+    def __init__(self, name: str, domain: int | Sequence[Hashable]) -> None:
+        if not isinstance(name, str) or not name.isidentifier():
+            raise SpaceError(f"variable name must be a Python identifier; got {name!r}")
+        if isinstance(domain, (int, np.integer)) and not isinstance(domain, bool):
+            if domain < 1:
+                raise SpaceError(f"variable {name!r}: size must be >= 1; got {domain}")
+            values: tuple[Hashable, ...] = tuple(range(int(domain)))
+        elif isinstance(domain, (str, bytes)) or not isinstance(domain, Iterable):
+            raise ModelTypeError(
+                f"variable {name!r}: domain must be a size (int) or a sequence of values; "
+                f"got {type(domain).__name__}"
+            )
+        else:
+            values = tuple(domain)
+            if not values:
+                raise SpaceError(f"variable {name!r}: empty domain")
+        codes: dict[Hashable, int] = {}
+        for i, v in enumerate(values):
+            try:
+                if v in codes:
+                    raise SpaceError(f"variable {name!r}: duplicate value {v!r}")
+            except TypeError as exc:
+                raise ModelTypeError(f"variable {name!r}: value {v!r} is not hashable") from exc
+            codes[v] = i
+        self.name = name
+        self.values = values
+        self._codes = codes
+
+    @property
+    def size(self) -> int:
+        """Number of values."""
+        return len(self.values)
+
+    def code(self, value: Hashable) -> int:
+        """Position of ``value`` in the domain; raises :class:`SpaceError` if unknown."""
+        try:
+            return self._codes[value]
+        except (KeyError, TypeError):
+            pass
+        # numpy integers and the like hash equal to their Python value; bools do too, so
+        # refuse them explicitly where the domain is integer-valued.
+        shown = ", ".join(repr(v) for v in self.values[:8]) + (", ..." if self.size > 8 else "")
+        raise SpaceError(f"variable {self.name!r}: unknown value {value!r}; known: {shown}")
+
+    def __getstate__(self) -> tuple[str, tuple[Hashable, ...]]:
+        return (self.name, self.values)
+
+    def __setstate__(self, state: tuple[str, tuple[Hashable, ...]]) -> None:
+        name, values = state
+        self.name = name
+        self.values = values
+        self._codes = {v: i for i, v in enumerate(values)}
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Variable) and (self.name, self.values) == (other.name, other.values)
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.values))
+
+    def __repr__(self) -> str:
+        if self.values == tuple(range(self.size)):
+            return f"Variable({self.name!r}, {self.size})"
+        return f"Variable({self.name!r}, {list(self.values)!r})"
+
+
+class State:
+    """A point of a :class:`FactoredSpace`: one value per variable.
+
+    Values are read as attributes (``s.row``), by position (``s[0]``) or by
+    unpacking. States are immutable and hashable; two states are equal when
+    they belong to equal spaces and hold equal values.
+    """
+
+    __slots__ = ("_space", "_values")
+
+    def __init__(self, space: FactoredSpace, values: tuple[Hashable, ...]) -> None:
+        object.__setattr__(self, "_space", space)
+        object.__setattr__(self, "_values", values)
+
+    @property
+    def space(self) -> FactoredSpace:
+        """The space this state belongs to."""
+        return self._space
+
+    @property
+    def index(self) -> int:
+        """Mixed-radix index of this state in its space."""
+        return self._space.index(self)
+
+    def __getattr__(self, name: str) -> Any:
+        space = object.__getattribute__(self, "_space")
+        pos = space._position.get(name)
+        if pos is None:
+            raise AttributeError(
+                f"state has no variable {name!r}; variables: {', '.join(space.names)}"
+            )
+        return object.__getattribute__(self, "_values")[pos]
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError("State is immutable; use state.replace(name=value)")
+
+    def replace(self, **changes: Hashable) -> State:
+        """Return a copy with some variables changed (values are validated)."""
+        values = list(self._values)
+        for name, value in changes.items():
+            pos = self._space._position.get(name)
+            if pos is None:
+                raise SpaceError(
+                    f"unknown variable {name!r}; variables: {', '.join(self._space.names)}"
+                )
+            self._space.variables[pos].code(value)
+            values[pos] = value
+        return State(self._space, tuple(values))
+
+    def as_dict(self) -> dict[str, Hashable]:
+        """Variable name -> value."""
+        return dict(zip(self._space.names, self._values, strict=True))
+
+    def __getitem__(self, i: int) -> Hashable:
+        return self._values[i]
+
+    def __iter__(self) -> Iterator[Hashable]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, State):
+            return self._values == other._values and self._space == other._space
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(self._values)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (State, (self._space, self._values))
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{n}={v!r}" for n, v in zip(self._space.names, self._values, strict=True))
+        return f"State({inner})"
+
+
+class FactoredSpace:
+    """A finite state space factored into named variables.
+
+    Parameters
+    ----------
+    variables : sequence of (name, domain)
+        ``domain`` is a size ``n`` (values ``0 .. n-1``) or a sequence of values.
+
+    Examples
+    --------
+    >>> space = FactoredSpace([("row", 5), ("col", 5), ("passenger", ["R", "G", "Y", "B", "taxi"]),
+    ...                        ("destination", ["R", "G", "Y", "B"])])
+    >>> space.size
+    500
+    >>> s = space.state(17)
+    >>> (s.row, s.col, s.passenger, s.destination)
+    (0, 0, 'taxi', 'G')
+    >>> space.index(s)
+    17
+    """
+
+    def __init__(self, variables: Sequence[tuple[str, int | Sequence[Hashable]]]) -> None:
+        if isinstance(variables, (str, bytes)) or not isinstance(variables, Iterable):
+            raise ModelTypeError(
+                f"variables must be a sequence of (name, domain) pairs; got {type(variables).__name__}"
+            )
+        parsed: list[Variable] = []
+        for item in variables:
+            if isinstance(item, Variable):
+                parsed.append(item)
+                continue
+            if not isinstance(item, tuple) or len(item) != 2:
+                raise ModelTypeError(f"each variable must be a (name, domain) pair; got {item!r}")
+            parsed.append(Variable(item[0], item[1]))
+        if not parsed:
+            raise SpaceError("a FactoredSpace needs at least one variable")
+        names = [v.name for v in parsed]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise SpaceError(f"duplicate variable names: {', '.join(dupes)}")
+        self.variables: tuple[Variable, ...] = tuple(parsed)
+        self._init_derived()
+
+    def _init_derived(self) -> None:
+        self._position = {v.name: i for i, v in enumerate(self.variables)}
+        self.shape: tuple[int, ...] = tuple(v.size for v in self.variables)
+        size = 1
+        for n in self.shape:
+            size *= n
+        self.size: int = size
+        # radix[i] = product of the sizes of the variables after i (last variable fastest)
+        radix = np.ones(len(self.shape), dtype=np.int64)
+        for i in range(len(self.shape) - 2, -1, -1):
+            radix[i] = radix[i + 1] * self.shape[i + 1]
+        self.radix: np.ndarray = radix  # [k]
+
+    def __getstate__(self) -> tuple[Variable, ...]:
+        return self.variables
+
+    def __setstate__(self, state: tuple[Variable, ...]) -> None:
+        self.variables = state
+        self._init_derived()
+
+    # ---- introspection -------------------------------------------------------------------
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Variable names, in index order."""
+        return tuple(v.name for v in self.variables)
+
+    def variable(self, name: str) -> Variable:
+        """The :class:`Variable` called ``name``."""
+        pos = self._position.get(name)
+        if pos is None:
+            raise SpaceError(f"unknown variable {name!r}; variables: {', '.join(self.names)}")
+        return self.variables[pos]
+
+    def position(self, name: str) -> int:
+        """Column of variable ``name`` in :meth:`decode` output."""
+        self.variable(name)
+        return self._position[name]
+
+    def code(self, name: str, value: Hashable) -> int:
+        """Code (position in its domain) of ``value`` for variable ``name``."""
+        return self.variable(name).code(value)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, FactoredSpace) and self.variables == other.variables
+
+    def __hash__(self) -> int:
+        return hash(self.variables)
+
+    def __repr__(self) -> str:
+        return f"FactoredSpace({list(self.variables)!r})"
+
+    def to_spec(self) -> list[tuple[str, list[Hashable]]]:
+        """JSON-friendly description: ``[(name, values), ...]`` (inverse of the constructor)."""
+        return [(v.name, list(v.values)) for v in self.variables]
+
+    # ---- scalar conversions --------------------------------------------------------------
+    def state(self, index: int | np.integer) -> State:
+        """The :class:`State` with mixed-radix index ``index``."""
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise ModelTypeError(f"state index must be an integer; got {type(index).__name__}")
+        i = int(index)
+        if not 0 <= i < self.size:
+            raise SpaceError(f"state index {i} out of range [0, {self.size})")
+        values = []
+        for var, r in zip(self.variables, self.radix, strict=True):
+            c, i = divmod(i, int(r))
+            values.append(var.values[c])
+        return State(self, tuple(values))
+
+    def make(self, *args: Hashable, **kwargs: Hashable) -> State:
+        """Build a validated state from values, positionally or by name.
+
+        ``space.make(2, 3, "taxi", "R")`` or ``space.make(row=2, col=3, passenger="taxi", destination="R")``.
+        """
+        if args and kwargs:
+            raise ModelTypeError("give state values either positionally or by name, not both")
+        if kwargs:
+            missing = [n for n in self.names if n not in kwargs]
+            extra = [n for n in kwargs if n not in self._position]
+            if extra:
+                raise SpaceError(f"unknown variable(s) {', '.join(extra)}; variables: {', '.join(self.names)}")
+            if missing:
+                raise SpaceError(f"missing value(s) for {', '.join(missing)}")
+            args = tuple(kwargs[n] for n in self.names)
+        return State(self, tuple(self._validated_values(args)))
+
+    def _validated_values(self, values: Sequence[Hashable]) -> list[Hashable]:
+        if len(values) != len(self.variables):
+            raise SpaceError(
+                f"a state of this space has {len(self.variables)} values ({', '.join(self.names)}); "
+                f"got {len(values)}: {tuple(values)!r}"
+            )
+        out = []
+        for var, v in zip(self.variables, values, strict=True):
+            var.code(v)
+            out.append(v)
+        return out
+
+    def codes(self, state: State | Sequence[Hashable]) -> tuple[int, ...]:
+        """Value codes of a state (or a plain tuple of values)."""
+        if isinstance(state, State):
+            if state.space is not self and state.space != self:
+                raise SpaceError(f"{state!r} belongs to another space")
+            values: Sequence[Hashable] = state._values
+        elif isinstance(state, (tuple, list)):
+            values = state
+        else:
+            raise ModelTypeError(f"expected a State or a tuple of values; got {type(state).__name__}")
+        if len(values) != len(self.variables):
+            raise SpaceError(
+                f"a state of this space has {len(self.variables)} values ({', '.join(self.names)}); "
+                f"got {len(values)}: {tuple(values)!r}"
+            )
+        return tuple(var.code(v) for var, v in zip(self.variables, values, strict=True))
+
+    def index(self, state: State | Sequence[Hashable]) -> int:
+        """Mixed-radix index of a state, given as a :class:`State` or a plain tuple of values."""
+        idx = 0
+        for c, r in zip(self.codes(state), self.radix, strict=True):
+            idx += c * int(r)
+        return idx
+
+    def __iter__(self) -> Iterator[State]:
+        return (self.state(i) for i in range(self.size))
+
+    def states(self) -> Iterator[State]:
+        """All states in index order."""
+        return iter(self)
+
+    # ---- vectorized conversions ----------------------------------------------------------
+    def encode(self, columns: np.ndarray) -> np.ndarray:
+        """Indices of states given by value codes.
+
+        Parameters
+        ----------
+        columns : int array, shape (n, k) or (k,)
+            Value codes, one column per variable in order.
+
+        Returns
+        -------
+        int64 array, shape (n,) (or a scalar array for a single state)
+        """
+        cols = np.asarray(columns)
+        if cols.dtype.kind not in "iu":
+            raise ModelTypeError(f"encode expects integer codes; got dtype {cols.dtype}")
+        if cols.shape[-1:] != (len(self.shape),):
+            raise SpaceError(
+                f"encode expects codes of shape (n, {len(self.shape)}); got {cols.shape}"
+            )
+        shape = np.asarray(self.shape)
+        bad = (cols < 0) | (cols >= shape)
+        if bad.any():
+            row, col = np.argwhere(bad.reshape(-1, len(self.shape)))[0]
+            flat = cols.reshape(-1, len(self.shape))
+            raise SpaceError(
+                f"code {int(flat[row, col])} out of range [0, {self.shape[col]}) for variable "
+                f"{self.names[col]!r} (row {int(row)})"
+            )
+        return (cols.astype(np.int64) * self.radix).sum(axis=-1)
+
+    def decode(self, indices: np.ndarray | Sequence[int] | None = None) -> np.ndarray:
+        """Value codes of states given by index.
+
+        Parameters
+        ----------
+        indices : int array, shape (n,), optional
+            State indices; all states in order when omitted.
+
+        Returns
+        -------
+        int64 array, shape (n, k)
+        """
+        idx = np.arange(self.size, dtype=np.int64) if indices is None else np.asarray(indices)
+        if idx.dtype.kind not in "iu":
+            raise ModelTypeError(f"decode expects integer indices; got dtype {idx.dtype}")
+        idx = idx.astype(np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.size):
+            bad = idx[(idx < 0) | (idx >= self.size)][0]
+            raise SpaceError(f"state index {int(bad)} out of range [0, {self.size})")
+        shape = np.asarray(self.shape, dtype=np.int64)
+        return (idx[..., None] // self.radix) % shape
+
+    def columns(self, indices: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Decoded codes as a dict ``name -> int64 array (n,)``; all states when ``indices`` is None."""
+        codes = self.decode(indices)
+        return {n: codes[..., i] for i, n in enumerate(self.names)}
