@@ -103,10 +103,14 @@ class TabularMDP:
         T = _as_csr(transitions, "transitions")
         if T.shape != (S * A, S):
             raise ModelError(f"transitions must have shape (S*A, S) = ({S * A}, {S}); got {T.shape}")
-        self._check_probabilities(T, term, avail)
         # canonical form: terminal states and unavailable pairs have empty rows, zero reward
+        # (whatever those rows held: they are dropped entry by entry, NaN included)
         keep = (avail & ~term[:, None]).reshape(-1)
-        T = sp.csr_matrix(sp.diags(keep.astype(np.float64)) @ T)
+        entry_kept = np.repeat(keep, np.diff(T.indptr))  # [nnz]
+        # fresh arrays: the in-place clean-up below must not touch the caller's matrix
+        data = np.where(entry_kept, T.data, 0.0) if not entry_kept.all() else T.data.copy()
+        T = sp.csr_matrix((data, T.indices.copy(), T.indptr.copy()), shape=T.shape)
+        self._check_probabilities(T, term, avail)
         T.eliminate_zeros()
         T.sum_duplicates()
         T.sort_indices()
@@ -227,7 +231,7 @@ class TabularMDP:
                 k = int(np.flatnonzero(bad)[0])
                 row = int(np.searchsorted(T.indptr, k, side="right") - 1)
                 raise ModelError(
-                    f"{self._pair(row)}: transition probability to state {int(T.indices[k])} is {data[k]!r}"
+                    f"{self._pair(row)}: transition probability to state {int(T.indices[k])} is {float(data[k])!r}"
                 )
         keep = (avail & ~term[:, None]).reshape(-1)
         sums = np.asarray(T.sum(axis=1)).ravel()
@@ -244,7 +248,7 @@ class TabularMDP:
         bad = ~np.isfinite(R) & keep
         if bad.any():
             s, a = np.argwhere(bad)[0]
-            raise ModelError(f"{self._pair(s * self.n_actions + a)}: reward is {R[s, a]!r}")
+            raise ModelError(f"{self._pair(s * self.n_actions + a)}: reward is {float(R[s, a])!r}")
 
     def _check_initial(self, initial: Any, term: np.ndarray) -> np.ndarray:
         S = term.shape[0]
@@ -262,7 +266,7 @@ class TabularMDP:
             raise ModelError(f"initial must have shape (S,) = ({S},); got {d.shape}")
         if not np.all(np.isfinite(d)) or (d < 0).any():
             s = int(np.flatnonzero(~np.isfinite(d) | (d < 0))[0])
-            raise ModelError(f"initial probability of {self._describe(s)} is {d[s]!r}")
+            raise ModelError(f"initial probability of {self._describe(s)} is {float(d[s])!r}")
         if abs(d.sum() - 1.0) > 1e-8:
             raise ModelError(f"initial distribution sums to {d.sum():.10g}, expected 1")
         return d
@@ -392,7 +396,7 @@ class TabularMDP:
             k = int(np.flatnonzero(bad_r)[0])
             raise ModelError(
                 f"from_table: reward of state {int(s[k])} {space.state(int(s[k]))!r}, action "
-                f"{actions[int(a[k])]!r} is {r[k]!r}"
+                f"{actions[int(a[k])]!r} is {float(r[k])!r}"
             )
         rows = s * A + a
         T = sp.csr_matrix((p, (rows, s2)), shape=(S * A, S))
@@ -570,7 +574,9 @@ class TabularMDP:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> TabularMDP:
-        """Load a model written by :meth:`save`."""
+        """Load a model written by :meth:`save` (``path`` with or without its ``.npz`` suffix)."""
+        if not os.path.exists(path) and os.path.exists(os.fspath(path) + ".npz"):
+            path = os.fspath(path) + ".npz"  # np.savez adds the suffix when save() was given none
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["header"]))
             if meta.get("format") != "hmdp.TabularMDP":

@@ -65,11 +65,10 @@ class SMDP:
 
     def row_sums(self) -> np.ndarray:
         """Total weight of each state-action row, shape (S, A)."""
-        sums = np.add.reduceat(self.weights, self.indptr[:-1]) if self.nnz else np.zeros(0)
-        out = np.zeros(self.n_states * self.n_actions)
-        nonempty = np.diff(self.indptr) > 0
-        if self.nnz:
-            out[nonempty] = sums[nonempty]
+        # (np.add.reduceat fails when trailing rows are empty: their start equals nnz)
+        n_rows = self.n_states * self.n_actions
+        rows = np.repeat(np.arange(n_rows), np.diff(self.indptr))
+        out = np.bincount(rows, weights=self.weights, minlength=n_rows)
         return out.reshape(self.n_states, self.n_actions)
 
     def max_discount(self) -> float:

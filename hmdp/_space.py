@@ -73,9 +73,13 @@ class Variable:
     def code(self, value: Hashable) -> int:
         """Position of ``value`` in the domain; raises :class:`SpaceError` if unknown."""
         try:
-            return self._codes[value]
+            c = self._codes[value]
         except (KeyError, TypeError):
-            pass
+            c = None
+        if c is not None and (
+            not isinstance(value, (bool, np.bool_)) or isinstance(self.values[c], (bool, np.bool_))
+        ):
+            return c
         # numpy integers and the like hash equal to their Python value; bools do too, so
         # refuse them explicitly where the domain is integer-valued.
         shown = ", ".join(repr(v) for v in self.values[:8]) + (", ..." if self.size > 8 else "")

@@ -1,0 +1,529 @@
+"""Context-labelled demonstrations, split into single-context segments on leaf models.
+
+The seed paper (section 2.2) labels each element of a trajectory with its context,
+``(kappa_t, s_t, a_t)``, and splits trajectories so that each piece has one
+context. On a task graph the labels are the executor's call stacks: the frame of a
+subtask ``X`` called at step ``t0`` and returning at ``t1`` becomes one segment of the
+context of ``X``'s stack path, in ``X``'s leaf model (abstract states). Inside the
+frame a primitive step is a pair ``(s_t, a_t)``; a call of a child ``Y`` from ``s_t`` that
+returns at ``s_u`` is one macro pair ``(s_t, Y)`` whose next state is ``s_u`` (the paper's
+Taxi appendix: "we just record the starting position and termination position").
+
+A :class:`Demonstrations` holds the segments in leaf terms and yields each
+context's ``mu_D`` / ``nu_D`` (:meth:`Demonstrations.statistics`).
+
+Stacks cannot tell two consecutive calls of the same child apart: consecutive steps
+whose stacks agree down to a frame are taken as one call of that frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from chirl._errors import ContextError, DemonstrationError
+from chirl._hierarchy import Context, ContextHierarchy
+from chirl._maxent import DemoStatistics, demo_statistics
+from chirl._problems import LeafProblem, problems_by_context
+
+__all__ = ["Demonstrations", "Segment"]
+
+_FORMAT = "chirl.Demonstrations/1"
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """One single-context piece of a demonstration, in its leaf model's indices."""
+
+    context: Context  # the context of every pair in the segment
+    states: np.ndarray  # [n+1] int64 leaf states; states[-1] is where the segment ended (returned)
+    actions: np.ndarray  # [n] int64 leaf actions (primitive or macro)
+    trajectory: int  # index of the source trajectory
+    steps: np.ndarray  # [n+1] int64 primitive step of the source trajectory at each state
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def _state_index(x: Any) -> int:
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return int(x)
+    idx = getattr(x, "index", None)
+    if isinstance(idx, (int, np.integer)):
+        return int(idx)
+    raise TypeError(f"a state must be an int index or an hmdp State; got {x!r}")
+
+
+class Demonstrations:
+    """Context-labelled demonstrations as single-context segments on leaf models.
+
+    Build with :meth:`from_segments` (leaf-level arrays), :meth:`from_arrays` (flat trajectories
+    with a context label per step), :meth:`from_stacks` / :meth:`from_episodes` (flat
+    trajectories with the executor's call stacks), or :meth:`load`.
+
+    Parameters
+    ----------
+    hierarchy : ContextHierarchy
+    segments : sequence of Segment
+    n_trajectories : int, optional
+        Number of source trajectories (default: one more than the largest index seen).
+    """
+
+    def __init__(
+        self, hierarchy: ContextHierarchy, segments: Sequence[Segment], *, n_trajectories: int | None = None
+    ) -> None:
+        self.hierarchy = hierarchy
+        self.segments: tuple[Segment, ...] = tuple(segments)
+        for seg in self.segments:
+            if len(seg) == 0:
+                raise DemonstrationError(
+                    f"trajectory {seg.trajectory}, step {int(seg.steps[0])}: empty segment of context "
+                    f"{seg.context.label!r} (no state-action pair)"
+                )
+        seen = max((s.trajectory for s in self.segments), default=-1) + 1
+        self.n_trajectories = int(n_trajectories) if n_trajectories is not None else seen
+
+    # ---- access ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.segments)
+
+    def __iter__(self) -> Iterator[Segment]:
+        return iter(self.segments)
+
+    @property
+    def contexts(self) -> tuple[Context, ...]:
+        """Contexts that have at least one segment, in hierarchy order."""
+        have = {s.context for s in self.segments}
+        return tuple(c for c in self.hierarchy.contexts if c in have)
+
+    def by_context(self) -> dict[Context, list[Segment]]:
+        """Segments grouped by context (every hierarchy context present, possibly empty)."""
+        out: dict[Context, list[Segment]] = {c: [] for c in self.hierarchy.contexts}
+        for s in self.segments:
+            out[s.context].append(s)
+        return out
+
+    def n_pairs(self, context: Context | str | None = None) -> int:
+        """Number of state-action pairs (of one context, or all)."""
+        if context is None:
+            return sum(len(s) for s in self.segments)
+        ctx = self.hierarchy.context(context)
+        return sum(len(s) for s in self.segments if s.context == ctx)
+
+    def subset(self, trajectories: Iterable[int]) -> Demonstrations:
+        """The segments of some source trajectories (renumbered from 0 in the given order)."""
+        order = {int(t): i for i, t in enumerate(trajectories)}
+        segs = [
+            Segment(s.context, s.states, s.actions, order[s.trajectory], s.steps)
+            for s in self.segments
+            if s.trajectory in order
+        ]
+        segs.sort(key=lambda s: s.trajectory)
+        return Demonstrations(self.hierarchy, segs, n_trajectories=len(order))
+
+    def statistics(self, problem: LeafProblem) -> DemoStatistics:
+        """``mu_D``, ``nu_D`` and pair counts of the problem's context on its leaf model.
+
+        Raises
+        ------
+        DemonstrationError
+            When a segment does not fit the leaf model (state or action out of range, a pair at a
+            terminal state or with an unavailable action).
+        """
+        ctx = self.hierarchy.context(problem.context)
+        segs = [s for s in self.segments if s.context == ctx]
+        for s in segs:
+            _check_segment(s, problem)
+        return demo_statistics(problem.model, [s.states for s in segs], [s.actions for s in segs])
+
+    def validate(self, problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem]) -> None:
+        """Check every segment against its context's leaf problem."""
+        table = problems_by_context(self.hierarchy, problems)
+        for s in self.segments:
+            p = table.get(s.context)
+            if p is None:
+                raise DemonstrationError(
+                    f"trajectory {s.trajectory}, step {int(s.steps[0])}: no leaf problem for context "
+                    f"{s.context.label!r}"
+                )
+            _check_segment(s, p)
+
+    def __repr__(self) -> str:
+        return (
+            f"Demonstrations({self.n_trajectories} trajectories, {len(self.segments)} segments, "
+            f"{self.n_pairs()} pairs, {len(self.contexts)} contexts)"
+        )
+
+    # ---- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_segments(
+        cls,
+        hierarchy: ContextHierarchy,
+        segments: Iterable[tuple[Any, Sequence[Any], Sequence[Any]]],
+        *,
+        problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem] | None = None,
+    ) -> Demonstrations:
+        """Demonstrations from leaf-level segments ``(context label, states, actions)``.
+
+        Parameters
+        ----------
+        hierarchy : ContextHierarchy
+        segments : iterable of (label, states (n+1,), actions (n,))
+            Leaf-state indices (or flat states when ``problems`` carry a ``state_map``) and leaf-action
+            indices or names; each item is trajectory ``i`` of the error messages.
+        problems : leaf problems, optional
+            When given, states are mapped through each problem's ``state_map``, action names
+            resolved, and every segment validated.
+        """
+        table = problems_by_context(hierarchy, problems) if problems is not None else None
+        out = []
+        for i, item in enumerate(segments):
+            try:
+                label, states, actions = item
+            except (TypeError, ValueError) as exc:
+                raise DemonstrationError(f"trajectory {i}: expected (label, states, actions); got {item!r}") from exc
+            ctx = _context(hierarchy, label, i, 0)
+            st = list(states)
+            ac = list(actions)
+            if len(st) != len(ac) + 1:
+                raise DemonstrationError(
+                    f"trajectory {i}: {len(st)} states for {len(ac)} actions; need one state more than actions"
+                )
+            if not ac:
+                raise DemonstrationError(f"trajectory {i}, step 0: empty segment of context {ctx.label!r}")
+            steps = np.arange(len(st), dtype=np.int64)
+            prob = _problem(table, ctx, i, 0) if table is not None else None
+            seg = _make_segment(ctx, st, ac, steps, i, prob)
+            out.append(seg)
+        return cls(hierarchy, out, n_trajectories=len(out))
+
+    @classmethod
+    def from_arrays(
+        cls,
+        hierarchy: ContextHierarchy,
+        trajectories: Iterable[tuple[Sequence[Any], Sequence[Any], Sequence[Any]]],
+        problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem],
+    ) -> Demonstrations:
+        """Demonstrations from trajectories with one context label per step (the paper's triplets).
+
+        Each trajectory is split where its label changes; a segment ends in the state where the
+        next one starts (or the trajectory's last state).
+
+        Parameters
+        ----------
+        hierarchy : ContextHierarchy
+        trajectories : iterable of (states (T+1,), actions (T,), labels (T,))
+            Flat states (indices or hmdp States), actions (names, or indices into the context's
+            leaf actions), a context label per action.
+        problems : leaf problems
+            One per labelled context; their ``state_map`` places flat states in the leaf models.
+        """
+        table = problems_by_context(hierarchy, problems)
+        out: list[Segment] = []
+        n = 0
+        for i, item in enumerate(trajectories):
+            n = i + 1
+            states, actions, labels = _unpack(item, i, "labels")
+            T = len(actions)
+            if T == 0:
+                raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
+            if len(labels) != T:
+                raise DemonstrationError(f"trajectory {i}: {len(labels)} labels for {T} actions")
+            ctxs = [_context(hierarchy, lab, i, t) for t, lab in enumerate(labels)]
+            t0 = 0
+            for t in range(1, T + 1):
+                if t == T or ctxs[t] != ctxs[t0]:
+                    ctx = ctxs[t0]
+                    prob = _problem(table, ctx, i, t0)
+                    steps = np.arange(t0, t + 1, dtype=np.int64)
+                    out.append(_make_segment(ctx, states[t0 : t + 1], actions[t0:t], steps, i, prob))
+                    t0 = t
+        return cls(hierarchy, out, n_trajectories=n)
+
+    @classmethod
+    def from_stacks(
+        cls,
+        hierarchy: ContextHierarchy,
+        trajectories: Iterable[tuple[Sequence[Any], Sequence[Any], Sequence[Sequence[str]]]],
+        problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem],
+        *,
+        include_root: bool | None = None,
+    ) -> Demonstrations:
+        """Demonstrations from flat trajectories labelled by call stacks (executor episodes).
+
+        Every subtask call becomes one segment in that subtask's leaf model, child calls as macro
+        pairs from the state where the child was called to the state where it returned.
+
+        Parameters
+        ----------
+        hierarchy : ContextHierarchy
+            Typically :meth:`ContextHierarchy.from_taskgraph`.
+        trajectories : iterable of (states (T+1,), actions (T,), stacks (T,))
+            ``stacks[t]``: subtask names from the root to the caller of primitive ``actions[t]``.
+        problems : leaf problems
+            One per context; leaf action names are primitive names and child subtask names.
+        include_root : bool, optional
+            Whether the root frame is a context (default: when the root's name is a context variable).
+        """
+        table = problems_by_context(hierarchy, problems)
+        out: list[Segment] = []
+        n = 0
+        for i, item in enumerate(trajectories):
+            n = i + 1
+            states, actions, stacks = _unpack(item, i, "stacks")
+            T = len(actions)
+            if T == 0:
+                raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
+            if len(stacks) != T:
+                raise DemonstrationError(f"trajectory {i}: {len(stacks)} stacks for {T} actions")
+            stk = [tuple(s) for s in stacks]
+            for t, s in enumerate(stk):
+                if not s:
+                    raise DemonstrationError(f"trajectory {i}, step {t}: empty call stack")
+            root_in = include_root
+            if root_in is None:
+                root_in = stk[0][0] in hierarchy.variables
+            skip = 0 if root_in else 1
+            frames: list[tuple[tuple[str, ...], list[tuple[int, Any]], int]] = []
+            t = 0
+            while t < T:  # depth-0 runs (one per root call)
+                u = t
+                while u < T and stk[u][0] == stk[t][0]:
+                    u += 1
+                _frames(stk, actions, t, u, 0, frames)
+                t = u
+            for path, pairs, end in frames:
+                below = path[skip:]
+                if not below:
+                    continue  # the dummy root: its decisions are not learnt
+                try:
+                    ctx = hierarchy.context(list(below))
+                except ContextError as exc:
+                    raise DemonstrationError(
+                        f"trajectory {i}, step {pairs[0][0]}: call stack {'/'.join(path)} is not a context: {exc}"
+                    ) from None
+                prob = _problem(table, ctx, i, pairs[0][0])
+                idx = [p[0] for p in pairs] + [end]
+                seg_states = [states[k] for k in idx]
+                seg_actions = [p[1] for p in pairs]
+                out.append(_make_segment(ctx, seg_states, seg_actions, np.asarray(idx, dtype=np.int64), i, prob))
+        out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), -len(s.context)))
+        return cls(hierarchy, out, n_trajectories=n)
+
+    @classmethod
+    def from_episodes(
+        cls,
+        hierarchy: ContextHierarchy,
+        episodes: Iterable[Any],
+        problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem],
+        *,
+        include_root: bool | None = None,
+    ) -> Demonstrations:
+        """Demonstrations from :func:`hmdp.execution.execute` episodes (``states``, ``actions``, ``stacks``)."""
+        trajs = []
+        for i, ep in enumerate(episodes):
+            try:
+                trajs.append((list(ep.states), list(ep.actions), list(ep.stacks)))
+            except AttributeError as exc:
+                raise DemonstrationError(f"trajectory {i}: not an episode with states, actions, stacks") from exc
+        return cls.from_stacks(hierarchy, trajs, problems, include_root=include_root)
+
+    # ---- persistence ----------------------------------------------------------------------
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write to an ``.npz`` file (no pickle): hierarchy as JSON, segments as flat arrays."""
+        labels = [c.label for c in self.hierarchy.contexts]
+        segs = self.segments
+        np.savez_compressed(
+            path,
+            format=np.array(_FORMAT),
+            hierarchy=np.array(self.hierarchy.to_json()),
+            labels=np.array(labels, dtype=str),
+            n_trajectories=np.array(self.n_trajectories, dtype=np.int64),
+            seg_context=np.array([self.hierarchy.index(s.context) for s in segs], dtype=np.int64),
+            seg_trajectory=np.array([s.trajectory for s in segs], dtype=np.int64),
+            seg_length=np.array([len(s) for s in segs], dtype=np.int64),
+            states=np.concatenate([s.states for s in segs]) if segs else np.zeros(0, np.int64),
+            steps=np.concatenate([s.steps for s in segs]) if segs else np.zeros(0, np.int64),
+            actions=np.concatenate([s.actions for s in segs]) if segs else np.zeros(0, np.int64),
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Demonstrations:
+        """Read a file written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as z:
+            if "format" not in z or str(z["format"]) != _FORMAT:
+                raise DemonstrationError(f"{os.fspath(path)!r} is not a chirl demonstrations file")
+            hierarchy = ContextHierarchy.from_dict(json.loads(str(z["hierarchy"])))
+            labels = [str(x) for x in z["labels"]]
+            if labels != [c.label for c in hierarchy.contexts]:
+                raise DemonstrationError(f"{os.fspath(path)!r}: context labels do not match its hierarchy")
+            lengths = z["seg_length"]
+            st_off = np.concatenate([[0], np.cumsum(lengths + 1)])
+            ac_off = np.concatenate([[0], np.cumsum(lengths)])
+            states, steps, actions = z["states"], z["steps"], z["actions"]
+            segs = [
+                Segment(
+                    hierarchy.contexts[int(c)],
+                    states[st_off[k] : st_off[k + 1]].copy(),
+                    actions[ac_off[k] : ac_off[k + 1]].copy(),
+                    int(tr),
+                    steps[st_off[k] : st_off[k + 1]].copy(),
+                )
+                for k, (c, tr) in enumerate(zip(z["seg_context"], z["seg_trajectory"], strict=True))
+            ]
+            return cls(hierarchy, segs, n_trajectories=int(z["n_trajectories"]))
+
+
+# ---- helpers ---------------------------------------------------------------------------------
+def _unpack(item: Any, i: int, third: str) -> tuple[list[Any], list[Any], list[Any]]:
+    try:
+        states, actions, labels = item
+    except (TypeError, ValueError) as exc:
+        raise DemonstrationError(f"trajectory {i}: expected (states, actions, {third}); got {item!r}") from exc
+    states, actions, labels = list(states), list(actions), list(labels)
+    if len(states) != len(actions) + 1:
+        raise DemonstrationError(
+            f"trajectory {i}: {len(states)} states for {len(actions)} actions; need one state more than actions"
+        )
+    return states, actions, labels
+
+
+def _context(hierarchy: ContextHierarchy, label: Any, i: int, t: int) -> Context:
+    try:
+        return hierarchy.context(label)
+    except ContextError as exc:
+        raise DemonstrationError(f"trajectory {i}, step {t}: bad context label {label!r}: {exc}") from None
+
+
+def _problem(table: Mapping[Context, LeafProblem] | None, ctx: Context, i: int, t: int) -> LeafProblem:
+    p = table.get(ctx) if table is not None else None
+    if p is None:
+        raise DemonstrationError(f"trajectory {i}, step {t}: no leaf problem for context {ctx.label!r}")
+    return p
+
+
+def _frames(
+    stk: list[tuple[str, ...]],
+    actions: list[Any],
+    lo: int,
+    hi: int,
+    depth: int,
+    out: list[tuple[tuple[str, ...], list[tuple[int, Any]], int]],
+) -> None:
+    """Collect the frame of ``stk[lo][:depth+1]`` over steps [lo, hi) and, recursively, its children."""
+    pairs: list[tuple[int, Any]] = []
+    out_pos = len(out)
+    out.append((stk[lo][: depth + 1], pairs, hi))
+    t = lo
+    while t < hi:
+        s = stk[t]
+        if len(s) == depth + 1:
+            pairs.append((t, actions[t]))
+            t += 1
+            continue
+        child = s[depth + 1]
+        u = t
+        while u < hi and len(stk[u]) > depth + 1 and stk[u][depth + 1] == child:
+            u += 1
+        pairs.append((t, child))
+        _frames(stk, actions, t, u, depth + 1, out)
+        t = u
+    out[out_pos] = (stk[lo][: depth + 1], pairs, hi)
+
+
+def _make_segment(
+    ctx: Context,
+    states: Sequence[Any],
+    actions: Sequence[Any],
+    steps: np.ndarray,
+    i: int,
+    prob: LeafProblem | None,
+) -> Segment:
+    n = len(actions)
+    if n == 0:
+        raise DemonstrationError(f"trajectory {i}, step {int(steps[0])}: empty segment of context {ctx.label!r}")
+    st = np.empty(n + 1, dtype=np.int64)
+    ac = np.empty(n, dtype=np.int64)
+    for k, x in enumerate(states):
+        try:
+            flat = _state_index(x)
+        except TypeError as exc:
+            raise DemonstrationError(f"trajectory {i}, step {int(steps[k])}: {exc}") from None
+        if prob is not None and prob.state_map is not None:
+            if not 0 <= flat < prob.state_map.shape[0]:
+                raise DemonstrationError(
+                    f"trajectory {i}, step {int(steps[k])}: state {flat} out of range "
+                    f"[0, {prob.state_map.shape[0]}) of the flat model"
+                )
+            leaf = int(prob.state_map[flat])
+            if leaf < 0:
+                raise DemonstrationError(
+                    f"trajectory {i}, step {int(steps[k])}: state {_describe(x)} is outside the leaf MDP of "
+                    f"context {ctx.label!r}" + (f" (subtask {prob.subtask})" if prob.subtask else "")
+                )
+            st[k] = leaf
+        else:
+            st[k] = flat
+    for k, a in enumerate(actions):
+        if prob is None:
+            if not isinstance(a, (int, np.integer)) or isinstance(a, bool) or a < 0:
+                raise DemonstrationError(
+                    f"trajectory {i}, step {int(steps[k])}: action {a!r} must be a leaf index without leaf problems"
+                )
+            ac[k] = int(a)
+            continue
+        try:
+            ac[k] = prob.action_index(a)
+        except (KeyError, ValueError):
+            raise DemonstrationError(
+                f"trajectory {i}, step {int(steps[k])}: action {a!r} is not an action of the leaf MDP of "
+                f"context {ctx.label!r}; actions: {', '.join(prob.actions)}"
+            ) from None
+    seg = Segment(ctx, st, ac, i, steps)
+    if prob is not None:
+        _check_segment(seg, prob)
+    return seg
+
+
+def _describe(x: Any) -> str:
+    return repr(x) if not isinstance(x, (int, np.integer)) else str(int(x))
+
+
+def _check_segment(seg: Segment, prob: LeafProblem) -> None:
+    m = prob.model
+    S, A = m.n_states, m.n_actions
+    i = seg.trajectory
+    bad = np.flatnonzero((seg.states < 0) | (seg.states >= S))
+    if bad.size:
+        k = int(bad[0])
+        raise DemonstrationError(
+            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(seg.states[k])} is outside the leaf MDP "
+            f"of context {seg.context.label!r} ({S} states)"
+        )
+    bad = np.flatnonzero((seg.actions < 0) | (seg.actions >= A))
+    if bad.size:
+        k = int(bad[0])
+        raise DemonstrationError(
+            f"trajectory {i}, step {int(seg.steps[k])}: leaf action {int(seg.actions[k])} out of range [0, {A}) "
+            f"in context {seg.context.label!r}"
+        )
+    s = seg.states[:-1]
+    term = np.flatnonzero(m.terminal[s])
+    if term.size:
+        k = int(term[0])
+        raise DemonstrationError(
+            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(s[k])} is terminal in the leaf MDP of "
+            f"context {seg.context.label!r}; no action can be demonstrated there"
+        )
+    unavail = np.flatnonzero(~m.available[s, seg.actions])
+    if unavail.size:
+        k = int(unavail[0])
+        raise DemonstrationError(
+            f"trajectory {i}, step {int(seg.steps[k])}: action {prob.actions[int(seg.actions[k])]!r} is not "
+            f"available at leaf state {int(s[k])} in context {seg.context.label!r}"
+        )

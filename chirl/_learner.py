@@ -1,0 +1,470 @@
+"""The CHIRL learner (seed paper, Algorithm 1): MaxEnt IRL over a set of leaf problems.
+
+Each epoch, for each context kappa (all of them, or a sample as in Algorithm 1):
+
+1. ``R_kappa = f(phi_kappa; theta)`` with the reward network (contexts sharing a leaf's
+   feature matrix are evaluated in one batch);
+2. soft value iteration on the leaf model, ``mu_R = nu_D (I - P_pi)^-1`` by
+   :func:`hmdp.solvers.occupancy`, the NLL and its gradient ``mu_R - mu_D``
+   (:func:`chirl._maxent.maxent_step`, numpy);
+3. one backward pass of ``sum_kappa <R_kappa, mu_R - mu_D> + sum_kappa l1 |theta_kappa| +
+   l2/2 |theta_kappa|^2``, i.e. ``R.backward(mu_R - mu_D)`` plus ``l1 sign(theta) + l2 theta``,
+   and an Adam step.
+
+The learner only sees leaf problems and a :class:`~chirl.RewardModel`, so every
+baseline runs on this code path: swap the reward model (linear, monolithic MLP on
+features + context one-hot, one independent network per context) or the leaf
+problems (the flat MDP per context, full-state subtask models).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from chirl._demos import Demonstrations
+from chirl._errors import DemonstrationError
+from chirl._hierarchy import Context, ContextHierarchy
+from chirl._maxent import DemoStatistics, MaxEntStep, maxent_step
+from chirl._problems import LeafProblem, problems_by_context
+from chirl._reward import ModularReward, RewardModel
+
+__all__ = ["CHIRL", "EpochRecord", "TrainingResult"]
+
+logger = logging.getLogger(__name__)
+
+_META = "chirl.CHIRL/1"
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    """What one epoch did."""
+
+    epoch: int  # 1-based epoch number
+    loss: float  # NLL + regulariser, at the rewards before this epoch's update
+    nll: float  # sum over the epoch's contexts of -log p(D_kappa | R_kappa)
+    penalty: float  # sum_kappa l1 |theta_kappa| + l2/2 |theta_kappa|^2
+    seconds: float  # wall time of the epoch (evaluation excluded)
+    contexts: tuple[str, ...]  # labels of the contexts updated
+    converged: bool  # every soft value iteration met its tolerance
+    evd: float | None = None  # EVD when a true reward is known and evaluated this epoch
+    extra: dict[str, float] = field(default_factory=dict)  # other evaluation outputs
+
+
+@dataclass(frozen=True)
+class TrainingResult:
+    """Result of :meth:`CHIRL.fit`."""
+
+    history: tuple[EpochRecord, ...]  # [epochs] every epoch so far, resumed ones included
+    epochs: int  # epochs done in total
+    seconds_per_epoch: float  # mean epoch time (evaluation excluded)
+    final_nll: float  # NLL at the last evaluated rewards
+    rewards: dict[str, np.ndarray]  # label -> [S_kappa] learned leaf reward after the last epoch
+
+    @property
+    def losses(self) -> np.ndarray:
+        """Loss per epoch, shape (epochs,)."""
+        return np.array([r.loss for r in self.history])
+
+    @property
+    def evds(self) -> np.ndarray:
+        """EVD per epoch (NaN where not evaluated), shape (epochs,)."""
+        return np.array([np.nan if r.evd is None else r.evd for r in self.history])
+
+
+Evaluator = Callable[["CHIRL"], float | Mapping[str, float]]
+
+
+class CHIRL:
+    """Context-hierarchy IRL over leaf problems (seed paper, Algorithm 1).
+
+    Parameters
+    ----------
+    problems : iterable of LeafProblem (or a mapping keyed by context)
+        One leaf problem per context to learn.
+    demonstrations : Demonstrations
+        Context-labelled segments on those leaf models.
+    reward_model : RewardModel, optional
+        Default: :class:`~chirl.ModularReward` on the hierarchy with ``model_options``.
+    hierarchy : ContextHierarchy, optional
+        Default: the demonstrations' hierarchy.
+    lr, l1, l2 : float
+        Adam learning rate and regulariser weights (paper: 1e-2, 1e-3, 0.8).
+    contexts_per_epoch : int, optional
+        Contexts sampled per epoch (Algorithm 1 samples one); ``None``: all with demonstrations.
+    scale : {"sum", "mean"}
+        ``"sum"``: gradient ``mu_R - mu_D`` on raw counts (the paper); ``"mean"``: divided by the
+        number of trajectories.
+    seed : int
+        Seeds the reward network initialisation and context sampling.
+    solver_options : mapping, optional
+        Keyword arguments of :func:`hmdp.solvers.soft_value_iteration` (``tol`` default 1e-8).
+    evaluate : callable, optional
+        ``evaluate(learner) -> float`` or a mapping with an ``"evd"`` entry, called every
+        ``eval_every`` epochs; default: the sum of per-context leaf EVDs when every problem has
+        a ``true_reward`` (see :func:`chirl.metrics.evd`), else nothing.
+    eval_every : int
+        Evaluation period in epochs (0: never).
+    model_options : mapping, optional
+        Keyword arguments of the default :class:`~chirl.ModularReward` (``width``, ``hidden``, ...).
+    """
+
+    def __init__(
+        self,
+        problems: Iterable[LeafProblem] | Mapping[Context, LeafProblem],
+        demonstrations: Demonstrations,
+        reward_model: RewardModel | None = None,
+        *,
+        hierarchy: ContextHierarchy | None = None,
+        lr: float = 1e-2,
+        l1: float = 1e-3,
+        l2: float = 0.8,
+        contexts_per_epoch: int | None = None,
+        scale: str = "sum",
+        seed: int = 0,
+        solver_options: Mapping[str, Any] | None = None,
+        evaluate: Evaluator | None = None,
+        eval_every: int = 1,
+        model_options: Mapping[str, Any] | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        if not isinstance(demonstrations, Demonstrations):
+            raise TypeError(f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}")
+        self.hierarchy = hierarchy if hierarchy is not None else demonstrations.hierarchy
+        self.problems = problems_by_context(self.hierarchy, problems)
+        if not self.problems:
+            raise ValueError("CHIRL needs at least one leaf problem")
+        self.demonstrations = demonstrations
+        if scale not in ("sum", "mean"):
+            raise ValueError(f"scale must be 'sum' or 'mean'; got {scale!r}")
+        for name, val in (("lr", lr), ("l1", l1), ("l2", l2)):
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0; got {val!r}")
+        self.config: dict[str, Any] = dict(
+            lr=float(lr),
+            l1=float(l1),
+            l2=float(l2),
+            contexts_per_epoch=contexts_per_epoch,
+            scale=scale,
+            seed=int(seed),
+            solver_options=dict(solver_options or {}),
+            eval_every=int(eval_every),
+            model_options=dict(model_options or {}),
+        )
+        dims = {p.features.shape[1] for p in self.problems.values()}
+        if len(dims) != 1:
+            raise ValueError(f"leaf problems have different feature dimensions {sorted(dims)}")
+        self.in_features = dims.pop()
+        if reward_model is None:
+            reward_model = ModularReward(
+                self.hierarchy, self.in_features, seed=int(seed), device=device, **self.config["model_options"]
+            )
+            self._default_model = True
+        else:
+            self._default_model = False
+            if device is not None:
+                reward_model.to(device)
+        if not isinstance(reward_model, torch.nn.Module):
+            raise TypeError(f"reward_model must be a torch nn.Module; got {type(reward_model).__name__}")
+        self.model = reward_model
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(lr))
+        self._rng = np.random.default_rng(int(seed))
+        self._evaluate = evaluate
+        # demonstration statistics per context (validated against the leaf models)
+        demo_ctx = set(demonstrations.contexts)
+        missing = [c.label for c in demo_ctx if c not in self.problems]
+        if missing:
+            raise DemonstrationError(f"demonstrations of context(s) {', '.join(sorted(missing))} have no leaf problem")
+        factor = 1.0 / max(demonstrations.n_trajectories, 1) if scale == "mean" else 1.0
+        self.stats: dict[Context, DemoStatistics] = {}
+        for ctx, prob in self.problems.items():
+            st = demonstrations.statistics(prob)
+            self.stats[ctx] = st.scaled(factor) if factor != 1.0 else st
+        self.trained_contexts: tuple[Context, ...] = tuple(
+            c for c in self.hierarchy.contexts if c in self.problems and self.stats[c].n_pairs > 0
+        )
+        if not self.trained_contexts:
+            raise DemonstrationError("no context has a demonstrated pair: nothing to learn")
+        self._features: dict[int, torch.Tensor] = {}
+        self.history: list[EpochRecord] = []
+        self.epoch = 0
+        self.last_steps: dict[Context, MaxEntStep] = {}
+
+    # ---- the reward network's view ---------------------------------------------------------
+    def _feature_tensor(self, problem: LeafProblem) -> torch.Tensor:
+        key = id(problem.features)
+        t = self._features.get(key)
+        if t is None or t.device != self.model_device or t.dtype != self.model_dtype:
+            t = torch.as_tensor(problem.features, dtype=self.model_dtype, device=self.model_device)
+            self._features[key] = t
+        return t
+
+    @property
+    def model_device(self) -> torch.device:
+        """Device of the reward network."""
+        return getattr(self.model, "device", torch.device("cpu"))
+
+    @property
+    def model_dtype(self) -> torch.dtype:
+        """Dtype of the reward network."""
+        return getattr(self.model, "dtype", torch.float32)
+
+    def _groups(self, contexts: Sequence[Context]) -> list[list[Context]]:
+        groups: dict[int, list[Context]] = {}
+        for c in contexts:
+            groups.setdefault(id(self.problems[c].features), []).append(c)
+        return list(groups.values())
+
+    def reward_tensors(self, contexts: Sequence[Context] | None = None) -> dict[Context, torch.Tensor]:
+        """Rewards ``R_kappa`` as tensors attached to the graph, shape (S_kappa,) each."""
+        ctxs = list(contexts) if contexts is not None else list(self.problems)
+        out: dict[Context, torch.Tensor] = {}
+        for group in self._groups(ctxs):
+            feats = self._feature_tensor(self.problems[group[0]])
+            r = self.model(feats, group)
+            for b, c in enumerate(group):
+                out[c] = r[b]
+        return out
+
+    def rewards(self, contexts: Sequence[Context | str] | None = None) -> dict[Context, np.ndarray]:
+        """Learned leaf rewards (numpy float64), shape (S_kappa,) each."""
+        ctxs = [self.hierarchy.context(c) for c in contexts] if contexts is not None else list(self.problems)
+        with torch.no_grad():
+            ten = self.reward_tensors(ctxs)
+        return {c: t.detach().cpu().numpy().astype(np.float64) for c, t in ten.items()}
+
+    # ---- training --------------------------------------------------------------------------
+    def _epoch_contexts(self) -> list[Context]:
+        k = self.config["contexts_per_epoch"]
+        ctxs = list(self.trained_contexts)
+        if k is None or k >= len(ctxs):
+            return ctxs
+        pick = self._rng.choice(len(ctxs), size=int(k), replace=False)
+        return [ctxs[i] for i in sorted(pick)]
+
+    def step(self) -> EpochRecord:
+        """Run one epoch: rewards, soft VI, occupancy, one backward pass, one Adam step."""
+        t0 = time.perf_counter()
+        self.model.train()
+        ctxs = self._epoch_contexts()
+        self.optimizer.zero_grad(set_to_none=True)
+        nll = 0.0
+        converged = True
+        surrogate = torch.zeros((), device=self.model_device, dtype=self.model_dtype)
+        opts = {"tol": 1e-8, **self.config["solver_options"]}
+        for group in self._groups(ctxs):
+            feats = self._feature_tensor(self.problems[group[0]])
+            r = self.model(feats, group)  # (B, S)
+            r_np = r.detach().cpu().numpy().astype(np.float64)
+            grads = np.empty_like(r_np)
+            for b, c in enumerate(group):
+                res = maxent_step(self.problems[c].model, r_np[b], self.stats[c], **opts)
+                self.last_steps[c] = res
+                grads[b] = res.gradient
+                nll += res.nll
+                converged &= res.converged
+            g = torch.as_tensor(grads, dtype=r.dtype, device=r.device)
+            surrogate = surrogate + (r * g).sum()
+        penalty = self.model.penalty(ctxs, self.config["l1"], self.config["l2"])
+        (surrogate + penalty).backward()
+        self.optimizer.step()
+        self.epoch += 1
+        seconds = time.perf_counter() - t0
+        pen = float(penalty.detach().cpu())
+        rec = EpochRecord(
+            epoch=self.epoch,
+            loss=nll + pen,
+            nll=nll,
+            penalty=pen,
+            seconds=seconds,
+            contexts=tuple(c.label for c in ctxs),
+            converged=converged,
+        )
+        every = self.config["eval_every"]
+        if every and self.epoch % every == 0:
+            rec = self._evaluated(rec)
+        self.history.append(rec)
+        return rec
+
+    def _evaluated(self, rec: EpochRecord) -> EpochRecord:
+        fn = self._evaluate
+        if fn is None:
+            if not all(p.true_reward is not None for p in self.problems.values()):
+                return rec
+            fn = _sum_leaf_evd
+        out = fn(self)
+        if isinstance(out, Mapping):
+            extra = {k: float(v) for k, v in out.items() if k != "evd"}
+            evd = out.get("evd")
+            return EpochRecord(**{**asdict(rec), "evd": None if evd is None else float(evd), "extra": extra})
+        return EpochRecord(**{**asdict(rec), "evd": float(out)})
+
+    def fit(
+        self,
+        epochs: int = 500,
+        *,
+        progress: bool = True,
+        checkpoint: str | os.PathLike[str] | None = None,
+        checkpoint_every: int = 50,
+    ) -> TrainingResult:
+        """Train until ``epochs`` epochs are done in total (a resumed learner continues).
+
+        Parameters
+        ----------
+        epochs : int
+            Total epoch count to reach (paper: 500).
+        progress : bool
+            Show a tqdm bar.
+        checkpoint : path, optional
+            Directory to write checkpoints to (every ``checkpoint_every`` epochs and at the end).
+        checkpoint_every : int
+        """
+        from tqdm.auto import tqdm
+
+        todo = max(int(epochs) - self.epoch, 0)
+        bar = tqdm(total=todo, desc="CHIRL", unit="epoch", disable=not progress, leave=False)
+        try:
+            for _ in range(todo):
+                rec = self.step()
+                post = {"nll": f"{rec.nll:.4g}"}
+                if rec.evd is not None:
+                    post["evd"] = f"{rec.evd:.4g}"
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
+                if checkpoint is not None and checkpoint_every and self.epoch % checkpoint_every == 0:
+                    self.save(checkpoint)
+        finally:
+            bar.close()
+        if checkpoint is not None:
+            self.save(checkpoint)
+        logger.info("CHIRL: %d epochs, final NLL %.6g", self.epoch, self.history[-1].nll if self.history else float("nan"))
+        return self.result()
+
+    def result(self) -> TrainingResult:
+        """The history and learned rewards so far."""
+        secs = [r.seconds for r in self.history]
+        return TrainingResult(
+            history=tuple(self.history),
+            epochs=self.epoch,
+            seconds_per_epoch=float(np.mean(secs)) if secs else float("nan"),
+            final_nll=self.history[-1].nll if self.history else float("nan"),
+            rewards={c.label: r for c, r in self.rewards().items()},
+        )
+
+    def nll(self) -> dict[Context, float]:
+        """NLL of each trained context's demonstrations under the current rewards."""
+        opts = {"tol": 1e-8, **self.config["solver_options"]}
+        rs = self.rewards(self.trained_contexts)
+        return {c: maxent_step(self.problems[c].model, rs[c], self.stats[c], **opts).nll for c in rs}
+
+    # ---- checkpoints -----------------------------------------------------------------------
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write a checkpoint directory: ``state.pt`` (state dicts) and ``meta.json``."""
+        d = Path(path)
+        d.mkdir(parents=True, exist_ok=True)
+        torch.save(
+            {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()}, d / "state.pt.tmp"
+        )
+        os.replace(d / "state.pt.tmp", d / "state.pt")
+        meta = {
+            "format": _META,
+            "epoch": self.epoch,
+            "config": self.config,
+            "default_model": self._default_model,
+            "in_features": self.in_features,
+            "hierarchy": self.hierarchy.to_dict(),
+            "rng": _jsonable(self._rng.bit_generator.state),
+            "history": [asdict(r) for r in self.history],
+        }
+        tmp = d / "meta.json.tmp"
+        tmp.write_text(json.dumps(meta, indent=1))
+        os.replace(tmp, d / "meta.json")
+        return d
+
+    @classmethod
+    def resume(
+        cls,
+        path: str | os.PathLike[str],
+        problems: Iterable[LeafProblem] | Mapping[Context, LeafProblem],
+        demonstrations: Demonstrations,
+        reward_model: RewardModel | None = None,
+        *,
+        evaluate: Evaluator | None = None,
+        device: str | torch.device | None = None,
+    ) -> CHIRL:
+        """Rebuild a learner from a checkpoint written by :meth:`save` (tensors loaded with ``weights_only``).
+
+        The problems and demonstrations must be the ones the checkpoint was trained on; a custom
+        reward model must be passed again (freshly built: its state is loaded).
+        """
+        d = Path(path)
+        meta = json.loads((d / "meta.json").read_text())
+        if meta.get("format") != _META:
+            raise ValueError(f"{os.fspath(d)!r} is not a CHIRL checkpoint")
+        hierarchy = ContextHierarchy.from_dict(meta["hierarchy"])
+        if hierarchy != demonstrations.hierarchy:
+            raise ValueError("checkpoint hierarchy differs from the demonstrations' hierarchy")
+        if reward_model is None and not meta["default_model"]:
+            raise ValueError("this checkpoint has a custom reward model: pass reward_model=")
+        cfg = meta["config"]
+        learner = cls(
+            problems,
+            demonstrations,
+            reward_model,
+            hierarchy=hierarchy,
+            lr=cfg["lr"],
+            l1=cfg["l1"],
+            l2=cfg["l2"],
+            contexts_per_epoch=cfg["contexts_per_epoch"],
+            scale=cfg["scale"],
+            seed=cfg["seed"],
+            solver_options=cfg["solver_options"],
+            evaluate=evaluate,
+            eval_every=cfg["eval_every"],
+            model_options=cfg["model_options"],
+            device=device,
+        )
+        state = torch.load(d / "state.pt", map_location=learner.model_device, weights_only=True)
+        learner.model.load_state_dict(state["model"])
+        learner.optimizer.load_state_dict(state["optimizer"])
+        learner._rng.bit_generator.state = meta["rng"]
+        learner.epoch = int(meta["epoch"])
+        learner.history = [
+            EpochRecord(**{**r, "contexts": tuple(r["contexts"]), "extra": dict(r.get("extra", {}))})
+            for r in meta["history"]
+        ]
+        return learner
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _sum_leaf_evd(learner: CHIRL) -> dict[str, float]:
+    from chirl.metrics import leaf_evd
+
+    rs = learner.rewards(learner.trained_contexts)
+    total = 0.0
+    norm = 0.0
+    for c, r in rs.items():
+        p = learner.problems[c]
+        e = leaf_evd(p, r)
+        total += e.raw
+        norm += e.normalized
+    return {"evd": total, "evd_normalized": norm}

@@ -1,0 +1,178 @@
+"""The maximum-entropy IRL step on one leaf (S)MDP, shared by CHIRL and every baseline.
+
+For a state reward ``R`` on a leaf model in weight form ``W`` (``gamma * T`` for a
+primitive action, the discounted exit kernel ``E[gamma^N 1{exit = s'}]`` for a macro
+action), soft value iteration at temperature 1 gives (Ziebart 2008; seed paper,
+appendix; DESIGN.md)
+
+    Q(s, a) = R(s) + sum_s' W(s, a, s') V(s'),   V(s) = log sum_a exp Q(s, a),
+    pi(a | s) = exp(Q(s, a) - V(s)),             V(s) = R(s) at a terminal state.
+
+The demonstrations' negative log-likelihood is ``L_D = - sum_t log pi(a_t | s_t)`` and
+its exact gradient is
+
+    dL_D / dR = mu_R - mu_D,
+    mu_D(s) = #{t : s_t = s},   nu_D(s) = mu_D(s) - sum_t W(s_t, a_t, s),
+    mu_R = nu_D (I - P_pi)^-1,  P_pi(s, s') = sum_a pi(a | s) W(s, a, s'),
+
+``mu_R`` computed by :func:`hmdp.solvers.occupancy` from the signed start ``nu_D``
+(the paper's ``Propagate``). This module is numpy only: torch enters in the learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hmdp import SMDP, TabularMDP
+
+_SMALL = 50_000  # state-action pairs below which soft VI runs on one thread
+
+__all__ = ["DemoStatistics", "MaxEntStep", "demo_statistics", "maxent_step", "state_reward_model"]
+
+
+@dataclass(frozen=True, eq=False)
+class DemoStatistics:
+    """Sufficient statistics of one context's demonstrations on its leaf model."""
+
+    counts: np.ndarray  # [S, A] float64: number of demonstrated pairs (s, a)
+    mu: np.ndarray  # [S] float64: mu_D(s), number of demonstrated pairs at s
+    nu: np.ndarray  # [S] float64: nu_D(s) = mu_D(s) - sum_t W(s_t, a_t, s) (signed start of Propagate)
+    n_pairs: int  # total number of pairs
+    n_segments: int  # number of demonstration segments
+
+    def scaled(self, factor: float) -> DemoStatistics:
+        """All counts multiplied by ``factor`` (e.g. ``1 / n_segments`` for per-trajectory averages)."""
+        return DemoStatistics(self.counts * factor, self.mu * factor, self.nu * factor, self.n_pairs, self.n_segments)
+
+
+@dataclass(frozen=True, eq=False)
+class MaxEntStep:
+    """Result of :func:`maxent_step`."""
+
+    nll: float  # L_D = -sum_t log pi(a_t | s_t)
+    gradient: np.ndarray  # [S] dL_D/dR = mu_R - mu_D
+    mu_R: np.ndarray  # [S] expected visits nu_D (I - P_pi)^-1
+    values: np.ndarray  # [S] soft values V
+    q: np.ndarray  # [S, A] soft Q (-inf where unavailable)
+    policy: np.ndarray  # [S, A] pi(a | s)
+    converged: bool  # soft value iteration met its tolerance
+    iterations: int  # soft value iteration sweeps
+
+
+def _as_smdp(model: SMDP | TabularMDP) -> SMDP:
+    if isinstance(model, TabularMDP):
+        return model.to_smdp()
+    if isinstance(model, SMDP):
+        return model
+    raise TypeError(f"model must be an hmdp.SMDP or TabularMDP; got {type(model).__name__}")
+
+
+def demo_statistics(
+    model: SMDP | TabularMDP, states: Sequence[np.ndarray], actions: Sequence[np.ndarray]
+) -> DemoStatistics:
+    """``mu_D``, ``nu_D`` and pair counts of demonstration segments on a leaf model.
+
+    Parameters
+    ----------
+    model : SMDP or TabularMDP
+        The leaf model (its weights ``W`` are read).
+    states : sequence of int arrays, each shape (n_i + 1,) or (n_i,)
+        Leaf-state indices of each segment; only the first ``n_i`` (those with an action) count.
+    actions : sequence of int arrays, each shape (n_i,)
+        Leaf-action indices.
+
+    Returns
+    -------
+    DemoStatistics
+    """
+    m = _as_smdp(model)
+    S, A = m.n_states, m.n_actions
+    if len(states) != len(actions):
+        raise ValueError(f"{len(states)} state sequences for {len(actions)} action sequences")
+    if states:
+        s = np.concatenate([np.asarray(x, dtype=np.int64)[: len(a)] for x, a in zip(states, actions, strict=True)])
+        a = np.concatenate([np.asarray(x, dtype=np.int64) for x in actions])
+    else:
+        s = a = np.zeros(0, dtype=np.int64)
+    counts = np.bincount(s * A + a, minlength=S * A).astype(np.float64)
+    mu = counts.reshape(S, A).sum(axis=1)
+    nu = mu - m.weight_matrix().T @ counts
+    return DemoStatistics(counts.reshape(S, A), mu, np.asarray(nu, dtype=np.float64), int(s.size), len(states))
+
+
+def state_reward_model(model: SMDP | TabularMDP, rewards: np.ndarray) -> SMDP:
+    """The leaf model with a state reward: ``R(s, a) = r(s)`` and terminal values ``r(s)``."""
+    m = _as_smdp(model)
+    r = np.ascontiguousarray(rewards, dtype=np.float64)
+    if r.shape != (m.n_states,):
+        raise ValueError(f"rewards must have shape ({m.n_states},); got {r.shape}")
+    return dataclasses.replace(
+        m,
+        rewards=np.ascontiguousarray(np.where(m.available, r[:, None], 0.0)),
+        terminal_values=np.where(m.terminal, r, 0.0),
+    )
+
+
+def maxent_step(
+    model: SMDP | TabularMDP,
+    rewards: np.ndarray,
+    stats: DemoStatistics,
+    *,
+    tol: float = 1e-8,
+    max_iter: int = 100_000,
+    **solver_options: Any,
+) -> MaxEntStep:
+    """One MaxEnt IRL evaluation: soft VI, occupancy from ``nu_D``, NLL and its gradient.
+
+    Parameters
+    ----------
+    model : SMDP or TabularMDP
+        Leaf model; its own rewards are ignored.
+    rewards : float array, shape (S,)
+        The state reward ``R``.
+    stats : DemoStatistics
+        From :func:`demo_statistics` on the same model.
+    tol, max_iter
+        Passed to :func:`hmdp.solvers.soft_value_iteration`.
+    **solver_options
+        Further keyword arguments of :func:`hmdp.solvers.soft_value_iteration`; ``n_threads``
+        defaults to 1 on models with fewer than 50,000 state-action pairs.
+
+    Returns
+    -------
+    MaxEntStep
+    """
+    from hmdp.solvers import occupancy, soft_value_iteration
+
+    m = _as_smdp(model)
+    r = np.ascontiguousarray(rewards, dtype=np.float64)
+    if r.shape != (m.n_states,):
+        raise ValueError(f"rewards must have shape ({m.n_states},); got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        s = int(np.flatnonzero(~np.isfinite(r))[0])
+        raise ValueError(f"reward of leaf state {s} is {r[s]!r}")
+    if "n_threads" not in solver_options and m.n_states * m.n_actions < _SMALL:
+        solver_options = {**solver_options, "n_threads": 1}  # thread start-up dominates small sweeps
+    soft = soft_value_iteration(m, rewards=r, tol=tol, max_iter=max_iter, **solver_options)
+    policy = np.asarray(soft.policy, dtype=np.float64)
+    q = np.asarray(soft.q, dtype=np.float64)
+    v = np.asarray(soft.values, dtype=np.float64)
+    mask = stats.counts > 0
+    logp = q[mask] - v[np.nonzero(mask)[0]]
+    nll = float(-(stats.counts[mask] * logp).sum())
+    mu_r = np.asarray(occupancy(m, policy, stats.nu), dtype=np.float64)
+    return MaxEntStep(
+        nll=nll,
+        gradient=mu_r - stats.mu,
+        mu_R=mu_r,
+        values=v,
+        q=q,
+        policy=policy,
+        converged=bool(getattr(soft, "converged", True)),
+        iterations=int(getattr(soft, "iterations", 0)),
+    )

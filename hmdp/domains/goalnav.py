@@ -1,0 +1,227 @@
+"""GoalNav (the CHIRL paper, section 4.3.1) as a flat tabular MDP, with per-destination views.
+
+## Description
+A robot navigates the Taxi map (5 x 5 with its walls; :func:`hmdp.domains.taxi.render_map`)
+to one of the landmarks R, G, Y, B, the *destination*: the single context variable of the
+task. Larger grids use Taxi's scaled layout (:mod:`hmdp.domains._grid`).
+
+## Action Space
+Four moves, in Taxi's order: 0 ``south``, 1 ``north``, 2 ``east``, 3 ``west``.
+
+## Transitions
+A move goes in its intended direction with probability 0.8 and to each perpendicular
+direction with 0.1 (``slip=0.2``). A move that would leave the grid or cross a wall stays
+put; as in Taxi (gymnasium's ``is_rainy`` rule), when the *intended* direction is blocked
+the robot stays put with probability 1 (no lateral drift), and a blocked perpendicular
+move also stays put.
+
+## Observation Space
+The flat model has the state variables ``row``, ``col``, ``destination`` (the landmark
+names), index ``(row * N + col) * k + destination``: ``S = 100`` at size 5. The
+destination never changes. :func:`view` gives the navigation MDP of one destination on
+the ``(row, col)`` cells alone (25 states), the model a learner of that context sees.
+
+## Rewards
+The true reward is a state reward: ``R(s) = +5`` in the goal cell (the cell of the
+state's destination), 0 elsewhere (``domain.state_reward``; per destination on the cells,
+:func:`destination_rewards`). Reaching the goal ends the episode: goal states are terminal.
+In the flat ``TabularMDP`` (whose terminal states have value 0) the +5 is paid on
+arrival: ``mdp.rewards[s, a] = 5 * P(goal | s, a)``. So a solve of ``mdp`` gives
+``V_flat(s) = E[gamma^(N - 1)] * 5`` for a non-terminal start, ``N`` the arrival step,
+while the state-reward convention of DESIGN.md (``V = E[R(s_0) + gamma R(s_1) + ...]``,
+a terminal state's value its own reward: what ``soft_value_iteration(mdp,
+rewards=state_reward)`` uses) gives ``V(s) = gamma * V_flat(s)`` on non-terminal states
+and ``5`` on goal states. Both rank policies the same.
+
+## Starting State
+Uniform over the non-terminal states (all destinations alike); a view starts uniformly in
+the cells other than its goal. The paper does not say; this is our choice.
+
+## Features
+One-hot of the cell ``(row, col)``: shape (S, N^2), columns ``"r{row}c{col}"``; the
+destination is the context, not a feature (the per-context reward is a function of the
+cell). A view's features are the N^2 x N^2 identity.
+
+## Reference
+"Context-Hierarchy Inverse Reinforcement Learning", section 4.3.1 (GoalNav).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hmdp._errors import SpaceError
+from hmdp._mdp import TabularMDP
+from hmdp._space import FactoredSpace
+from hmdp.domains._domain import Domain
+from hmdp.domains._grid import MOVES, check_int, check_probability, landmark_names, landmarks, move_outcomes
+
+__all__ = [
+    "ACTIONS",
+    "GOAL_REWARD",
+    "destination_rewards",
+    "make",
+    "make_mdp",
+    "space",
+    "view",
+    "views",
+]
+
+ACTIONS: tuple[str, ...] = MOVES
+GOAL_REWARD = 5.0
+
+
+def _check(size: object, terminals: object, slip: object) -> tuple[int, int, float]:
+    n = check_int(size, "size", 5)
+    k = check_int(terminals, "terminals", 1, n * n)
+    return n, k, check_probability(slip, "slip")
+
+
+def space(size: int = 5, terminals: int = 4) -> FactoredSpace:
+    """The flat GoalNav state space ``row, col, destination``."""
+    n, k, _ = _check(size, terminals, 0.0)
+    return FactoredSpace([("row", n), ("col", n), ("destination", landmark_names(k))])
+
+
+def _cell_features(n: int, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
+    feats = np.zeros((row.shape[0], n * n))  # [S, N^2]
+    feats[np.arange(row.shape[0]), row * n + col] = 1.0
+    return feats, tuple(f"r{r}c{c}" for r in range(n) for c in range(n))
+
+
+def _build(
+    sp_: FactoredSpace, n: int, goal_row: np.ndarray, goal_col: np.ndarray, slip: float, gamma: float
+) -> TabularMDP:
+    """Vectorized navigation model on ``sp_`` (first two variables row, col); goal per state."""
+    S = sp_.size
+    codes = sp_.decode()
+    row, col = codes[:, 0], codes[:, 1]
+    rad = sp_.radix
+    s = np.arange(S, dtype=np.int64)
+    parts: list[tuple[np.ndarray, ...]] = []
+    for a in range(len(MOVES)):
+        for p, r2, c2 in move_outcomes(row, col, a, slip, n):
+            keep = p > 0
+            nxt = s + (r2 - row) * rad[0] + (c2 - col) * rad[1]
+            arrive = (r2 == goal_row) & (c2 == goal_col)
+            parts.append((s[keep], np.full(int(keep.sum()), a), nxt[keep], p[keep],
+                          np.where(arrive, GOAL_REWARD, 0.0)[keep]))
+    terminal = (row == goal_row) & (col == goal_col)
+    initial = ~terminal / np.count_nonzero(~terminal)
+    cat = [np.concatenate([part[i] for part in parts]) for i in range(5)]
+    return TabularMDP.from_table(sp_, ACTIONS, state=cat[0], action=cat[1], next_state=cat[2],
+                                 probability=cat[3], reward=cat[4], gamma=gamma, terminal=terminal,
+                                 initial=initial)
+
+
+def make_mdp(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> TabularMDP:
+    """The flat GoalNav model over ``(row, col, destination)`` (see the module docstring).
+
+    Parameters
+    ----------
+    gamma : float
+        Discount.
+    size : int
+        Grid side N (>= 5).
+    slip : float
+        Probability of a perpendicular move (0.2: the paper's 0.8 / 0.1 / 0.1).
+    terminals : int
+        Number of destinations (landmarks), 4 in the paper.
+    """
+    n, k, slip = _check(size, terminals, slip)
+    sp_ = space(n, k)
+    dst = sp_.decode()[:, 2]
+    locs = np.array(list(landmarks(n, k).values()), dtype=np.int64)  # [k, 2]
+    return _build(sp_, n, locs[dst, 0], locs[dst, 1], slip, gamma)
+
+
+def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> Domain:
+    """Build the flat GoalNav domain.
+
+    Parameters
+    ----------
+    gamma, size, slip, terminals
+        As for :func:`make_mdp`.
+
+    Returns
+    -------
+    Domain
+        ``.mdp`` (S = N^2 k states, 4 actions), ``.features`` one-hot cells (S, N^2),
+        ``.state_reward`` (S,) +5 in goal states, ``.landmarks`` the destinations' cells.
+    """
+    mdp = make_mdp(gamma, size, slip=slip, terminals=terminals)
+    n = mdp.space.variable("row").size
+    codes = mdp.space.decode()
+    feats, names = _cell_features(n, codes[:, 0], codes[:, 1])
+    return Domain(
+        name="goalnav",
+        mdp=mdp,
+        features=feats,
+        feature_names=names,
+        landmarks=landmarks(n, terminals),
+        state_reward=np.where(mdp.terminal, GOAL_REWARD, 0.0),
+        params=dict(gamma=float(gamma), size=n, slip=float(slip), terminals=int(terminals)),
+    )
+
+
+def destination_rewards(size: int = 5, terminals: int = 4) -> dict[str, np.ndarray]:
+    """True state reward of each destination (context) on the cells.
+
+    Returns
+    -------
+    dict of str to float64 array, shape (N^2,)
+        ``out[d][row * N + col]`` is +5 at the cell of destination ``d``, 0 elsewhere:
+        the ``state_reward`` of ``view(d)``.
+    """
+    n, k, _ = _check(size, terminals, 0.0)
+    out = {}
+    for name, (r, c) in landmarks(n, k).items():
+        v = np.zeros(n * n)
+        v[r * n + c] = GOAL_REWARD
+        out[name] = v
+    return out
+
+
+def view(
+    destination: str, gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4
+) -> Domain:
+    """The navigation MDP of one destination on the ``(row, col)`` cells alone.
+
+    Its model equals the block of the flat model where ``destination`` is fixed (same
+    transitions, arrival rewards, terminal goal cell); its start is uniform over the other cells.
+
+    Parameters
+    ----------
+    destination : str
+        A landmark name (``"R"``, ``"G"``, ``"Y"``, ``"B"``).
+    gamma, size, slip, terminals
+        As for :func:`make_mdp`.
+
+    Returns
+    -------
+    Domain
+        ``.mdp`` with N^2 states and 4 actions, ``.features`` the identity (N^2, N^2),
+        ``.state_reward`` +5 at the goal cell, ``.landmarks`` ``{destination: cell}``.
+    """
+    n, k, slip = _check(size, terminals, slip)
+    locs = landmarks(n, k)
+    if destination not in locs:
+        raise SpaceError(f"unknown destination {destination!r}; destinations: {', '.join(locs)}")
+    r, c = locs[destination]
+    sp_ = FactoredSpace([("row", n), ("col", n)])
+    mdp = _build(sp_, n, np.int64(r), np.int64(c), slip, gamma)
+    return Domain(
+        name=f"goalnav[{destination}]",
+        mdp=mdp,
+        features=np.eye(n * n),
+        feature_names=_cell_features(n, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))[1],
+        landmarks={destination: (r, c)},
+        state_reward=destination_rewards(n, k)[destination],
+        params=dict(destination=destination, gamma=float(gamma), size=n, slip=float(slip),
+                    terminals=int(terminals)),
+    )
+
+
+def views(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> dict[str, Domain]:
+    """:func:`view` for every destination, in landmark order."""
+    return {d: view(d, gamma, size, slip=slip, terminals=terminals) for d in landmark_names(terminals)}

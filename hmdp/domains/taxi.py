@@ -1,0 +1,310 @@
+"""Taxi (Dietterich 2000) as a flat tabular MDP: N x N grids, k terminals, slip, Fickle Taxi.
+
+At ``size=5, terminals=4`` the model is gymnasium's ``Taxi-v4`` exactly, state for state:
+the same state index, action order, walls, rewards, terminal states and start
+distribution (``slip=0.2`` is ``Taxi-v4`` with ``is_rainy=True``), so an executor can
+drive gymnasium's own environment with our policies. Everything is built vectorized
+through :meth:`hmdp.TabularMDP.from_table` (Taxi 50 x 50 with 16 terminals, 680,000
+states x 6 actions, builds in a few seconds).
+
+## Description
+A taxi moves on an N x N grid with walls; k cells are landmarks (terminals, in
+Dietterich's words "specially designated locations"). A passenger waits at one landmark
+and wants to go to another; the taxi must drive to the passenger, pick them up, drive to
+the destination and drop them off there. The episode ends on the delivery.
+
+Map (size 5, 4 terminals; :func:`render_map` draws any size)::
+
+    +---------+
+    |R: | : :G|
+    | : | : : |
+    | : : : : |
+    | | : | : |
+    |Y| : |B: |
+    +---------+
+
+Larger grids scale this map: walls are stretched by the factor N / 5, R, G, Y, B keep
+their places (B at column ceil(3N/5) of the bottom row) and landmarks beyond the fourth
+lie on a regular lattice; the exact rule is in :mod:`hmdp.domains._grid` and
+:func:`landmarks` / :func:`walls` return the result.
+
+## Action Space
+Six actions, in gymnasium's order: 0 ``south``, 1 ``north``, 2 ``east``, 3 ``west``,
+4 ``pickup``, 5 ``dropoff``.
+
+## Observation Space
+A :class:`~hmdp.FactoredSpace` over ``row`` (0..N-1), ``col`` (0..N-1), ``passenger``
+(the landmark names, then ``"taxi"``) and ``destination`` (the landmark names); Fickle
+Taxi appends ``fickle`` (``"pending"``, ``"settled"``). The index is mixed radix, last
+variable fastest: ``((row * N + col) * (k + 1) + passenger) * k + destination``, which is
+gymnasium's ``((taxi_row * 5 + taxi_col) * 5 + passenger_location) * 4 + destination`` at
+size 5. Landmarks are named R, G, Y, B, then A, C, D, E, ... (see
+:func:`landmark_names`). ``S = N^2 (k + 1) k`` (times 2 for Fickle Taxi).
+
+## Starting State
+Uniform over the states where the passenger waits at a landmark and the destination is
+another landmark (taxi anywhere): ``N^2 k (k - 1)`` states, gymnasium's 300 at size 5.
+Fickle Taxi starts with ``fickle = "pending"``.
+
+## Transitions
+A move whose way is blocked (grid edge, or a wall for east/west) leaves the taxi in
+place. With ``slip > 0`` a move goes in its intended direction with probability
+``1 - slip`` and to each perpendicular direction with ``slip / 2`` (a blocked
+perpendicular move stays put); a move whose intended direction is blocked stays put with
+probability 1, with no lateral drift: gymnasium's ``is_rainy`` rule. ``pickup`` and
+``dropoff`` are deterministic.
+
+## Rewards
+- -1 per step unless another reward is triggered (also for moves into walls);
+- +20 for the dropoff at the destination (the delivery);
+- -10 for an illegal ``pickup`` (no waiting passenger at the taxi's cell) or ``dropoff``
+  (no passenger in the taxi, or the taxi not at a landmark).
+
+A ``dropoff`` at a landmark other than the destination lets the passenger out there, for
+-1 (gymnasium's rule; Dietterich 2000 counts any dropoff away from the destination as
+illegal, -10). The passenger then waits at that landmark.
+
+## Episode End
+Termination: the delivery. The terminal states are the k states reached by it (taxi at
+the destination with the passenger there), exactly the states gymnasium enters with
+``terminated=True``; their value is 0. The other states with the passenger at the
+destination cannot occur in an episode (gymnasium's docstring counts 400 + 4 reachable
+states) and keep gymnasium's transitions, so the model equals ``env.P`` on every
+non-terminal state. Truncation (gymnasium's 200 steps) is not part of the model.
+
+## Fickle Taxi
+``fickle=True`` is Dietterich's Fickle Taxi (2000, section 7.1) as a true MDP: the
+destination changes with probability ``fickle_probability`` (0.3) after the taxi, with the
+passenger aboard, has moved one square, at most once per episode, to one of the other
+``k - 1`` landmarks uniformly. A state variable of its own, ``fickle``, records whether
+that change is still ``"pending"`` or ``"settled"``: the first move that changes the
+taxi's cell with the passenger aboard settles it (changing the destination with the
+probability above); nothing else touches it. gymnasium's ``fickle_passenger=True`` applies
+the same rule inside ``step()``, outside ``env.P`` (it tosses the 0.3 coin at ``reset``
+and keeps it hidden), so ``TabularMDP.from_gymnasium`` cannot see it: its ``P`` is not the
+whole environment there. The two agree in distribution on every trajectory.
+Combine with ``slip=0.2`` for Dietterich's noisy moves.
+
+## Arguments
+``make(size=5, terminals=4, slip=0.0, fickle=False, gamma=0.95, *, fickle_probability=0.3)``.
+
+## References
+T. G. Dietterich, "Hierarchical Reinforcement Learning with the MAXQ Value Function
+Decomposition", Journal of Artificial Intelligence Research 13, 227-303, 2000.
+gymnasium ``envs/toy_text/taxi.py`` (Taxi-v4, gymnasium 1.3 and later).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hmdp._errors import ModelTypeError
+from hmdp._mdp import TabularMDP
+from hmdp._space import FactoredSpace
+from hmdp.domains._domain import Domain
+from hmdp.domains._grid import (
+    BASE_MAP,
+    MOVES,
+    check_int,
+    check_probability,
+    landmark_names,
+    landmarks,
+    move_outcomes,
+    render_map,
+    walls,
+)
+
+__all__ = [
+    "ACTIONS",
+    "BASE_MAP",
+    "FICKLE_VALUES",
+    "TAXI",
+    "landmark_names",
+    "landmarks",
+    "make",
+    "make_mdp",
+    "render_map",
+    "space",
+    "walls",
+]
+
+ACTIONS: tuple[str, ...] = (*MOVES, "pickup", "dropoff")
+TAXI = "taxi"  # the passenger value "in the taxi"
+FICKLE_VALUES: tuple[str, str] = ("pending", "settled")
+
+STEP_REWARD = -1.0
+ILLEGAL_REWARD = -10.0
+DELIVERY_REWARD = 20.0
+
+
+def _check(size: object, terminals: object) -> tuple[int, int]:
+    n = check_int(size, "size", 5)
+    k = check_int(terminals, "terminals", 2, n * n)
+    return n, k
+
+
+def space(size: int = 5, terminals: int = 4, fickle: bool = False) -> FactoredSpace:
+    """The Taxi state space: ``row, col, passenger, destination`` (and ``fickle``)."""
+    n, k = _check(size, terminals)
+    names = landmark_names(k)
+    variables: list[tuple[str, int | tuple[str, ...]]] = [
+        ("row", n),
+        ("col", n),
+        ("passenger", (*names, TAXI)),
+        ("destination", names),
+    ]
+    if fickle:
+        variables.append(("fickle", FICKLE_VALUES))
+    return FactoredSpace(variables)
+
+
+def make_mdp(
+    size: int = 5,
+    terminals: int = 4,
+    slip: float = 0.0,
+    fickle: bool = False,
+    gamma: float = 0.95,
+    *,
+    fickle_probability: float = 0.3,
+) -> TabularMDP:
+    """The flat Taxi model (see the module docstring); :func:`make` wraps it in a :class:`Domain`.
+
+    Parameters
+    ----------
+    size : int
+        Grid side N (>= 5).
+    terminals : int
+        Number of landmarks k (2 <= k <= N^2).
+    slip : float
+        Probability that a move goes to a perpendicular direction instead (split evenly).
+    fickle : bool
+        Dietterich's Fickle Taxi (adds the state variable ``fickle``).
+    gamma : float
+        Discount.
+    fickle_probability : float
+        Probability that the destination changes on the first move with the passenger aboard.
+
+    Returns
+    -------
+    TabularMDP
+        ``S = N^2 (k+1) k`` states (twice that with ``fickle``), 6 actions.
+    """
+    n, k = _check(size, terminals)
+    slip = check_probability(slip, "slip")
+    fickle_p = check_probability(fickle_probability, "fickle_probability")
+    if not isinstance(fickle, (bool, np.bool_)):
+        raise ModelTypeError(f"fickle must be a bool; got {type(fickle).__name__}")
+    sp_ = space(n, k, bool(fickle))
+    S = sp_.size
+    codes = sp_.decode()  # [S, 4 or 5]
+    row, col, pas, dst = (codes[:, i] for i in range(4))
+    flag = codes[:, 4] if fickle else None
+    rad = sp_.radix  # [4 or 5] index weight of each variable
+    s = np.arange(S, dtype=np.int64)
+
+    locs = landmarks(n, k)
+    loc_row = np.array([rc[0] for rc in locs.values()], dtype=np.int64)  # [k]
+    loc_col = np.array([rc[1] for rc in locs.values()], dtype=np.int64)  # [k]
+    cell_landmark = np.full((n, n), -1, dtype=np.int64)  # [N, N] landmark index of a cell, -1 if none
+    cell_landmark[loc_row, loc_col] = np.arange(k)
+    here = cell_landmark[row, col]  # [S]
+
+    parts_s: list[np.ndarray] = []
+    parts_a: list[np.ndarray] = []
+    parts_s2: list[np.ndarray] = []
+    parts_p: list[np.ndarray] = []
+    parts_r: list[np.ndarray] = []
+
+    def emit(src: np.ndarray, a: int, dst_: np.ndarray, p: np.ndarray, r: np.ndarray | float) -> None:
+        keep = p > 0
+        parts_s.append(src[keep])
+        parts_a.append(np.full(int(keep.sum()), a, dtype=np.int64))
+        parts_s2.append(dst_[keep])
+        parts_p.append(p[keep])
+        parts_r.append(np.broadcast_to(np.asarray(r, dtype=np.float64), p.shape)[keep])
+
+    # ---- moves -----------------------------------------------------------------------------
+    for a in range(len(MOVES)):
+        for p, r2, c2 in move_outcomes(row, col, a, slip, n):
+            nxt = s + (r2 - row) * rad[0] + (c2 - col) * rad[1]
+            if flag is None:
+                emit(s, a, nxt, p, STEP_REWARD)
+                continue
+            trig = (pas == k) & (flag == 0) & ((r2 != row) | (c2 != col))
+            # no trigger: the flag is unchanged
+            emit(s, a, nxt, np.where(trig, 0.0, p), STEP_REWARD)
+            # trigger: the flag settles; the destination stays w.p. 1 - f or moves to each other one
+            settled = nxt + rad[4]
+            emit(s, a, settled, np.where(trig, p * (1.0 - fickle_p), 0.0), STEP_REWARD)
+            for j in range(1, k):
+                new_dst = (dst + j) % k
+                emit(s, a, settled + (new_dst - dst) * rad[3], np.where(trig, p * fickle_p / (k - 1), 0.0),
+                     STEP_REWARD)
+
+    ones = np.ones(S)
+    # ---- pickup: a waiting passenger at the taxi's cell boards --------------------------------
+    waiting = pas < k
+    ok = waiting & (here == np.where(waiting, pas, -2))
+    emit(s, 4, np.where(ok, s + (k - pas) * rad[2], s), ones, np.where(ok, STEP_REWARD, ILLEGAL_REWARD))
+
+    # ---- dropoff: at the destination delivers; at another landmark lets the passenger out -------
+    aboard_at_landmark = (pas == k) & (here >= 0)
+    deliver = aboard_at_landmark & (here == dst)
+    reward = np.where(deliver, DELIVERY_REWARD, np.where(aboard_at_landmark, STEP_REWARD, ILLEGAL_REWARD))
+    emit(s, 5, np.where(aboard_at_landmark, s + (here - pas) * rad[2], s), ones, reward)
+
+    terminal = (pas == dst) & (here == dst)
+    start = (pas < k) & (pas != dst)
+    if flag is not None:
+        start &= flag == 0
+    initial = start / start.sum()
+    return TabularMDP.from_table(
+        sp_,
+        ACTIONS,
+        state=np.concatenate(parts_s),
+        action=np.concatenate(parts_a),
+        next_state=np.concatenate(parts_s2),
+        probability=np.concatenate(parts_p),
+        reward=np.concatenate(parts_r),
+        gamma=gamma,
+        terminal=terminal,
+        initial=initial,
+    )
+
+
+def make(
+    size: int = 5,
+    terminals: int = 4,
+    slip: float = 0.0,
+    fickle: bool = False,
+    gamma: float = 0.95,
+    *,
+    fickle_probability: float = 0.3,
+) -> Domain:
+    """Build the Taxi domain (see the module docstring).
+
+    Parameters
+    ----------
+    size, terminals, slip, fickle, gamma, fickle_probability
+        As for :func:`make_mdp`.
+
+    Returns
+    -------
+    Domain
+        ``.mdp`` the flat model; ``.features`` the value codes of the state variables as
+        floats, shape (S, 4) (``row, col, passenger, destination``; 5 with ``fickle``);
+        ``.landmarks`` the landmark cells; ``.graph`` the MAXQ task graph (None until
+        :mod:`hmdp.taskgraph` provides it).
+    """
+    mdp = make_mdp(size, terminals, slip, fickle, gamma, fickle_probability=fickle_probability)
+    features = mdp.space.decode().astype(np.float64)  # [S, 4 or 5]
+    return Domain(
+        name="taxi",
+        mdp=mdp,
+        features=features,
+        feature_names=mdp.space.names,
+        graph=None,
+        landmarks=landmarks(size, terminals),
+        params=dict(size=int(size), terminals=int(terminals), slip=float(slip), fickle=bool(fickle),
+                    gamma=float(gamma), fickle_probability=float(fickle_probability)),
+    )

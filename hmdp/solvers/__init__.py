@@ -1,0 +1,31 @@
+"""Solvers on the weight form: numba-compiled sparse kernels for flat (S)MDPs.
+
+Every solver accepts a :class:`hmdp.TabularMDP` (converted with ``to_smdp()``,
+``W = gamma * T``) or an :class:`hmdp.SMDP` (a subtask with macro actions: rows
+summing to less than 1, terminal states held at ``terminal_values``).
+
+- :func:`value_iteration` (Jacobi or Gauss-Seidel, guaranteed ``||V - V*|| <= tol``)
+- :func:`policy_iteration` (Howard, exact evaluation; or modified policy iteration)
+- :func:`policy_evaluation` (exact sparse solve or iterative)
+- :func:`soft_value_iteration` (log-sum-exp, temperature, reward override, finite horizon)
+- :func:`occupancy` (discounted expected visits from a possibly signed start vector)
+
+The maths and the stopping rules are in the module docstrings of
+``hmdp.solvers._common`` (bounds), ``_flat``, ``_soft`` and ``_occupancy``.
+"""
+
+from hmdp.solvers._flat import policy_evaluation, policy_iteration, value_iteration
+from hmdp.solvers._occupancy import occupancy
+from hmdp.solvers._results import PolicyIterationResult, SoftValueIterationResult, ValueIterationResult
+from hmdp.solvers._soft import soft_value_iteration
+
+__all__ = [
+    "PolicyIterationResult",
+    "SoftValueIterationResult",
+    "ValueIterationResult",
+    "occupancy",
+    "policy_evaluation",
+    "policy_iteration",
+    "soft_value_iteration",
+    "value_iteration",
+]

@@ -1,0 +1,388 @@
+"""Shared plumbing of the flat solvers: model preparation, argument checks, error bounds.
+
+Stopping rule (all iterative solvers; proof sketch)
+---------------------------------------------------
+Write ``N`` for the non-terminal states, ``rho(s, a) = sum_{s' in N} W(s, a, s')`` for
+the weight a pair keeps inside ``N`` and ``rho_lo <= rho(s, a) <= rho_hi`` over the
+available non-terminal pairs. After a Jacobi sweep ``V' = T V`` let ``d = V' - V``
+(0 at terminal states) and ``m = min_N d``, ``M = max_N d``. For every policy ``P``
+built from available pairs, ``P^k 1_N >= rho_lo^k`` and ``<= rho_hi^k`` on ``N``, so
+``c_lo = rho_lo / (1 - rho_lo) <= sum_{k>=1} P^k 1_N <= c_hi = rho_hi / (1 - rho_hi)``.
+
+- Lower side: with ``pi'`` greedy for ``V``, ``V* >= V^{pi'} = V' + sum_{k>=1} P'^k d``.
+- Upper side: ``V* - V' = T V* - T V <= P*(V* - V)``, hence
+  ``V* - V' <= (I - P*)^{-1} P* d = sum_{k>=1} P*^k d``.
+
+Both sums lie between ``m`` and ``M`` times ``sum_k P^k 1_N``, so on ``N``
+
+    lo = m * (c_hi if m < 0 else c_lo)  <=  V* - V'  <=  hi = M * (c_hi if M > 0 else c_lo),
+
+a two-sided form of MacQueen's (1966) bounds (Puterman 1994, section 6.6.3) that
+stays correct when rows sum to less than gamma (terminal states, macro actions).
+The solvers return ``V' + (lo + hi) / 2`` on ``N`` (a constant shift) with the
+guarantee ``||values - V*||_inf <= (hi - lo) / 2``, and stop once that is ``<= tol``.
+On a model whose rows all keep exactly gamma (no terminal states) the bound only
+needs the *span* of ``d`` to shrink, which it does much faster than ``||d||_inf``.
+
+The same argument holds for the soft (log-sum-exp) operator, which is convex in
+``Q`` with gradient the soft policy: ``P_{pi'} (V* - V) <= T V* - T V <= P_{pi*} (V* - V)``,
+and for a fixed policy (there ``V' - V^pi`` is exactly ``sum_k P^k d``).
+
+Gauss-Seidel sweeps use the sup-norm contraction bound instead:
+``||V' - V*||_inf <= rho_hi / (1 - rho_hi) ||V' - V||_inf``.
+
+Undiscounted rows (``rho_hi = 1``, gamma = 1 with proper termination): no
+contraction modulus exists. The solvers then stop when ``||d||_inf * n' <= tol``,
+where ``n' = max_s sum_{k>=1} P'^k 1_N`` is the greedy (or current) policy's
+expected number of further non-terminal steps, from a sparse solve. This
+certifies the lower side: ``V^{pi'} >= V' - tol``, so the returned policy is within
+``tol`` of the returned values and ``values <= V* + tol``. The upper side
+``values >= V* - tol`` holds when the optimal policy's expected number of steps is
+at most ``n'`` (in particular once the greedy policy is optimal); it is not
+certified in general.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import warnings
+import weakref
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from hmdp._errors import ConvergenceError, ConvergenceWarning, ModelError, ModelTypeError
+from hmdp._mdp import TabularMDP, _reachable
+from hmdp._smdp import SMDP
+from hmdp.solvers import _kernels as K
+
+logger = logging.getLogger("hmdp.solvers")
+
+#: rows keeping at least this much weight are treated as undiscounted (gamma = 1)
+UNDISCOUNTED = 1.0 - 1e-12
+_ROW_TOL = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """An SMDP's arrays in kernel dtypes, validated, with row statistics."""
+
+    smdp: SMDP
+    indptr: np.ndarray  # [S*A + 1] int64
+    indices: np.ndarray  # [nnz] int32
+    weights: np.ndarray  # [nnz] float64
+    rewards: np.ndarray  # [S, A] float64
+    terminal: np.ndarray  # [S] bool
+    terminal_values: np.ndarray  # [S] float64
+    available: np.ndarray  # [S, A] bool
+    total: np.ndarray  # [S, A] row sums of W
+    live: np.ndarray  # [S, A] row weight into non-terminal states
+    rho_lo: float  # min live over available non-terminal pairs
+    rho_hi: float  # max live over available non-terminal pairs
+
+    @property
+    def n_states(self) -> int:
+        """Number of states."""
+        return int(self.rewards.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions."""
+        return int(self.rewards.shape[1])
+
+    @property
+    def n_chunks(self) -> int:
+        """Number of state chunks the parallel kernels use (independent of the thread count)."""
+        return max(1, min(256, self.n_states // 1024))
+
+    @property
+    def active(self) -> np.ndarray:
+        """Available non-terminal pairs, [S, A] bool."""
+        return self.available & ~self.terminal[:, None]
+
+    def weight_matrix(self) -> sp.csr_matrix:
+        """W as CSR, shape (S*A, S)."""
+        S, A = self.n_states, self.n_actions
+        return sp.csr_matrix((self.weights, self.indices, self.indptr), shape=(S * A, S))
+
+
+_CACHE: weakref.WeakKeyDictionary[Any, Prepared] = weakref.WeakKeyDictionary()
+
+
+def prepare(model: Any) -> Prepared:
+    """Validate a :class:`TabularMDP` or :class:`SMDP` once and cache its kernel arrays."""
+    if isinstance(model, TabularMDP):
+        smdp = model.to_smdp()
+    elif isinstance(model, SMDP):
+        smdp = model
+    else:
+        raise ModelTypeError(f"model must be a TabularMDP or an SMDP; got {type(model).__name__}")
+    hit = _CACHE.get(smdp)
+    if hit is not None:
+        return hit
+    prep = _prepare(smdp)
+    _CACHE[smdp] = prep
+    return prep
+
+
+def _prepare(smdp: SMDP) -> Prepared:
+    R = np.ascontiguousarray(smdp.rewards, dtype=np.float64)
+    if R.ndim != 2 or R.shape[0] == 0 or R.shape[1] == 0:
+        raise ModelError(f"SMDP rewards must have shape (S, A) with S, A >= 1; got {R.shape}")
+    S, A = R.shape
+    indptr = np.ascontiguousarray(smdp.indptr, dtype=np.int64)
+    indices = np.ascontiguousarray(smdp.indices, dtype=np.int32)
+    weights = np.ascontiguousarray(smdp.weights, dtype=np.float64)
+    term = np.ascontiguousarray(smdp.terminal, dtype=np.bool_)
+    tv = np.ascontiguousarray(smdp.terminal_values, dtype=np.float64)
+    avail = np.ascontiguousarray(smdp.available, dtype=np.bool_)
+    if indptr.shape != (S * A + 1,):
+        raise ModelError(f"SMDP indptr must have S*A + 1 = {S * A + 1} entries; got {indptr.shape}")
+    if indices.shape != weights.shape or indices.ndim != 1:
+        raise ModelError(f"SMDP indices {indices.shape} and weights {weights.shape} must be equal 1-D shapes")
+    if indptr[0] != 0 or indptr[-1] != indices.shape[0] or (np.diff(indptr) < 0).any():
+        raise ModelError("SMDP indptr must start at 0, never decrease and end at nnz")
+    if term.shape != (S,) or tv.shape != (S,) or avail.shape != (S, A):
+        raise ModelError(
+            f"SMDP terminal / terminal_values must have shape ({S},) and available ({S}, {A}); "
+            f"got {term.shape}, {tv.shape}, {avail.shape}"
+        )
+    total = np.empty(S * A)
+    live = np.empty(S * A)
+    bad = K.row_mass(indptr, indices, weights, term, total, live)
+    if bad >= 0:
+        row = int(np.searchsorted(indptr, bad, side="right") - 1)
+        s, a = divmod(row, A)
+        raise ModelError(
+            f"state {s}, action {a}: weight {weights[bad]!r} to successor {int(indices[bad])} "
+            f"(weights must be finite and >= 0, successors in [0, {S}))"
+        )
+    total = total.reshape(S, A)
+    live = live.reshape(S, A)
+    active = avail & ~term[:, None]
+    over = active & (total > 1.0 + _ROW_TOL)
+    if over.any():
+        s, a = np.argwhere(over)[0]
+        raise ModelError(f"state {s}, action {a}: weights sum to {total[s, a]:.10g} > 1")
+    bad_r = active & ~np.isfinite(R)
+    if bad_r.any():
+        s, a = np.argwhere(bad_r)[0]
+        raise ModelError(f"state {s}, action {a}: reward is {R[s, a]!r}")
+    if not np.isfinite(tv[term]).all():
+        s = int(np.flatnonzero(term & ~np.isfinite(tv))[0])
+        raise ModelError(f"terminal state {s}: terminal value is {tv[s]!r}")
+    stuck = ~term & ~avail.any(axis=1)
+    if stuck.any():
+        s = int(np.flatnonzero(stuck)[0])
+        raise ModelError(f"state {s} is not terminal and has no available action")
+    if active.any():
+        lv = live[active]
+        rho_lo, rho_hi = float(lv.min()), float(min(lv.max(), 1.0))
+    else:
+        rho_lo = rho_hi = 0.0
+    return Prepared(
+        smdp=smdp,
+        indptr=indptr,
+        indices=indices,
+        weights=weights,
+        rewards=R,
+        terminal=term,
+        terminal_values=np.where(term, tv, 0.0),
+        available=avail,
+        total=total,
+        live=live,
+        rho_lo=rho_lo,
+        rho_hi=rho_hi,
+    )
+
+
+# ---- arguments ----------------------------------------------------------------------------------
+def check_tol(tol: Any, max_iter: Any) -> tuple[float, int]:
+    """Validate ``tol >= 0`` (finite) and ``max_iter >= 1``."""
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.integer, np.floating)):
+        raise ModelTypeError(f"tol must be a number; got {type(tol).__name__}")
+    if not (np.isfinite(tol) and tol >= 0):
+        raise ModelError(f"tol must be finite and >= 0; got {tol!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)):
+        raise ModelTypeError(f"max_iter must be an int; got {type(max_iter).__name__}")
+    if max_iter < 1:
+        raise ModelError(f"max_iter must be >= 1; got {max_iter}")
+    return float(tol), int(max_iter)
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    """Validate a string option."""
+    if value not in choices:
+        raise ModelError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
+    return str(value)
+
+
+@contextlib.contextmanager
+def threads(n_threads: int | None) -> Iterator[None]:
+    """Run the enclosed kernels on ``n_threads`` numba threads (all by default)."""
+    if n_threads is None:
+        yield
+        return
+    if isinstance(n_threads, bool) or not isinstance(n_threads, (int, np.integer)):
+        raise ModelTypeError(f"n_threads must be an int or None; got {type(n_threads).__name__}")
+    limit = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]  # set at import
+    if not 1 <= n_threads <= limit:
+        raise ModelError(f"n_threads must lie in [1, {limit}] on this machine; got {n_threads}")
+    old = numba.get_num_threads()
+    numba.set_num_threads(int(n_threads))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
+def check_vector(x: Any, n: int, name: str) -> np.ndarray:
+    """Return ``x`` as a finite float vector of shape (n,) (a copy)."""
+    arr = np.array(x, dtype=np.float64)
+    if arr.shape != (n,):
+        raise ModelError(f"{name} must have shape ({n},); got {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        s = int(np.flatnonzero(bad)[0])
+        raise ModelError(f"{name}[{s}] is {arr[s]!r}; entries must be finite")
+    return arr
+
+
+def not_converged(what: str, iterations: int, bound: float, tol: float, strict: bool) -> None:
+    """Warn, or raise with ``strict``, that ``what`` stopped at its iteration limit."""
+    msg = (
+        f"{what} stopped after {iterations} iterations without meeting tol={tol:g} "
+        f"(error bound {bound:.3g}); raise max_iter or tol"
+    )
+    if strict:
+        raise ConvergenceError(msg)
+    warnings.warn(msg, ConvergenceWarning, stacklevel=3)
+
+
+# ---- policies ------------------------------------------------------------------------------------
+def check_policy(prep: Prepared, policy: Any) -> tuple[np.ndarray | None, np.ndarray]:
+    """Validate a policy; returns ``(deterministic [S] int64 or None, probabilities [S, A])``.
+
+    Terminal states are not checked (nothing is taken there); their rows are set to
+    the first available action (uniform when the policy is stochastic).
+    """
+    S, A = prep.n_states, prep.n_actions
+    arr = np.asarray(policy)
+    nonterm = ~prep.terminal
+    if arr.ndim == 1:
+        if arr.shape != (S,):
+            raise ModelError(f"a deterministic policy must have shape ({S},); got {arr.shape}")
+        if arr.dtype.kind not in "iu":
+            raise ModelTypeError(
+                f"a deterministic policy must hold integer action indices; got dtype {arr.dtype}"
+            )
+        det = arr.astype(np.int64)
+        out = nonterm & ((det < 0) | (det >= A))
+        if out.any():
+            s = int(np.flatnonzero(out)[0])
+            raise ModelError(f"policy[{s}] = {int(det[s])} is not an action index in [0, {A})")
+        det = np.where(nonterm, det, 0)
+        bad = nonterm & ~prep.available[np.arange(S), det]
+        if bad.any():
+            s = int(np.flatnonzero(bad)[0])
+            raise ModelError(f"policy takes action {int(det[s])} in state {s}, where it is not available")
+        probs = np.zeros((S, A))
+        probs[np.arange(S), det] = 1.0
+        return np.ascontiguousarray(det), probs
+    if arr.ndim == 2:
+        if arr.shape != (S, A):
+            raise ModelError(f"a stochastic policy must have shape ({S}, {A}); got {arr.shape}")
+        if arr.dtype.kind not in "fiu" or arr.dtype == bool:
+            raise ModelTypeError(f"a stochastic policy must hold probabilities; got dtype {arr.dtype}")
+        probs = np.array(arr, dtype=np.float64)
+        bad = nonterm[:, None] & (~np.isfinite(probs) | (probs < 0))
+        if bad.any():
+            s, a = np.argwhere(bad)[0]
+            raise ModelError(f"policy probability of action {a} in state {s} is {probs[s, a]!r}")
+        sums = probs.sum(axis=1)
+        off = nonterm & (np.abs(sums - 1.0) > 1e-8)
+        if off.any():
+            s = int(np.flatnonzero(off)[0])
+            raise ModelError(f"policy probabilities in state {s} sum to {sums[s]:.10g}, expected 1")
+        mass = nonterm[:, None] & ~prep.available & (probs > 0)
+        if mass.any():
+            s, a = np.argwhere(mass)[0]
+            raise ModelError(
+                f"policy puts probability {probs[s, a]:.6g} on action {a} in state {s}, "
+                f"where it is not available"
+            )
+        probs[prep.terminal] = 1.0 / A
+        return None, np.ascontiguousarray(probs)
+    raise ModelError(
+        f"policy must have shape ({S},) (actions) or ({S}, {A}) (probabilities); got {arr.shape}"
+    )
+
+
+def policy_matrix(prep: Prepared, probs: np.ndarray) -> sp.csr_matrix:
+    """``P_pi(s, s') = sum_a pi(a|s) W(s, a, s')`` as CSR (S, S); terminal rows empty."""
+    S, A = prep.n_states, prep.n_actions
+    pi = np.where(prep.terminal[:, None], 0.0, probs).reshape(-1)
+    Pi = sp.csr_matrix((pi, (np.repeat(np.arange(S), A), np.arange(S * A))), shape=(S, S * A))
+    P = sp.csr_matrix(Pi @ prep.weight_matrix())
+    P.sum_duplicates()
+    return P
+
+
+def policy_rho(prep: Prepared, probs: np.ndarray) -> tuple[float, float]:
+    """(min, max) over non-terminal states of the policy's weight kept in non-terminal states."""
+    nonterm = ~prep.terminal
+    if not nonterm.any():
+        return 0.0, 0.0
+    kept = np.einsum("sa,sa->s", np.where(prep.active, prep.live, 0.0), probs)[nonterm]
+    return float(kept.min()), float(min(kept.max(), 1.0))
+
+
+def check_proper(P: sp.csr_matrix, terminal: np.ndarray, what: str) -> None:
+    """Raise if some state of the chain ``P`` can never leak mass (an improper policy at gamma = 1)."""
+    S = P.shape[0]
+    leak = (np.asarray(P.sum(axis=1)).ravel() < UNDISCOUNTED) | terminal
+    coo = P.tocoo()
+    # states that reach a leaking state: search the reversed edges s' -> s from the leaks
+    reached = _reachable(S, coo.col.astype(np.int64), coo.row.astype(np.int64), np.flatnonzero(leak))
+    if not reached.all():
+        s = int(np.flatnonzero(~reached)[0])
+        raise ModelError(
+            f"{what} never terminates from state {s} ({int((~reached).sum())} such states): with "
+            f"undiscounted rows (gamma = 1) its values are undefined"
+        )
+
+
+def future_steps(prep: Prepared, probs: np.ndarray) -> float | None:
+    """``max_s sum_{k>=1} P^k 1_N`` for a policy (expected further non-terminal steps); None if improper."""
+    P = policy_matrix(prep, probs)
+    S = prep.n_states
+    live = ~prep.terminal
+    rhs = P @ live.astype(np.float64)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            y = spla.spsolve(sp.csc_matrix(sp.eye(S) - P), rhs)
+    except (RuntimeError, Warning, ValueError):  # singular: some state never leaves N
+        return None
+    y = np.atleast_1d(np.asarray(y, dtype=np.float64))
+    if not np.isfinite(y).all() or (y < -1e-9).any():
+        return None
+    return float(y.max()) if y.size else 0.0
+
+
+# ---- the two-sided bound -------------------------------------------------------------------------
+def macqueen(dmin: float, dmax: float, rho_lo: float, rho_hi: float) -> tuple[float, float]:
+    """``(lo, hi)`` with ``lo <= V* - V' <= hi`` on non-terminal states (module docstring)."""
+    if not np.isfinite(dmin):  # no non-terminal state
+        return 0.0, 0.0
+    c_hi = rho_hi / (1.0 - rho_hi)
+    c_lo = rho_lo / (1.0 - rho_lo)
+    lo = dmin * (c_hi if dmin < 0 else c_lo)
+    hi = dmax * (c_hi if dmax > 0 else c_lo)
+    return lo, hi

@@ -1,0 +1,595 @@
+"""Value iteration, policy evaluation and policy iteration on the weight form.
+
+All three work on ``Q(s, a) = R(s, a) + sum_s' W(s, a, s') V(s')`` with
+``W = gamma * T`` for a flat :class:`~hmdp.TabularMDP` and the discounted exit
+kernel of a macro action for a subtask :class:`~hmdp.SMDP` (rows summing to less
+than 1); terminal states keep their fixed value. The stopping rules and what
+they guarantee are derived in :mod:`hmdp.solvers._common`.
+
+References
+----------
+Puterman, M. L. (1994). *Markov Decision Processes*, sections 6.3 (value
+iteration), 6.4 (policy iteration), 6.5 (modified policy iteration), 6.6.3 (bounds).
+MacQueen, J. (1966). A modified dynamic programming method for Markovian decision
+problems. *J. Math. Anal. Appl.* 14, 38-43.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from hmdp._errors import ModelError, ModelTypeError
+from hmdp.solvers import _kernels as K
+from hmdp.solvers._common import (
+    UNDISCOUNTED,
+    Prepared,
+    check_choice,
+    check_policy,
+    check_proper,
+    check_tol,
+    check_vector,
+    future_steps,
+    macqueen,
+    not_converged,
+    policy_matrix,
+    policy_rho,
+    prepare,
+    threads,
+)
+from hmdp.solvers._results import PolicyIterationResult, ValueIterationResult
+
+__all__ = ["policy_evaluation", "policy_iteration", "value_iteration"]
+
+logger = logging.getLogger("hmdp.solvers")
+
+#: states per Gauss-Seidel block above which the sweep is split into blocks run in parallel
+_GS_BLOCK_THRESHOLD = 65_536
+_GS_BLOCKS = 16
+
+
+def _start_values(prep: Prepared, values0: Any) -> np.ndarray:
+    if values0 is None:
+        v = np.zeros(prep.n_states)
+    else:
+        v = check_vector(values0, prep.n_states, "values0")
+    v[prep.terminal] = prep.terminal_values[prep.terminal]
+    return v
+
+
+def _q_and_policy(prep: Prepared, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q = np.empty((prep.n_states, prep.n_actions))
+    K.q_values(
+        prep.indptr,
+        prep.indices,
+        prep.weights,
+        prep.rewards,
+        prep.terminal,
+        prep.terminal_values,
+        prep.available,
+        v,
+        q,
+        prep.n_chunks,
+    )
+    policy = np.argmax(q, axis=1).astype(np.int64)
+    term = prep.terminal
+    if term.any():
+        policy[term] = np.argmax(prep.available[term], axis=1)
+    return q, policy
+
+
+def _onehot(prep: Prepared, policy: np.ndarray) -> np.ndarray:
+    probs = np.zeros((prep.n_states, prep.n_actions))
+    probs[np.arange(prep.n_states), policy] = 1.0
+    return probs
+
+
+class _Sweeper:
+    """Jacobi Bellman sweeps with the stopping rule of :mod:`hmdp.solvers._common`."""
+
+    def __init__(self, prep: Prepared) -> None:
+        self.prep = prep
+        nc = prep.n_chunks
+        self.out = np.empty(prep.n_states)
+        self.greedy = np.zeros(prep.n_states, dtype=np.int64)
+        self.dmin = np.empty(nc)
+        self.dmax = np.empty(nc)
+        self.undiscounted = prep.rho_hi >= UNDISCOUNTED
+        self.steps_estimate = 1.0  # gamma = 1: last computed expected further steps of a greedy policy
+
+    def sweep(self, v: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """``T v`` (a new buffer swapped with ``v``), and min / max of ``T v - v`` off terminals."""
+        p = self.prep
+        K.bellman_sweep(
+            p.indptr,
+            p.indices,
+            p.weights,
+            p.rewards,
+            p.terminal,
+            p.terminal_values,
+            p.available,
+            v,
+            self.out,
+            self.greedy,
+            p.n_chunks,
+            self.dmin,
+            self.dmax,
+        )
+        new, self.out = self.out, v
+        return new, float(self.dmin.min()), float(self.dmax.max())
+
+    def bound(self, dmin: float, dmax: float, tol: float, certify: bool) -> tuple[float, float, float]:
+        """``(shift, bound of the shifted values, bound of the unshifted values)``."""
+        p = self.prep
+        if not np.isfinite(dmin):
+            return 0.0, 0.0, 0.0
+        if not self.undiscounted:
+            lo, hi = macqueen(dmin, dmax, p.rho_lo, p.rho_hi)
+            return (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
+        res = max(abs(dmin), abs(dmax))
+        if certify and res * self.steps_estimate <= tol:
+            n = future_steps(p, _onehot(p, self.greedy))
+            if n is None:  # the greedy policy is improper: keep iterating
+                self.steps_estimate *= 2.0
+                return 0.0, np.inf, np.inf
+            self.steps_estimate = n
+            return 0.0, res * n, res * n
+        return 0.0, np.inf, np.inf
+
+
+def value_iteration(
+    model: Any,
+    *,
+    tol: float = 1e-8,
+    max_iter: int = 10_000,
+    method: str = "jacobi",
+    values0: np.ndarray | None = None,
+    strict: bool = False,
+    n_threads: int | None = None,
+) -> ValueIterationResult:
+    """Optimal values by value iteration, with a guaranteed error bound.
+
+    Parameters
+    ----------
+    model : TabularMDP or SMDP
+        A flat MDP (``W = gamma * T``) or a subtask SMDP in weight form.
+    tol : float
+        Stop once ``||values - V*||_inf <= tol`` is guaranteed. ``tol = 0`` runs exactly
+        ``max_iter`` sweeps, returns the plain iterate and reports ``converged=False``
+        (without a warning: the caller asked for a fixed number of sweeps).
+    max_iter : int
+        Most sweeps to run.
+    method : {"jacobi", "gauss-seidel"}
+        ``"jacobi"``: one iteration is one full Jacobi sweep ``V_{k+1} = T V_k`` from
+        ``V_0 = 0``; the stopping rule is the two-sided MacQueen bound and the returned
+        values are the last iterate shifted by its midpoint (a constant over the
+        non-terminal states), which converges with the span of ``T V - V``.
+        ``"gauss-seidel"``: in-place sweeps in state order (in blocks of states run in
+        parallel for S >= 65536: each block reads the new values of its own states and
+        the sweep's old values of the others, so results do not depend on the thread
+        count), stopped by the sup-norm contraction bound.
+    values0 : array, shape (S,), optional
+        Start values instead of 0 (terminal entries are replaced by their fixed values).
+    strict : bool
+        Raise :class:`~hmdp.ConvergenceError` instead of warning
+        (:class:`~hmdp.ConvergenceWarning`) when ``max_iter`` is reached first.
+    n_threads : int, optional
+        Numba threads for the sweeps (default: all).
+
+    Returns
+    -------
+    ValueIterationResult
+        ``values`` [S], ``q`` [S, A] (``-inf`` for unavailable actions), ``policy`` [S],
+        ``iterations``, ``converged``, ``residual``, ``error_bound``.
+
+    Notes
+    -----
+    With gamma = 1 (rows keeping all their weight among non-terminal states) no
+    contraction bound exists; see :mod:`hmdp.solvers._common` for the certificate used
+    there and what it guarantees.
+    """
+    prep = prepare(model)
+    tol, max_iter = check_tol(tol, max_iter)
+    method = check_choice("method", method, ("jacobi", "gauss-seidel"))
+    v = _start_values(prep, values0)
+    with threads(n_threads):
+        if method == "jacobi":
+            v, it, res, bound, conv = _vi_jacobi(prep, v, tol, max_iter)
+        else:
+            v, it, res, bound, conv = _vi_gauss_seidel(prep, v, tol, max_iter)
+        q, policy = _q_and_policy(prep, v)
+    logger.debug("value_iteration(%s): %d sweeps, residual %.3g, bound %.3g", method, it, res, bound)
+    if not conv and tol > 0:
+        not_converged("value_iteration", it, bound, tol, strict)
+    return ValueIterationResult(
+        values=v,
+        q=q,
+        policy=policy,
+        iterations=it,
+        converged=conv,
+        residual=res,
+        error_bound=bound,
+        method=method,
+    )
+
+
+def _vi_jacobi(
+    prep: Prepared, v: np.ndarray, tol: float, max_iter: int
+) -> tuple[np.ndarray, int, float, float, bool]:
+    sw = _Sweeper(prep)
+    dmin = dmax = 0.0
+    it = 0
+    for it in range(1, max_iter + 1):
+        v, dmin, dmax = sw.sweep(v)
+        if tol > 0:
+            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
+            if bound <= tol:
+                v[~prep.terminal] += shift
+                return v, it, _res(dmin, dmax), bound, True
+    shift, bound, raw = sw.bound(dmin, dmax, tol, certify=False)
+    if tol > 0 and np.isfinite(bound):
+        v[~prep.terminal] += shift
+        return v, it, _res(dmin, dmax), bound, False
+    return v, it, _res(dmin, dmax), raw, False
+
+
+def _res(dmin: float, dmax: float) -> float:
+    return max(abs(dmin), abs(dmax)) if np.isfinite(dmin) else 0.0
+
+
+def _vi_gauss_seidel(
+    prep: Prepared, v: np.ndarray, tol: float, max_iter: int
+) -> tuple[np.ndarray, int, float, float, bool]:
+    nb = 1 if prep.n_states < _GS_BLOCK_THRESHOLD else _GS_BLOCKS
+    v_old = np.empty_like(v)
+    dabs = np.empty(nb)
+    rho = prep.rho_hi
+    sw = _Sweeper(prep)
+    res = np.inf
+    bound = np.inf
+    it = 0
+    while it < max_iter:
+        it += 1
+        K.bellman_sweep_gs(
+            prep.indptr,
+            prep.indices,
+            prep.weights,
+            prep.rewards,
+            prep.terminal,
+            prep.terminal_values,
+            prep.available,
+            v,
+            v_old,
+            nb,
+            dabs,
+        )
+        res = float(dabs.max())
+        if not sw.undiscounted:
+            bound = rho / (1.0 - rho) * res
+            if tol > 0 and bound <= tol:
+                return v, it, res, bound, True
+        elif tol > 0 and res * sw.steps_estimate <= tol and it < max_iter:
+            # gamma = 1: certify with one Jacobi sweep (counted) and the greedy policy's steps
+            it += 1
+            v, dmin, dmax = sw.sweep(v)
+            res = _res(dmin, dmax)
+            _, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
+            if bound <= tol:
+                return v, it, res, bound, True
+    return v, it, res, bound, False
+
+
+# ---- policy evaluation -------------------------------------------------------------------------
+def policy_evaluation(
+    model: Any,
+    policy: np.ndarray,
+    *,
+    method: str = "exact",
+    tol: float = 1e-10,
+    max_iter: int = 100_000,
+    strict: bool = False,
+    n_threads: int | None = None,
+) -> np.ndarray:
+    """Values of a fixed policy, ``v = (I - P_pi)^{-1} r_pi``.
+
+    Parameters
+    ----------
+    model : TabularMDP or SMDP
+    policy : int array, shape (S,), or float array, shape (S, A)
+        Action per state, or action probabilities (rows sum to 1, no mass on unavailable
+        actions). Entries at terminal states are ignored.
+    method : {"exact", "iterative"}
+        ``"exact"``: a sparse direct solve of ``(I - P_pi) v = r_pi`` (SuperLU). ``"iterative"``:
+        Jacobi sweeps ``v <- r_pi + P_pi v`` from 0 with the two-sided bound of
+        :mod:`hmdp.solvers._common` (for large S, where a factorization fills in).
+    tol, max_iter, strict
+        Iterative mode only: guaranteed ``||v - v_pi||_inf <= tol``; at ``max_iter`` warn
+        (:class:`~hmdp.ConvergenceWarning`) or, with ``strict``, raise ``ConvergenceError``.
+    n_threads : int, optional
+        Numba threads (iterative mode).
+
+    Returns
+    -------
+    ndarray, shape (S,)
+        ``v_pi``; terminal states hold their fixed value.
+
+    Raises
+    ------
+    ModelError
+        For a malformed policy (the message names the state), or, with undiscounted rows
+        (gamma = 1), for a policy that never terminates from some state.
+    """
+    prep = prepare(model)
+    method = check_choice("method", method, ("exact", "iterative"))
+    tol, max_iter = check_tol(tol, max_iter)
+    det, probs = check_policy(prep, policy)
+    lo_rho, hi_rho = policy_rho(prep, probs)
+    if hi_rho >= UNDISCOUNTED:
+        check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
+    if method == "exact":
+        return _evaluate_exact(prep, probs)
+    with threads(n_threads):
+        v, it, bound, conv = _evaluate_iterative(prep, det, probs, tol, max_iter, lo_rho, hi_rho)
+    if not conv and tol > 0:
+        not_converged("policy_evaluation", it, bound, tol, strict)
+    return v
+
+
+def _evaluate_exact(prep: Prepared, probs: np.ndarray) -> np.ndarray:
+    S = prep.n_states
+    P = policy_matrix(prep, probs)
+    r = np.einsum("sa,sa->s", np.where(prep.active, prep.rewards, 0.0), probs)
+    r[prep.terminal] = prep.terminal_values[prep.terminal]
+    A = sp.csc_matrix(sp.eye(S, format="csc") - P)
+    v = np.atleast_1d(spla.spsolve(A, r))
+    if not np.isfinite(v).all():
+        raise ModelError("policy evaluation: the linear system (I - P_pi) v = r_pi is singular")
+    return np.asarray(v, dtype=np.float64)
+
+
+def _evaluate_iterative(
+    prep: Prepared,
+    det: np.ndarray | None,
+    probs: np.ndarray,
+    tol: float,
+    max_iter: int,
+    rho_lo: float,
+    rho_hi: float,
+) -> tuple[np.ndarray, int, float, bool]:
+    S, nc = prep.n_states, prep.n_chunks
+    v = np.zeros(S)
+    v[prep.terminal] = prep.terminal_values[prep.terminal]
+    out = np.empty(S)
+    dmin_c, dmax_c = np.empty(nc), np.empty(nc)
+    steps = future_steps(prep, probs) if rho_hi >= UNDISCOUNTED else None
+    bound = np.inf
+    for it in range(1, max_iter + 1):
+        if det is not None:
+            K.policy_sweep(
+                prep.indptr,
+                prep.indices,
+                prep.weights,
+                prep.rewards,
+                prep.terminal,
+                prep.terminal_values,
+                det,
+                v,
+                out,
+                nc,
+                dmin_c,
+                dmax_c,
+            )
+        else:
+            K.stochastic_policy_sweep(
+                prep.indptr,
+                prep.indices,
+                prep.weights,
+                prep.rewards,
+                prep.terminal,
+                prep.terminal_values,
+                probs,
+                v,
+                out,
+                nc,
+                dmin_c,
+                dmax_c,
+            )
+        v, out = out, v
+        dmin, dmax = float(dmin_c.min()), float(dmax_c.max())
+        if not np.isfinite(dmin):
+            return v, it, 0.0, True
+        if rho_hi < UNDISCOUNTED:
+            lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi)
+            shift, bound = (lo + hi) / 2, (hi - lo) / 2
+        else:  # exact: v_pi - v' = sum_k P^k d, |.| <= ||d|| * steps
+            shift, bound = 0.0, max(abs(dmin), abs(dmax)) * (steps if steps is not None else np.inf)
+        if tol > 0 and bound <= tol:
+            v[~prep.terminal] += shift
+            return v, it, bound, True
+    if tol > 0 and np.isfinite(bound):
+        v[~prep.terminal] += shift
+    return v, max_iter, bound, False
+
+
+# ---- policy iteration --------------------------------------------------------------------------
+def policy_iteration(
+    model: Any,
+    *,
+    evaluation: str = "exact",
+    max_iter: int = 1_000,
+    tol: float = 1e-8,
+    eval_sweeps: int = 10,
+    policy0: np.ndarray | None = None,
+    strict: bool = False,
+    n_threads: int | None = None,
+) -> PolicyIterationResult:
+    """Optimal policy by (modified) policy iteration.
+
+    Parameters
+    ----------
+    model : TabularMDP or SMDP
+    evaluation : {"exact", "modified"}
+        ``"exact"``: Howard's policy iteration, each policy evaluated by a sparse direct
+        solve; stops when the greedy policy no longer changes (ties keep the current
+        action). ``"modified"``: modified policy iteration (Puterman 6.5): one full
+        Bellman sweep (improvement) then ``eval_sweeps`` sweeps of the greedy policy
+        (cheap: one row per state), stopped by the two-sided bound of the full sweep.
+    max_iter : int
+        Most improvement steps.
+    tol : float
+        Modified mode: guaranteed ``||values - V*||_inf <= tol`` at stop.
+    eval_sweeps : int
+        Partial evaluation sweeps per improvement (modified mode).
+    policy0 : int array, shape (S,), optional
+        Starting policy (exact mode). Default: greedy for zero values; with gamma = 1 a
+        proper policy (each state steps toward a terminal state with positive probability).
+    strict : bool
+        Raise :class:`~hmdp.ConvergenceError` instead of warning at ``max_iter``.
+    n_threads : int, optional
+        Numba threads.
+
+    Returns
+    -------
+    PolicyIterationResult
+    """
+    prep = prepare(model)
+    evaluation = check_choice("evaluation", evaluation, ("exact", "modified"))
+    tol, max_iter = check_tol(tol, max_iter)
+    if isinstance(eval_sweeps, bool) or not isinstance(eval_sweeps, (int, np.integer)):
+        raise ModelTypeError(f"eval_sweeps must be an int; got {type(eval_sweeps).__name__}")
+    if eval_sweeps < 0:
+        raise ModelError(f"eval_sweeps must be >= 0; got {eval_sweeps}")
+    with threads(n_threads):
+        if evaluation == "exact":
+            return _pi_exact(prep, policy0, max_iter, strict)
+        return _pi_modified(prep, tol, max_iter, int(eval_sweeps), strict)
+
+
+def _proper_policy(prep: Prepared) -> np.ndarray:
+    """Build a proper policy: each state steps toward a terminal state with positive probability."""
+    S, A = prep.n_states, prep.n_actions
+    W = prep.weight_matrix()
+    W = sp.csr_matrix((np.ones_like(prep.weights), W.indices, W.indptr), shape=W.shape)
+    known = prep.terminal.copy()
+    policy = np.zeros(S, dtype=np.int64)
+    active = prep.active
+    while not known.all():
+        hits = (W @ known.astype(np.float64)).reshape(S, A) > 0
+        ok = hits & active & ~known[:, None]
+        new = ok.any(axis=1)
+        if not new.any():
+            s = int(np.flatnonzero(~known)[0])
+            raise ModelError(f"state {s} cannot reach a terminal state under any policy (gamma = 1)")
+        policy[new] = np.argmax(ok[new], axis=1)
+        known |= new
+    return policy
+
+
+def _pi_exact(prep: Prepared, policy0: Any, max_iter: int, strict: bool) -> PolicyIterationResult:
+    undiscounted = prep.rho_hi >= UNDISCOUNTED
+    if policy0 is not None:
+        policy, _ = check_policy(prep, policy0)
+        if policy is None:
+            raise ModelError("policy0 must be deterministic: shape (S,) of action indices")
+    elif undiscounted:
+        policy = _proper_policy(prep)
+    else:
+        _, policy = _q_and_policy(prep, np.where(prep.terminal, prep.terminal_values, 0.0))
+    term = prep.terminal
+    conv = False
+    it = 0
+    v = q = None
+    for it in range(1, max_iter + 1):
+        probs = _onehot(prep, policy)
+        if undiscounted:
+            check_proper(policy_matrix(prep, probs), term, f"policy iteration step {it}: the policy")
+        v = _evaluate_exact(prep, probs)
+        q, greedy = _q_and_policy(prep, v)
+        qmax = q.max(axis=1)
+        current = q[np.arange(prep.n_states), policy]
+        keep = current >= qmax - 1e-12 * (1.0 + np.abs(qmax))
+        new = np.where(keep | term, policy, greedy)
+        if np.array_equal(new, policy):
+            conv = True
+            break
+        policy = new
+    assert v is not None and q is not None
+    d = np.where(term, 0.0, q.max(axis=1) - v)
+    nonterm = ~term
+    if not nonterm.any():
+        bound = 0.0
+    elif undiscounted:
+        n = future_steps(prep, _onehot(prep, policy))
+        bound = float(np.abs(d).max()) * (n if n is not None else np.inf)
+    else:
+        lo, hi = macqueen(float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo, prep.rho_hi)
+        bound = max(abs(lo), abs(hi))
+    if not conv:
+        not_converged("policy_iteration", it, bound, 0.0, strict)
+    return PolicyIterationResult(
+        values=v,
+        q=q,
+        policy=policy,
+        iterations=it,
+        evaluation_sweeps=0,
+        converged=conv,
+        error_bound=bound,
+        evaluation="exact",
+    )
+
+
+def _pi_modified(prep: Prepared, tol: float, max_iter: int, m: int, strict: bool) -> PolicyIterationResult:
+    S, nc = prep.n_states, prep.n_chunks
+    sw = _Sweeper(prep)
+    v = _start_values(prep, None)
+    tmp = np.empty(S)
+    dmin_c, dmax_c = np.empty(nc), np.empty(nc)
+    conv = False
+    bound = np.inf
+    sweeps = 0
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
+        v, dmin, dmax = sw.sweep(v)
+        if tol > 0:
+            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
+            if bound <= tol:
+                v[~prep.terminal] += shift
+                conv = True
+                break
+        greedy = sw.greedy
+        for _ in range(m):
+            K.policy_sweep(
+                prep.indptr,
+                prep.indices,
+                prep.weights,
+                prep.rewards,
+                prep.terminal,
+                prep.terminal_values,
+                greedy,
+                v,
+                tmp,
+                nc,
+                dmin_c,
+                dmax_c,
+            )
+            v, tmp = tmp, v
+        sweeps += m
+    if not conv:
+        _, bound, _ = sw.bound(dmin, dmax, tol, certify=False)
+        if tol > 0:
+            not_converged("policy_iteration", it, bound, tol, strict)
+    q, policy = _q_and_policy(prep, v)
+    return PolicyIterationResult(
+        values=v,
+        q=q,
+        policy=policy,
+        iterations=it,
+        evaluation_sweeps=sweeps,
+        converged=conv,
+        error_bound=bound,
+        evaluation="modified",
+    )

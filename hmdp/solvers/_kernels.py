@@ -1,0 +1,440 @@
+"""Numba kernels of the flat solvers, over the plain arrays of the weight form.
+
+Every kernel takes the CSR arrays of :class:`hmdp.SMDP` with fixed dtypes
+(``indptr`` int64, ``indices`` int32, ``weights`` float64, ``rewards`` float64
+(S, A) C-contiguous, ``terminal`` / ``available`` bool) so each compiles once
+and is cached on disk (``cache=True``). Callers validate inputs first: no
+kernel checks bounds. Parallel kernels split the states into ``n_chunks``
+contiguous chunks (``prange`` over chunks) and return per-chunk reductions, so
+results do not depend on the number of threads.
+
+Row ``s * A + a`` holds ``W(s, a, .)``; unavailable pairs and terminal states
+have empty rows, and kernels skip unavailable pairs explicitly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+# ---- checks and row statistics ---------------------------------------------------------
+
+
+@njit(cache=True)
+def row_mass(indptr, indices, weights, terminal, total_out, live_out):  # pragma: no cover - jitted
+    """Row sums of W (``total_out``) and of the weight into non-terminal states (``live_out``).
+
+    Returns the position of the first weight that is negative or not finite or whose
+    successor index is out of range, or -1 when every entry is valid.
+    """
+    n_states = terminal.shape[0]
+    n_rows = indptr.shape[0] - 1
+    for r in range(n_rows):
+        tot = 0.0
+        live = 0.0
+        for k in range(indptr[r], indptr[r + 1]):
+            w = weights[k]
+            j = indices[k]
+            if not (w >= 0.0 and w < np.inf) or j < 0 or j >= n_states:
+                return k
+            tot += w
+            if not terminal[j]:
+                live += w
+        total_out[r] = tot
+        live_out[r] = live
+    return -1
+
+
+# ---- hard Bellman sweeps -----------------------------------------------------------------
+
+
+@njit(cache=True, parallel=True)
+def bellman_sweep(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v,
+    v_out,
+    policy_out,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """One Jacobi sweep ``v_out = max_a R + W v`` with the greedy action in ``policy_out``.
+
+    ``dmin_out`` / ``dmax_out`` [n_chunks] get the min / max of ``v_out - v`` over the
+    non-terminal states of each chunk (+inf / -inf for a chunk without any).
+    """
+    n_states, n_actions = rewards.shape
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        dmin = np.inf
+        dmax = -np.inf
+        for s in range(lo, hi):
+            if terminal[s]:
+                v_out[s] = terminal_values[s]
+                policy_out[s] = 0
+                continue
+            best = -np.inf
+            arg = 0
+            for a in range(n_actions):
+                if not available[s, a]:
+                    continue
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v[indices[k]]
+                if acc > best:
+                    best = acc
+                    arg = a
+            v_out[s] = best
+            policy_out[s] = arg
+            d = best - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+        dmin_out[c] = dmin
+        dmax_out[c] = dmax
+
+
+@njit(cache=True, parallel=True)
+def bellman_sweep_gs(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v,
+    v_old,
+    n_blocks,
+    dabs_out,
+):  # pragma: no cover - jitted
+    """One block Gauss-Seidel sweep, in place on ``v``.
+
+    States are split into ``n_blocks`` contiguous blocks; inside a block states are
+    updated in order, reading the new values of their own block and the values of
+    other blocks from the start of the sweep (``v_old``, overwritten here). With one
+    block this is plain Gauss-Seidel. ``dabs_out`` [n_blocks] gets max |change|.
+    """
+    n_states, n_actions = rewards.shape
+    for b in prange(n_blocks):
+        lo = n_states * b // n_blocks
+        hi = n_states * (b + 1) // n_blocks
+        for s in range(lo, hi):
+            v_old[s] = v[s]
+    for b in prange(n_blocks):
+        lo = n_states * b // n_blocks
+        hi = n_states * (b + 1) // n_blocks
+        dabs = 0.0
+        for s in range(lo, hi):
+            if terminal[s]:
+                v[s] = terminal_values[s]
+                continue
+            best = -np.inf
+            for a in range(n_actions):
+                if not available[s, a]:
+                    continue
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    j = indices[k]
+                    if j >= lo and j < hi:
+                        acc += weights[k] * v[j]
+                    else:
+                        acc += weights[k] * v_old[j]
+                if acc > best:
+                    best = acc
+            dabs = max(dabs, abs(best - v_old[s]))
+            v[s] = best
+        dabs_out[b] = dabs
+
+
+@njit(cache=True, parallel=True)
+def q_values(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v,
+    q_out,
+    n_chunks,
+):  # pragma: no cover - jitted
+    """``q_out[s, a] = R(s, a) + sum_s' W(s, a, s') v(s')``; -inf where unavailable.
+
+    At a terminal state every entry is its fixed value ``terminal_values[s]``.
+    """
+    n_states, n_actions = rewards.shape
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        for s in range(lo, hi):
+            if terminal[s]:
+                for a in range(n_actions):
+                    q_out[s, a] = terminal_values[s]
+                continue
+            for a in range(n_actions):
+                if not available[s, a]:
+                    q_out[s, a] = -np.inf
+                    continue
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v[indices[k]]
+                q_out[s, a] = acc
+
+
+# ---- fixed-policy sweeps -------------------------------------------------------------------
+
+
+@njit(cache=True, parallel=True)
+def policy_sweep(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    policy,
+    v,
+    v_out,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """One Jacobi sweep of a deterministic policy: ``v_out = R_pi + W_pi v``."""
+    n_states, n_actions = rewards.shape
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        dmin = np.inf
+        dmax = -np.inf
+        for s in range(lo, hi):
+            if terminal[s]:
+                v_out[s] = terminal_values[s]
+                continue
+            a = policy[s]
+            row = s * n_actions + a
+            acc = rewards[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                acc += weights[k] * v[indices[k]]
+            v_out[s] = acc
+            d = acc - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+        dmin_out[c] = dmin
+        dmax_out[c] = dmax
+
+
+@njit(cache=True, parallel=True)
+def stochastic_policy_sweep(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    pi,
+    v,
+    v_out,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """One Jacobi sweep of a stochastic policy ``pi`` [S, A]: ``v_out = R_pi + W_pi v``."""
+    n_states, n_actions = rewards.shape
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        dmin = np.inf
+        dmax = -np.inf
+        for s in range(lo, hi):
+            if terminal[s]:
+                v_out[s] = terminal_values[s]
+                continue
+            tot = 0.0
+            for a in range(n_actions):
+                p = pi[s, a]
+                if p == 0.0:
+                    continue
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v[indices[k]]
+                tot += p * acc
+            v_out[s] = tot
+            d = tot - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+        dmin_out[c] = dmin
+        dmax_out[c] = dmax
+
+
+# ---- soft (log-sum-exp) sweeps ---------------------------------------------------------------
+
+
+@njit(cache=True, parallel=True)
+def soft_sweep(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v,
+    v_out,
+    temperature,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """One Jacobi sweep ``v_out = t log sum_a exp((R + W v) / t)`` (streaming log-sum-exp)."""
+    n_states, n_actions = rewards.shape
+    inv_t = 1.0 / temperature
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        dmin = np.inf
+        dmax = -np.inf
+        for s in range(lo, hi):
+            if terminal[s]:
+                v_out[s] = terminal_values[s]
+                continue
+            m = -np.inf
+            tot = 0.0
+            for a in range(n_actions):
+                if not available[s, a]:
+                    continue
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v[indices[k]]
+                x = acc * inv_t
+                if x > m:
+                    tot = tot * np.exp(m - x) + 1.0
+                    m = x
+                else:
+                    tot += np.exp(x - m)
+            val = temperature * (m + np.log(tot))
+            v_out[s] = val
+            d = val - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+        dmin_out[c] = dmin
+        dmax_out[c] = dmax
+
+
+@njit(cache=True, parallel=True)
+def soft_step(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v_next,
+    temperature,
+    q_out,
+    v_out,
+    pi_out,
+    n_chunks,
+):  # pragma: no cover - jitted
+    """Soft backup from ``v_next``: ``q_out`` [S, A], ``v_out`` [S] and ``pi_out`` [S, A].
+
+    ``pi_out[s] = exp((q - v) / t)`` over available actions (0 elsewhere); at a terminal
+    state ``v_out`` is its fixed value, ``q_out`` that value for every action and
+    ``pi_out`` uniform over the available actions (over all when none is).
+    """
+    n_states, n_actions = rewards.shape
+    inv_t = 1.0 / temperature
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        for s in range(lo, hi):
+            if terminal[s]:
+                n_av = 0
+                for a in range(n_actions):
+                    q_out[s, a] = terminal_values[s]
+                    if available[s, a]:
+                        n_av += 1
+                for a in range(n_actions):
+                    if n_av == 0:
+                        pi_out[s, a] = 1.0 / n_actions
+                    elif available[s, a]:
+                        pi_out[s, a] = 1.0 / n_av
+                    else:
+                        pi_out[s, a] = 0.0
+                v_out[s] = terminal_values[s]
+                continue
+            m = -np.inf
+            for a in range(n_actions):
+                if not available[s, a]:
+                    q_out[s, a] = -np.inf
+                    continue
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v_next[indices[k]]
+                q_out[s, a] = acc
+                m = max(m, acc * inv_t)
+            tot = 0.0
+            for a in range(n_actions):
+                if available[s, a]:
+                    tot += np.exp(q_out[s, a] * inv_t - m)
+            val = temperature * (m + np.log(tot))
+            v_out[s] = val
+            for a in range(n_actions):
+                if available[s, a]:
+                    pi_out[s, a] = np.exp((q_out[s, a] - val) * inv_t)
+                else:
+                    pi_out[s, a] = 0.0
+
+
+# ---- forward (occupancy) propagation -----------------------------------------------------------
+
+
+@njit(cache=True)
+def push_forward(indptr, indices, weights, terminal, pi, x, out):  # pragma: no cover - jitted
+    """``out = x @ P_pi`` with ``P_pi(s, s') = sum_a pi[s, a] W(s, a, s')`` (a scatter, sequential).
+
+    Nothing leaves a terminal state.
+    """
+    n_states, n_actions = pi.shape
+    for j in range(n_states):
+        out[j] = 0.0
+    for s in range(n_states):
+        xs = x[s]
+        if xs == 0.0 or terminal[s]:
+            continue
+        for a in range(n_actions):
+            p = pi[s, a] * xs
+            if p == 0.0:
+                continue
+            row = s * n_actions + a
+            for k in range(indptr[row], indptr[row + 1]):
+                out[indices[k]] += p * weights[k]
+
+
+@njit(cache=True)
+def push_forward_det(indptr, indices, weights, terminal, n_actions, policy, x, out):  # pragma: no cover
+    """``out = x @ P_pi`` for a deterministic policy [S] (a scatter, sequential; jitted)."""
+    n_states = policy.shape[0]
+    for j in range(n_states):
+        out[j] = 0.0
+    for s in range(n_states):
+        xs = x[s]
+        if xs == 0.0 or terminal[s]:
+            continue
+        row = s * n_actions + policy[s]
+        for k in range(indptr[row], indptr[row + 1]):
+            out[indices[k]] += xs * weights[k]

@@ -1,0 +1,204 @@
+"""Soft (maximum-causal-entropy) value iteration.
+
+With temperature ``t`` (Ziebart 2010, eqs. 9.1-9.3; the seed paper, section 3):
+
+    Q(s, a) = r(s, a) + sum_s' W(s, a, s') V(s'),
+    V(s)    = t log sum_{a available} exp(Q(s, a) / t),
+    pi(a|s) = exp((Q(s, a) - V(s)) / t),
+
+computed with a streaming, max-shifted log-sum-exp (no overflow for any reward
+scale). Terminal states keep a fixed value: the model's ``terminal_values`` (0 for
+a flat MDP), or their own reward ``r(s)`` when a state reward overrides the
+model's rewards. Infinite horizon: Jacobi sweeps from ``V = 0`` to the fixed
+point, stopped by the two-sided bound of :mod:`hmdp.solvers._common` (the soft
+operator is convex in ``Q`` with gradient ``pi``, so the MacQueen argument
+applies unchanged). Finite horizon ``H``: the backward recursion of imitation's
+``mce_partition_fh`` (``Q_{H-1} = r``, ``Q_t = r + W V_{t+1}``), time-indexed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hmdp._errors import ModelError, ModelTypeError
+from hmdp.solvers import _kernels as K
+from hmdp.solvers._common import (
+    UNDISCOUNTED,
+    Prepared,
+    check_tol,
+    future_steps,
+    macqueen,
+    not_converged,
+    prepare,
+    threads,
+)
+from hmdp.solvers._results import SoftValueIterationResult
+
+__all__ = ["soft_value_iteration"]
+
+
+def _rewards(prep: Prepared, rewards: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(rewards [S, A], terminal values [S]) after an optional override."""
+    S, A = prep.n_states, prep.n_actions
+    if rewards is None:
+        return prep.rewards, prep.terminal_values
+    r = np.asarray(rewards)
+    if r.dtype.kind not in "fiu" or r.dtype == bool:
+        raise ModelTypeError(f"rewards must be a float array; got dtype {r.dtype}")
+    r = r.astype(np.float64)
+    if r.shape == (S,):
+        bad = ~np.isfinite(r)
+        if bad.any():
+            s = int(np.flatnonzero(bad)[0])
+            raise ModelError(f"reward of state {s} is {r[s]!r}")
+        R = np.ascontiguousarray(np.broadcast_to(r[:, None], (S, A)))
+        return R, np.where(prep.terminal, r, 0.0)
+    if r.shape == (S, A):
+        bad = prep.active & ~np.isfinite(r)
+        if bad.any():
+            s, a = np.argwhere(bad)[0]
+            raise ModelError(f"reward of state {s}, action {a} is {r[s, a]!r}")
+        return np.ascontiguousarray(np.where(prep.active, r, 0.0)), prep.terminal_values
+    raise ModelError(f"rewards must have shape (S,) = ({S},) or (S, A) = ({S}, {A}); got {r.shape}")
+
+
+def soft_value_iteration(
+    model: Any,
+    *,
+    rewards: np.ndarray | None = None,
+    temperature: float = 1.0,
+    tol: float = 1e-8,
+    max_iter: int = 10_000,
+    horizon: int | None = None,
+    strict: bool = False,
+    n_threads: int | None = None,
+) -> SoftValueIterationResult:
+    """Soft values, soft Q and the maximum-entropy policy.
+
+    Parameters
+    ----------
+    model : TabularMDP or SMDP
+    rewards : float array, shape (S,) or (S, A), optional
+        Overrides the model's rewards. A state reward ``r(s)`` gives
+        ``Q(s, a) = r(s) + sum_s' W V(s')`` and a terminal state's value is ``r(s)``
+        (received there, no continuation); ``r(s, a)`` gives ``Q = r(s, a) + ...`` with
+        the model's terminal values. Default: the model's rewards and terminal values.
+    temperature : float
+        ``t > 0``; ``t -> 0`` approaches the hard max.
+    tol, max_iter, strict
+        Infinite horizon: stop once ``||values - V_soft*||_inf <= tol`` is guaranteed
+        (values are the last iterate shifted by the bound's midpoint); ``tol = 0`` runs
+        exactly ``max_iter`` sweeps without a shift or warning. At ``max_iter`` warn, or
+        raise :class:`~hmdp.ConvergenceError` with ``strict``.
+    horizon : int, optional
+        Finite horizon ``H >= 1``: values [H, S], q and policy [H, S, A] for steps
+        ``t = 0 .. H-1``, with ``Q_{H-1} = r`` and ``Q_t = r + W V_{t+1}``; this is
+        imitation's ``mce_partition_fh`` when ``W = discount * T`` and ``r`` is a state
+        reward, with terminal states held at their value at every step.
+    n_threads : int, optional
+        Numba threads.
+
+    Returns
+    -------
+    SoftValueIterationResult
+        ``policy`` rows sum to 1 over available actions; at terminal states the policy
+        is uniform over the available actions (nothing is taken there).
+    """
+    prep = prepare(model)
+    tol, max_iter = check_tol(tol, max_iter)
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.integer, np.floating)):
+        raise ModelTypeError(f"temperature must be a number; got {type(temperature).__name__}")
+    temp = float(temperature)
+    if not (np.isfinite(temp) and temp > 0):
+        raise ModelError(f"temperature must be finite and > 0; got {temperature!r}")
+    R, tv = _rewards(prep, rewards)
+    S, A, nc = prep.n_states, prep.n_actions, prep.n_chunks
+    args = (prep.indptr, prep.indices, prep.weights, R, prep.terminal, tv, prep.available)
+    if horizon is not None:
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
+            raise ModelTypeError(f"horizon must be an int or None; got {type(horizon).__name__}")
+        if horizon < 1:
+            raise ModelError(f"horizon must be >= 1; got {horizon}")
+        H = int(horizon)
+        V = np.empty((H, S))
+        Q = np.empty((H, S, A))
+        PI = np.empty((H, S, A))
+        with threads(n_threads):
+            nxt = np.zeros(S)  # nothing is collected after the horizon
+            for t in range(H - 1, -1, -1):
+                K.soft_step(*args, nxt, temp, Q[t], V[t], PI[t], nc)
+                nxt = V[t]
+        return SoftValueIterationResult(
+            values=V,
+            q=Q,
+            policy=PI,
+            iterations=H,
+            converged=True,
+            residual=0.0,
+            error_bound=0.0,
+            temperature=temp,
+            horizon=H,
+        )
+
+    v = np.where(prep.terminal, tv, 0.0)
+    out = np.empty(S)
+    dmin_c, dmax_c = np.empty(nc), np.empty(nc)
+    q = np.empty((S, A))
+    pi = np.empty((S, A))
+    undiscounted = prep.rho_hi >= UNDISCOUNTED
+    steps_est = 1.0
+    conv = False
+    bound = raw = np.inf
+    shift = 0.0
+    dmin = dmax = 0.0
+    it = 0
+    with threads(n_threads):
+        for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
+            K.soft_sweep(*args, v, out, temp, nc, dmin_c, dmax_c)
+            v, out = out, v
+            dmin, dmax = float(dmin_c.min()), float(dmax_c.max())
+            if not np.isfinite(dmin):
+                bound = raw = 0.0
+                conv = tol > 0
+                break
+            if tol == 0:
+                continue
+            if not undiscounted:
+                lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
+                shift, bound, raw = (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
+            else:
+                res = max(abs(dmin), abs(dmax))
+                if res * steps_est <= tol:
+                    # certificate with the current soft policy (lower side; see _common)
+                    K.soft_step(*args, out, temp, q, np.empty(S), pi, nc)
+                    n = future_steps(prep, pi)
+                    steps_est = n if n is not None else 2 * steps_est
+                    bound = raw = res * n if n is not None else np.inf
+            if bound <= tol:
+                conv = True
+                break
+        if not undiscounted and tol == 0 and np.isfinite(dmin):
+            lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
+            raw = max(abs(lo), abs(hi))
+        if tol > 0 and shift != 0.0:
+            v[~prep.terminal] += shift
+        else:
+            bound = raw
+        vv = np.empty(S)
+        K.soft_step(*args, v, temp, q, vv, pi, nc)
+    res = max(abs(dmin), abs(dmax)) if np.isfinite(dmin) else 0.0
+    if not conv and tol > 0:
+        not_converged("soft_value_iteration", it, bound, tol, strict)
+    return SoftValueIterationResult(
+        values=v,
+        q=q,
+        policy=pi,
+        iterations=it,
+        converged=conv,
+        residual=res,
+        error_bound=bound,
+        temperature=temp,
+        horizon=None,
+    )
