@@ -163,7 +163,9 @@ class OurLearner:
             self.net.weight.copy_(torch.as_tensor(data["init_weight"]).reshape(1, S))
             self.net.bias.copy_(torch.as_tensor(data["init_bias"]).reshape(1))
         self.opt = torch.optim.Adam(self.net.parameters(), lr=float(data["lr"]))
-        self.features = torch.eye(S, dtype=torch.float64)
+        # one-hot state features, stored sparse (COO): the same linear reward as a dense eye(S)
+        # input (imitation's observation matrix), without reading S*S zeros twice per iteration
+        self.features = torch.eye(S, dtype=torch.float64).to_sparse()
         self.last: dict[str, np.ndarray] = {}
 
     def reward(self) -> np.ndarray:
@@ -171,7 +173,13 @@ class OurLearner:
         import torch
 
         with torch.no_grad():
-            return self.net(self.features).squeeze(1).numpy().copy()
+            return self.forward().numpy().copy()
+
+    def forward(self) -> Any:
+        """The reward tensor [S]: ``features @ weight.T + bias``."""
+        import torch
+
+        return torch.sparse.mm(self.features, self.net.weight.t()).squeeze(1) + self.net.bias
 
     def step(self) -> dict[str, float]:
         """One iteration; returns the time of each part in seconds."""
@@ -180,7 +188,7 @@ class OurLearner:
         from hmdp.solvers import occupancy, soft_value_iteration
 
         t0 = time.perf_counter()
-        r = self.net(self.features).squeeze(1)
+        r = self.forward()
         r_np = r.detach().numpy()
         t1 = time.perf_counter()
         if self.discounted:

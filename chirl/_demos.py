@@ -109,14 +109,14 @@ class Demonstrations:
         return out
 
     def n_pairs(self, context: Context | str | None = None) -> int:
-        """Number of state-action pairs (of one context, or all)."""
+        """Count the state-action pairs (of one context, or all)."""
         if context is None:
             return sum(len(s) for s in self.segments)
         ctx = self.hierarchy.context(context)
         return sum(len(s) for s in self.segments if s.context == ctx)
 
     def subset(self, trajectories: Iterable[int]) -> Demonstrations:
-        """The segments of some source trajectories (renumbered from 0 in the given order)."""
+        """Select the segments of some source trajectories (renumbered from 0 in the given order)."""
         order = {int(t): i for i, t in enumerate(trajectories)}
         segs = [
             Segment(s.context, s.states, s.actions, order[s.trajectory], s.steps)
@@ -174,11 +174,10 @@ class Demonstrations:
         ----------
         hierarchy : ContextHierarchy
         segments : iterable of (label, states (n+1,), actions (n,))
-            Leaf-state indices (or flat states when ``problems`` carry a ``state_map``) and leaf-action
-            indices or names; each item is trajectory ``i`` of the error messages.
+            Leaf-state indices and leaf-action indices (or names, with ``problems``); each item is
+            trajectory ``i`` of the error messages.
         problems : leaf problems, optional
-            When given, states are mapped through each problem's ``state_map``, action names
-            resolved, and every segment validated.
+            When given, action names are resolved and every segment is validated against its leaf.
         """
         table = problems_by_context(hierarchy, problems) if problems is not None else None
         out = []
@@ -186,20 +185,22 @@ class Demonstrations:
             try:
                 label, states, actions = item
             except (TypeError, ValueError) as exc:
-                raise DemonstrationError(f"trajectory {i}: expected (label, states, actions); got {item!r}") from exc
+                raise DemonstrationError(
+                    f"trajectory {i}: expected (label, states, actions); got {item!r}"
+                ) from exc
             ctx = _context(hierarchy, label, i, 0)
             st = list(states)
             ac = list(actions)
             if len(st) != len(ac) + 1:
                 raise DemonstrationError(
-                    f"trajectory {i}: {len(st)} states for {len(ac)} actions; need one state more than actions"
+                    f"trajectory {i}: {len(st)} states for {len(ac)} actions; need one state more "
+                    "than actions"
                 )
             if not ac:
                 raise DemonstrationError(f"trajectory {i}, step 0: empty segment of context {ctx.label!r}")
             steps = np.arange(len(st), dtype=np.int64)
             prob = _problem(table, ctx, i, 0) if table is not None else None
-            seg = _make_segment(ctx, st, ac, steps, i, prob)
-            out.append(seg)
+            out.append(_make_segment(ctx, st, ac, steps, i, prob, map_states=False))
         return cls(hierarchy, out, n_trajectories=len(out))
 
     @classmethod
@@ -305,14 +306,17 @@ class Demonstrations:
                     ctx = hierarchy.context(list(below))
                 except ContextError as exc:
                     raise DemonstrationError(
-                        f"trajectory {i}, step {pairs[0][0]}: call stack {'/'.join(path)} is not a context: {exc}"
+                        f"trajectory {i}, step {pairs[0][0]}: call stack {'/'.join(path)} is not a "
+                        f"context: {exc}"
                     ) from None
                 prob = _problem(table, ctx, i, pairs[0][0])
                 idx = [p[0] for p in pairs] + [end]
                 seg_states = [states[k] for k in idx]
                 seg_actions = [p[1] for p in pairs]
-                out.append(_make_segment(ctx, seg_states, seg_actions, np.asarray(idx, dtype=np.int64), i, prob))
-        out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), -len(s.context)))
+                out.append(
+                    _make_segment(ctx, seg_states, seg_actions, np.asarray(idx, dtype=np.int64), i, prob)
+                )
+        out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
         return cls(hierarchy, out, n_trajectories=n)
 
     @classmethod
@@ -324,14 +328,47 @@ class Demonstrations:
         *,
         include_root: bool | None = None,
     ) -> Demonstrations:
-        """Demonstrations from :func:`hmdp.execution.execute` episodes (``states``, ``actions``, ``stacks``)."""
-        trajs = []
-        for i, ep in enumerate(episodes):
-            try:
-                trajs.append((list(ep.states), list(ep.actions), list(ep.stacks)))
-            except AttributeError as exc:
-                raise DemonstrationError(f"trajectory {i}: not an episode with states, actions, stacks") from exc
-        return cls.from_stacks(hierarchy, trajs, problems, include_root=include_root)
+        """Demonstrations from :func:`hmdp.execution.execute` episodes.
+
+        Uses each episode's call records (``calls``: one per frame, with its decisions) when it
+        has them, else its ``states``, ``actions`` and ``stacks``.
+        """
+        eps = list(episodes)
+        if not all(hasattr(ep, "calls") for ep in eps):
+            trajs = []
+            for i, ep in enumerate(eps):
+                try:
+                    trajs.append((list(ep.states), list(ep.actions), list(ep.stacks)))
+                except AttributeError as exc:
+                    raise DemonstrationError(
+                        f"trajectory {i}: not an episode with states, actions, stacks"
+                    ) from exc
+            return cls.from_stacks(hierarchy, trajs, problems, include_root=include_root)
+        table = problems_by_context(hierarchy, problems)
+        out: list[Segment] = []
+        for i, ep in enumerate(eps):
+            if len(ep.actions) == 0:
+                raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
+            for call in ep.calls:
+                path = tuple(call.path)
+                root_in = include_root if include_root is not None else path[0] in hierarchy.variables
+                below = path if root_in else path[1:]
+                if not below or not call.decisions:
+                    continue  # the dummy root, or a call the episode cut before its first choice
+                first = int(call.decisions[0].step)
+                try:
+                    ctx = hierarchy.context(list(below))
+                except ContextError as exc:
+                    raise DemonstrationError(
+                        f"trajectory {i}, step {first}: call stack {'/'.join(path)} is not a context: {exc}"
+                    ) from None
+                prob = _problem(table, ctx, i, first)
+                dec = call.decisions
+                states = [d.state for d in dec] + [dec[-1].end_state]
+                steps = np.array([d.step for d in dec] + [dec[-1].end_step], dtype=np.int64)
+                out.append(_make_segment(ctx, states, [d.child for d in dec], steps, i, prob))
+        out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
+        return cls(hierarchy, out, n_trajectories=len(eps))
 
     # ---- persistence ----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -384,11 +421,14 @@ def _unpack(item: Any, i: int, third: str) -> tuple[list[Any], list[Any], list[A
     try:
         states, actions, labels = item
     except (TypeError, ValueError) as exc:
-        raise DemonstrationError(f"trajectory {i}: expected (states, actions, {third}); got {item!r}") from exc
+        raise DemonstrationError(
+            f"trajectory {i}: expected (states, actions, {third}); got {item!r}"
+        ) from exc
     states, actions, labels = list(states), list(actions), list(labels)
     if len(states) != len(actions) + 1:
         raise DemonstrationError(
-            f"trajectory {i}: {len(states)} states for {len(actions)} actions; need one state more than actions"
+            f"trajectory {i}: {len(states)} states for {len(actions)} actions; need one state more "
+            "than actions"
         )
     return states, actions, labels
 
@@ -443,10 +483,14 @@ def _make_segment(
     steps: np.ndarray,
     i: int,
     prob: LeafProblem | None,
+    *,
+    map_states: bool = True,
 ) -> Segment:
     n = len(actions)
     if n == 0:
-        raise DemonstrationError(f"trajectory {i}, step {int(steps[0])}: empty segment of context {ctx.label!r}")
+        raise DemonstrationError(
+            f"trajectory {i}, step {int(steps[0])}: empty segment of context {ctx.label!r}"
+        )
     st = np.empty(n + 1, dtype=np.int64)
     ac = np.empty(n, dtype=np.int64)
     for k, x in enumerate(states):
@@ -454,7 +498,7 @@ def _make_segment(
             flat = _state_index(x)
         except TypeError as exc:
             raise DemonstrationError(f"trajectory {i}, step {int(steps[k])}: {exc}") from None
-        if prob is not None and prob.state_map is not None:
+        if map_states and prob is not None and prob.state_map is not None:
             if not 0 <= flat < prob.state_map.shape[0]:
                 raise DemonstrationError(
                     f"trajectory {i}, step {int(steps[k])}: state {flat} out of range "
@@ -473,7 +517,8 @@ def _make_segment(
         if prob is None:
             if not isinstance(a, (int, np.integer)) or isinstance(a, bool) or a < 0:
                 raise DemonstrationError(
-                    f"trajectory {i}, step {int(steps[k])}: action {a!r} must be a leaf index without leaf problems"
+                    f"trajectory {i}, step {int(steps[k])}: action {a!r} must be a leaf index without "
+                    "leaf problems"
                 )
             ac[k] = int(a)
             continue
@@ -502,14 +547,16 @@ def _check_segment(seg: Segment, prob: LeafProblem) -> None:
     if bad.size:
         k = int(bad[0])
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(seg.states[k])} is outside the leaf MDP "
+            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(seg.states[k])} is outside "
+            "the leaf MDP "
             f"of context {seg.context.label!r} ({S} states)"
         )
     bad = np.flatnonzero((seg.actions < 0) | (seg.actions >= A))
     if bad.size:
         k = int(bad[0])
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: leaf action {int(seg.actions[k])} out of range [0, {A}) "
+            f"trajectory {i}, step {int(seg.steps[k])}: leaf action {int(seg.actions[k])} out of "
+            f"range [0, {A}) "
             f"in context {seg.context.label!r}"
         )
     s = seg.states[:-1]
@@ -517,7 +564,8 @@ def _check_segment(seg: Segment, prob: LeafProblem) -> None:
     if term.size:
         k = int(term[0])
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(s[k])} is terminal in the leaf MDP of "
+            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(s[k])} is terminal in the "
+            "leaf MDP of "
             f"context {seg.context.label!r}; no action can be demonstrated there"
         )
     unavail = np.flatnonzero(~m.available[s, seg.actions])

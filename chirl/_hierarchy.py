@@ -46,7 +46,7 @@ class Context:
         return len(self.path)
 
     def items(self) -> tuple[tuple[str, Hashable], ...]:
-        """The ``(variable, value)`` pairs along the path."""
+        """Return the ``(variable, value)`` pairs along the path."""
         return tuple(zip(self.path, self.values, strict=True))
 
 
@@ -124,7 +124,8 @@ class ContextHierarchy:
             for end in (u, v):
                 if end not in self._values:
                     raise ContextError(
-                        f"edge ({u!r}, {v!r}) names unknown variable {end!r}; known: {', '.join(self._values)}"
+                        f"edge ({u!r}, {v!r}) names unknown variable {end!r}; "
+                        f"known: {', '.join(self._values)}"
                     )
             if u == v:
                 raise ContextError(f"edge ({u!r}, {v!r}) is a self loop")
@@ -263,7 +264,7 @@ class ContextHierarchy:
         return tuple(self._children[variable])
 
     def paths(self) -> tuple[tuple[str, ...], ...]:
-        """The distinct root-to-leaf paths (variable sequences)."""
+        """Return the distinct root-to-leaf paths (variable sequences)."""
         seen: list[tuple[str, ...]] = []
         for c in self._contexts:
             if c.path not in seen:
@@ -289,7 +290,7 @@ class ContextHierarchy:
         return self._index[self.context(label)]
 
     def context(self, label: Context | str | Sequence[Any] | int) -> Context:
-        """The context a label names.
+        """Return the context a label names.
 
         Parameters
         ----------
@@ -330,7 +331,7 @@ class ContextHierarchy:
 
     # ---- serialisation --------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready description (values must be str, int, float or bool)."""
+        """Describe the hierarchy for JSON (values must be str, int, float or bool)."""
         for n, vals in self._values.items():
             for v in vals:
                 if not isinstance(v, (str, int, float, bool)):
@@ -357,7 +358,7 @@ class ContextHierarchy:
         return json.dumps(self.to_dict())
 
     def to_networkx(self) -> Any:
-        """The DAG as a ``networkx.DiGraph`` with ``"<root>"`` and ``"<leaf:V>"`` dummy nodes."""
+        """Export the DAG as a ``networkx.DiGraph`` with ``"<root>"`` and ``"<leaf:V>"`` dummy nodes."""
         import networkx as nx
 
         g = nx.DiGraph()
@@ -423,7 +424,7 @@ class ContextHierarchy:
         while node not in seen:
             seen.append(node)
             node = next(p for p in self._parents[node] if p in nodes)
-        cyc = seen[seen.index(node) :] + [node]
+        cyc = [*seen[seen.index(node) :], node]
         return cyc[::-1]
 
     def _enumerate(self) -> Iterator[Context]:
@@ -462,7 +463,8 @@ class ContextHierarchy:
         m = _COMPONENT.match(part)
         if m is None:
             raise ContextError(
-                f"context label {label!r}: component {part!r} names no variable; known: {', '.join(self._values)}"
+                f"context label {label!r}: component {part!r} names no variable; "
+                f"known: {', '.join(self._values)}"
             )
         name = m.group("name")
         text = m.group("paren") if m.group("paren") is not None else m.group("eq")
@@ -514,18 +516,21 @@ def _subtask_name(task: Any) -> str:
 
 
 def subtask_family(task: Any) -> tuple[str, Hashable]:
-    """The family and value of a bound subtask: ``Nav(R)`` -> ``("Nav", "R")``, ``Get`` -> ``("Get", "Get")``.
+    """Return the family and value of a bound subtask.
 
-    Reads ``family`` / ``parameter_value`` style attributes when the subtask has them, and
-    otherwise parses the name ``Family(value)``.
+    ``Nav(R)`` -> ``("Nav", "R")``, ``Get`` -> ``("Get", "Get")``.
+
+    Reads the bound subtask's ``family`` and ``parameter`` (``("target", "R")``) when it has them,
+    and otherwise parses the name ``Family(value)``.
     """
     name = _subtask_name(task)
-    for fam_attr in ("family", "family_name", "base_name"):
-        fam = getattr(task, fam_attr, None)
-        if isinstance(fam, str) and fam and fam != name:
-            for val_attr in ("value", "parameter_value", "binding", "param"):
-                if hasattr(task, val_attr):
-                    return fam, getattr(task, val_attr)
+    fam = getattr(task, "family", None)
+    param = getattr(task, "parameter", None)
+    if isinstance(fam, str) and fam:
+        if isinstance(param, tuple) and len(param) == 2:
+            return fam, param[1]
+        if param is None and fam == name:
+            return name, name
     m = re.match(r"^(?P<fam>[^()]+)\((?P<val>.*)\)$", name)
     if m:
         return m.group("fam"), m.group("val")

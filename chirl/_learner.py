@@ -19,12 +19,13 @@ problems (the flat MDP per context, full-state subtask models).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -117,6 +118,12 @@ class CHIRL:
         Evaluation period in epochs (0: never).
     model_options : mapping, optional
         Keyword arguments of the default :class:`~chirl.ModularReward` (``width``, ``hidden``, ...).
+    device : str or torch.device, optional
+        Device of the default reward model (CUDA when available); a given model is moved there.
+    torch_threads : int, optional
+        torch intra-op threads during an epoch (restored afterwards); ``-1`` (default): 1 when every
+        leaf has fewer than 10,000 states (thread start-up dominates such small networks), else
+        torch's own setting; ``None``: leave torch alone.
     """
 
     def __init__(
@@ -137,6 +144,7 @@ class CHIRL:
         eval_every: int = 1,
         model_options: Mapping[str, Any] | None = None,
         device: str | torch.device | None = None,
+        torch_threads: int | None = -1,
     ) -> None:
         if not isinstance(demonstrations, Demonstrations):
             raise TypeError(f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}")
@@ -167,7 +175,11 @@ class CHIRL:
         self.in_features = dims.pop()
         if reward_model is None:
             reward_model = ModularReward(
-                self.hierarchy, self.in_features, seed=int(seed), device=device, **self.config["model_options"]
+                self.hierarchy,
+                self.in_features,
+                seed=int(seed),
+                device=device,
+                **self.config["model_options"],
             )
             self._default_model = True
         else:
@@ -184,7 +196,9 @@ class CHIRL:
         demo_ctx = set(demonstrations.contexts)
         missing = [c.label for c in demo_ctx if c not in self.problems]
         if missing:
-            raise DemonstrationError(f"demonstrations of context(s) {', '.join(sorted(missing))} have no leaf problem")
+            raise DemonstrationError(
+                f"demonstrations of context(s) {', '.join(sorted(missing))} have no leaf problem"
+            )
         factor = 1.0 / max(demonstrations.n_trajectories, 1) if scale == "mean" else 1.0
         self.stats: dict[Context, DemoStatistics] = {}
         for ctx, prob in self.problems.items():
@@ -195,17 +209,27 @@ class CHIRL:
         )
         if not self.trained_contexts:
             raise DemonstrationError("no context has a demonstrated pair: nothing to learn")
-        self._features: dict[int, torch.Tensor] = {}
+        if torch_threads == -1:
+            small = max(p.n_states for p in self.problems.values()) < 10_000
+            torch_threads = 1 if small else None
+        self.torch_threads = torch_threads
+        self._features: dict[tuple[int, ...], torch.Tensor] = {}
         self.history: list[EpochRecord] = []
         self.epoch = 0
         self.last_steps: dict[Context, MaxEntStep] = {}
 
     # ---- the reward network's view ---------------------------------------------------------
-    def _feature_tensor(self, problem: LeafProblem) -> torch.Tensor:
-        key = id(problem.features)
+    def _feature_tensor(self, group: Sequence[Context]) -> torch.Tensor:
+        """Features of a group of same-shaped leaves: (n, d) when shared, else stacked (B, n, d)."""
+        arrays = [self.problems[c].features for c in group]
+        key = tuple(id(a) for a in arrays)
+        shared = all(a is arrays[0] for a in arrays)
+        if shared:
+            key = key[:1]
         t = self._features.get(key)
         if t is None or t.device != self.model_device or t.dtype != self.model_dtype:
-            t = torch.as_tensor(problem.features, dtype=self.model_dtype, device=self.model_device)
+            data = arrays[0] if shared else np.stack(arrays)
+            t = torch.as_tensor(data, dtype=self.model_dtype, device=self.model_device)
             self._features[key] = t
         return t
 
@@ -220,9 +244,10 @@ class CHIRL:
         return getattr(self.model, "dtype", torch.float32)
 
     def _groups(self, contexts: Sequence[Context]) -> list[list[Context]]:
-        groups: dict[int, list[Context]] = {}
+        """Contexts whose leaves have the same feature shape: one network call each."""
+        groups: dict[tuple[int, ...], list[Context]] = {}
         for c in contexts:
-            groups.setdefault(id(self.problems[c].features), []).append(c)
+            groups.setdefault(self.problems[c].features.shape, []).append(c)
         return list(groups.values())
 
     def reward_tensors(self, contexts: Sequence[Context] | None = None) -> dict[Context, torch.Tensor]:
@@ -230,8 +255,7 @@ class CHIRL:
         ctxs = list(contexts) if contexts is not None else list(self.problems)
         out: dict[Context, torch.Tensor] = {}
         for group in self._groups(ctxs):
-            feats = self._feature_tensor(self.problems[group[0]])
-            r = self.model(feats, group)
+            r = self.model(self._feature_tensor(group), group)
             for b, c in enumerate(group):
                 out[c] = r[b]
         return out
@@ -254,6 +278,10 @@ class CHIRL:
 
     def step(self) -> EpochRecord:
         """Run one epoch: rewards, soft VI, occupancy, one backward pass, one Adam step."""
+        with _torch_threads(self.torch_threads):
+            return self._step()
+
+    def _step(self) -> EpochRecord:
         t0 = time.perf_counter()
         self.model.train()
         ctxs = self._epoch_contexts()
@@ -263,8 +291,7 @@ class CHIRL:
         surrogate = torch.zeros((), device=self.model_device, dtype=self.model_dtype)
         opts = {"tol": 1e-8, **self.config["solver_options"]}
         for group in self._groups(ctxs):
-            feats = self._feature_tensor(self.problems[group[0]])
-            r = self.model(feats, group)  # (B, S)
+            r = self.model(self._feature_tensor(group), group)  # (B, S)
             r_np = r.detach().cpu().numpy().astype(np.float64)
             grads = np.empty_like(r_np)
             for b, c in enumerate(group):
@@ -347,11 +374,15 @@ class CHIRL:
             bar.close()
         if checkpoint is not None:
             self.save(checkpoint)
-        logger.info("CHIRL: %d epochs, final NLL %.6g", self.epoch, self.history[-1].nll if self.history else float("nan"))
+        logger.info(
+            "CHIRL: %d epochs, final NLL %.6g",
+            self.epoch,
+            self.history[-1].nll if self.history else float("nan"),
+        )
         return self.result()
 
     def result(self) -> TrainingResult:
-        """The history and learned rewards so far."""
+        """Return the history and learned rewards so far."""
         secs = [r.seconds for r in self.history]
         return TrainingResult(
             history=tuple(self.history),
@@ -444,6 +475,19 @@ class CHIRL:
             for r in meta["history"]
         ]
         return learner
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    if n is None or n == torch.get_num_threads():
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def _jsonable(x: Any) -> Any:

@@ -47,7 +47,9 @@ class DemoStatistics:
 
     def scaled(self, factor: float) -> DemoStatistics:
         """All counts multiplied by ``factor`` (e.g. ``1 / n_segments`` for per-trajectory averages)."""
-        return DemoStatistics(self.counts * factor, self.mu * factor, self.nu * factor, self.n_pairs, self.n_segments)
+        return DemoStatistics(
+            self.counts * factor, self.mu * factor, self.nu * factor, self.n_pairs, self.n_segments
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,18 +97,22 @@ def demo_statistics(
     if len(states) != len(actions):
         raise ValueError(f"{len(states)} state sequences for {len(actions)} action sequences")
     if states:
-        s = np.concatenate([np.asarray(x, dtype=np.int64)[: len(a)] for x, a in zip(states, actions, strict=True)])
+        s = np.concatenate(
+            [np.asarray(x, dtype=np.int64)[: len(a)] for x, a in zip(states, actions, strict=True)]
+        )
         a = np.concatenate([np.asarray(x, dtype=np.int64) for x in actions])
     else:
         s = a = np.zeros(0, dtype=np.int64)
     counts = np.bincount(s * A + a, minlength=S * A).astype(np.float64)
     mu = counts.reshape(S, A).sum(axis=1)
     nu = mu - m.weight_matrix().T @ counts
-    return DemoStatistics(counts.reshape(S, A), mu, np.asarray(nu, dtype=np.float64), int(s.size), len(states))
+    return DemoStatistics(
+        counts.reshape(S, A), mu, np.asarray(nu, dtype=np.float64), int(s.size), len(states)
+    )
 
 
 def state_reward_model(model: SMDP | TabularMDP, rewards: np.ndarray) -> SMDP:
-    """The leaf model with a state reward: ``R(s, a) = r(s)`` and terminal values ``r(s)``."""
+    """Return the leaf model with a state reward: ``R(s, a) = r(s)`` and terminal values ``r(s)``."""
     m = _as_smdp(model)
     r = np.ascontiguousarray(rewards, dtype=np.float64)
     if r.shape != (m.n_states,):

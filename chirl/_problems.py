@@ -11,16 +11,24 @@ CHIRL without abstraction is one per context on full states.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+import dataclasses
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from hmdp import SMDP, TabularMDP
 from chirl._errors import ContextError
 from chirl._hierarchy import Context, ContextHierarchy
+from hmdp import SMDP, TabularMDP
 
-__all__ = ["LeafProblem", "flat_problems", "problems_by_context"]
+__all__ = [
+    "LeafProblem",
+    "flat_problems",
+    "leaf_rewards_to_abstract",
+    "problems_by_context",
+    "taskgraph_problems",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +47,9 @@ class LeafProblem:
     subtask: str | None = None  # name of the subtask whose model this is (None for a flat problem)
     true_reward: np.ndarray | None = None  # [S] the true state reward of this context, for EVD
     initial: np.ndarray | None = None  # [S] start distribution of the per-context EVD (None: uniform)
+    path: tuple[str, ...] | None = None  # task-graph call path, root first, ending with `subtask`
+    representatives: np.ndarray | None = None  # [S] int64: a flat state of each leaf state (for features)
+    solution: Any = None  # the hmdp SubtaskSolution whose SMDP rows are the leaf states (task graphs)
 
     def __post_init__(self) -> None:
         S = self.model.n_states
@@ -46,7 +57,8 @@ class LeafProblem:
             raise TypeError(f"LeafProblem.model must be an hmdp.SMDP; got {type(self.model).__name__}")
         if self.features.ndim != 2 or self.features.shape[0] != S:
             raise ValueError(
-                f"context {self.context.label!r}: features must have shape ({S}, d); got {self.features.shape}"
+                f"context {self.context.label!r}: features must have shape ({S}, d); got "
+                f"{self.features.shape}"
             )
         if len(self.actions) != self.model.n_actions:
             raise ValueError(
@@ -57,14 +69,25 @@ class LeafProblem:
             sm = self.state_map
             if sm.ndim != 1 or (sm.size and (sm.max() >= S or sm.min() < -1)):
                 raise ValueError(f"context {self.context.label!r}: state_map must map into [-1, {S})")
-        for name, arr in (("true_reward", self.true_reward), ("initial", self.initial)):
+        for name, arr in (
+            ("true_reward", self.true_reward),
+            ("initial", self.initial),
+            ("representatives", self.representatives),
+        ):
             if arr is not None and arr.shape != (S,):
-                raise ValueError(f"context {self.context.label!r}: {name} must have shape ({S},); got {arr.shape}")
+                raise ValueError(
+                    f"context {self.context.label!r}: {name} must have shape ({S},); got {arr.shape}"
+                )
 
     @property
     def n_states(self) -> int:
         """Number of leaf states."""
         return self.model.n_states
+
+    @property
+    def projection(self) -> Any:
+        """The subtask's abstraction projection (task-graph leaves), else None."""
+        return None if self.solution is None else self.solution.projection
 
     @property
     def n_actions(self) -> int:
@@ -80,7 +103,7 @@ class LeafProblem:
         return self.actions.index(action)  # ValueError when unknown
 
     def start_distribution(self) -> np.ndarray:
-        """``initial``, or uniform over the non-terminal leaf states."""
+        """Return ``initial``, or uniform over the non-terminal leaf states."""
         if self.initial is not None:
             return self.initial
         d = (~self.model.terminal).astype(np.float64)
@@ -166,3 +189,134 @@ def flat_problems(
             )
         )
     return out
+
+
+FeatureSource = np.ndarray | Callable[[Any, np.ndarray], np.ndarray]
+
+
+def _exit_keys(solution: Any) -> np.ndarray:
+    keys = getattr(solution, "exit_keys", None)
+    if keys is None or callable(keys):
+        keys = solution.exit_states
+    return np.asarray(keys, dtype=np.int64)
+
+
+def leaf_rewards_to_abstract(solution: Any, rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split a leaf reward over SMDP rows into ``solve_hierarchy``'s ``rewards`` / ``terminal_rewards``.
+
+    Parameters
+    ----------
+    solution : SubtaskSolution
+        Its SMDP rows are ``n`` active abstract states, then the exits.
+    rewards : float array, shape (n + n_exit,)
+
+    Returns
+    -------
+    (r, rt) : float arrays, shape (projection.size,) each
+        ``r`` on the active abstract ids, ``rt`` on the abstract ids of the exits (0 elsewhere).
+    """
+    n = int(np.asarray(solution.states).shape[0])
+    size = int(solution.projection.size)
+    r = np.zeros(size)
+    rt = np.zeros(size)
+    r[np.asarray(solution.states, dtype=np.int64)] = rewards[:n]
+    keys = _exit_keys(solution)
+    if keys.size:
+        rt[np.asarray(solution.projection.project(keys), dtype=np.int64)] = rewards[n:]
+    return r, rt
+
+
+def taskgraph_problems(
+    graph: Any,
+    features: FeatureSource,
+    *,
+    hierarchy: ContextHierarchy | None = None,
+    solution: Any = None,
+    abstraction: bool = True,
+    true_reward: Callable[[LeafProblem], np.ndarray] | None = None,
+    initial: Callable[[LeafProblem], np.ndarray] | None = None,
+) -> list[LeafProblem]:
+    """One leaf problem per context of a MAXQ task graph (every call path below the root).
+
+    The leaf model of a context is its subtask's SMDP from ``solution``: the active abstract
+    states (``abstraction=True``; Taxi: Get 100 + 4 exits, Put 100 + 16 exits, Nav 24 + 1) or the
+    active full states (``abstraction=False``: CHIRL without state abstraction), then the exit
+    states, which are terminal and hold their learned reward. Actions are the subtask's children;
+    a macro action's weights are the child's discounted exit kernel under the child's policy in
+    ``solution`` (default: the MAXQ solution of the model), taken as known dynamics, as the
+    paper's appendix takes ``T(s, Nav(c)) = (x_c, y_c)``.
+
+    Parameters
+    ----------
+    graph : hmdp.taskgraph.TaskGraph
+    features : float array (S_flat, d), or callable (bound subtask, flat indices (n,)) -> (n, d)
+        State features, read at a representative flat state of each leaf state (for an abstract
+        state, the full state its model was read from); a callable can mark the abstracted
+        variables (the paper's IGNORE).
+    hierarchy : ContextHierarchy, optional
+        Default :meth:`ContextHierarchy.from_taskgraph`.
+    solution : HierarchySolution, optional
+        A :func:`hmdp.solvers.solve_hierarchy` result whose subtask models to use.
+    abstraction : bool
+        Passed to ``solve_hierarchy`` when ``solution`` is None.
+    true_reward, initial : callable LeafProblem -> (S,) array, optional
+        The true state reward of each context (for EVD) and its EVD start distribution.
+
+    Returns
+    -------
+    list of LeafProblem
+        In hierarchy context order. Problems with the same representatives share one features array.
+    """
+    from hmdp.solvers import solve_hierarchy
+
+    hier = hierarchy if hierarchy is not None else ContextHierarchy.from_taskgraph(graph)
+    hs = solution if solution is not None else solve_hierarchy(graph, abstraction=abstraction)
+    S_flat = graph.mdp.n_states
+    all_idx = np.arange(S_flat, dtype=np.int64)
+    include_root = graph.root.name in hier.variables
+    shared: dict[tuple[Any, ...], np.ndarray] = {}
+    by_ctx: dict[Context, LeafProblem] = {}
+    for path, sol in hs.solutions.items():
+        path = tuple(path)
+        below = path if include_root else path[1:]
+        if not below:
+            continue
+        ctx = hier.context(list(below))
+        sub = graph.subtask(path[-1])
+        proj = sol.projection
+        n = int(np.asarray(sol.states).shape[0])
+        keys = _exit_keys(sol)
+        exit_abs = np.asarray(proj.project(keys), dtype=np.int64) if keys.size else np.zeros(0, np.int64)
+        if np.unique(exit_abs).size != exit_abs.size:
+            raise ValueError(f"subtask {sol.name!r}: two exits share an abstract state")
+        exit_row = np.full(int(proj.size), -1, dtype=np.int64)
+        exit_row[exit_abs] = n + np.arange(exit_abs.size)
+        abs_of = np.asarray(proj.project(all_idx), dtype=np.int64)
+        lookup = np.asarray(sol.lookup, dtype=np.int64)
+        state_map = np.where(np.asarray(sub.terminal, dtype=bool), exit_row[abs_of], lookup[abs_of])
+        reps = np.concatenate([np.asarray(sol.representatives, dtype=np.int64), keys])
+        key = (tuple(getattr(sub, "abstraction", ())), reps.tobytes())
+        feats = shared.get(key)
+        if feats is None:
+            raw = features(sub, reps) if callable(features) else np.asarray(features)[reps]
+            feats = np.ascontiguousarray(raw, dtype=np.float64)
+            shared[key] = feats
+        prob = LeafProblem(
+            context=ctx,
+            model=sol.smdp,
+            features=feats,
+            actions=tuple(sol.children),
+            state_map=state_map,
+            subtask=path[-1],
+            path=path,
+            representatives=reps,
+            solution=sol,
+        )
+        if true_reward is not None:
+            prob = dataclasses.replace(prob, true_reward=np.asarray(true_reward(prob), dtype=np.float64))
+        if initial is not None:
+            prob = dataclasses.replace(prob, initial=np.asarray(initial(prob), dtype=np.float64))
+        if ctx in by_ctx:
+            raise ContextError(f"two call paths map to context {ctx.label!r}")
+        by_ctx[ctx] = prob
+    return [by_ctx[c] for c in hier.contexts if c in by_ctx]

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import torch
 from torch import nn
@@ -95,7 +95,9 @@ class BatchedMLP(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
             bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default initialisation, per value
-            self.weights.append(nn.Parameter(torch.empty(self.n_values, fan_in, fan_out).uniform_(-bound, bound)))
+            self.weights.append(
+                nn.Parameter(torch.empty(self.n_values, fan_in, fan_out).uniform_(-bound, bound))
+            )
             self.biases.append(nn.Parameter(torch.empty(self.n_values, fan_out).uniform_(-bound, bound)))
 
     @property
@@ -267,7 +269,8 @@ class ModularReward(RewardModel):
         Tensor, shape (B, n) (or (n,) for a single context)
         """
         single = isinstance(contexts, (Context, str))
-        ctxs = [self.hierarchy.context(c) for c in ([contexts] if single else contexts)]  # type: ignore[list-item]
+        items: Sequence[Any] = [contexts] if single else cast(Sequence[Any], contexts)
+        ctxs = [self.hierarchy.context(c) for c in items]
         if not ctxs:
             raise ContextError("forward needs at least one context")
         x = features
@@ -296,13 +299,16 @@ class ModularReward(RewardModel):
         return out[0] if single else out
 
     def penalty(self, contexts: Sequence[Context], l1: float, l2: float) -> torch.Tensor:
-        """``sum_kappa l1 |theta_kappa|_1 + l2/2 |theta_kappa|^2``, ``theta_kappa`` the sets on kappa's path."""
+        """Compute ``sum_kappa l1 |theta_kappa|_1 + l2/2 |theta_kappa|^2`` (sets on kappa's path)."""
         counts: dict[str, torch.Tensor] = {}
         for c in contexts:
             ctx = self.hierarchy.context(c)
             for name, n_vals, v in (
                 ("root", 1, 0),
-                *((node, len(self.hierarchy.values(node)), self.hierarchy.value_index(node, val)) for node, val in ctx.items()),
+                *(
+                    (node, len(self.hierarchy.values(node)), self.hierarchy.value_index(node, val))
+                    for node, val in ctx.items()
+                ),
                 (f"leaf:{ctx.path[-1]}", 1, 0),
             ):
                 cnt = counts.setdefault(name, torch.zeros(n_vals, device=self.device, dtype=self.dtype))

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from hmdp import SMDP, TabularMDP
 from chirl._maxent import DemoStatistics, _as_smdp, demo_statistics, state_reward_model
 from chirl._problems import LeafProblem
+from hmdp import SMDP, TabularMDP
 
-__all__ = ["EVD", "evd", "leaf_evd", "mhd", "nll", "random_policy"]
+__all__ = ["EVD", "evd", "hierarchical_evd", "leaf_evd", "mhd", "nll", "random_policy"]
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class EVD:
 
 
 def random_policy(model: SMDP | TabularMDP) -> np.ndarray:
-    """The uniform policy over available actions, shape (S, A) (terminal rows uniform too)."""
+    """Return the uniform policy over available actions, shape (S, A) (terminal rows uniform too)."""
     m = _as_smdp(model)
     avail = m.available.astype(np.float64)
     avail[avail.sum(axis=1) == 0] = 1.0
@@ -58,7 +58,9 @@ def _true_model(model: SMDP | TabularMDP, true_reward: np.ndarray) -> tuple[SMDP
         import dataclasses
 
         return dataclasses.replace(m, rewards=np.ascontiguousarray(np.where(m.available, r, 0.0))), False
-    raise ValueError(f"true_reward must have shape ({m.n_states},) or ({m.n_states}, {m.n_actions}); got {r.shape}")
+    raise ValueError(
+        f"true_reward must have shape ({m.n_states},) or ({m.n_states}, {m.n_actions}); got {r.shape}"
+    )
 
 
 def evd(
@@ -71,7 +73,7 @@ def evd(
     initial: np.ndarray | None = None,
     tol: float = 1e-10,
 ) -> EVD:
-    """Expected value difference of a policy under the true reward (exact).
+    """Compute the expected value difference of a policy under the true reward (exact).
 
     Parameters
     ----------
@@ -117,22 +119,35 @@ def evd(
         nu0 = np.asarray(initial, dtype=np.float64)
         if nu0.shape != (m.n_states,):
             raise ValueError(f"initial must have shape ({m.n_states},); got {nu0.shape}")
-    v_star = np.asarray(value_iteration(true_m, tol=tol).values)
+    nt = 1 if m.n_states * m.n_actions < 50_000 else None  # thread start-up dominates small sweeps
+    v_star = np.asarray(value_iteration(true_m, tol=tol, n_threads=nt).values)
     if values is not None:
         v_pi = np.asarray(values, dtype=np.float64)
         if v_pi.shape != (m.n_states,):
             raise ValueError(f"values must have shape ({m.n_states},); got {v_pi.shape}")
+        if not np.all(np.isfinite(v_pi[nu0 > 0])):
+            s = int(np.flatnonzero((nu0 > 0) & ~np.isfinite(v_pi))[0])
+            raise ValueError(f"values is {v_pi[s]!r} at start state {s}")
+        v_pi = np.where(nu0 > 0, v_pi, 0.0)
     else:
         if learned_reward is not None:
-            policy = np.asarray(value_iteration(state_reward_model(m, learned_reward), tol=tol).policy)
-        v_pi = np.asarray(policy_evaluation(true_m, policy))
-    v_rand = np.asarray(policy_evaluation(true_m, random_policy(m)))
+            learned_m = state_reward_model(m, learned_reward)
+            policy = np.asarray(value_iteration(learned_m, tol=tol, n_threads=nt).policy)
+        assert policy is not None  # exactly one of the three was given (checked above)
+        v_pi = np.asarray(policy_evaluation(true_m, policy, n_threads=nt))
+    v_rand = np.asarray(policy_evaluation(true_m, random_policy(m), n_threads=nt))
     opt = float(nu0 @ v_star)
     raw = opt - float(nu0 @ v_pi)
     rand = opt - float(nu0 @ v_rand)
-    norm = raw / float(np.abs(state_r).sum()) if state_r is not None and np.abs(state_r).sum() > 0 else float("nan")
+    norm = (
+        raw / float(np.abs(state_r).sum())
+        if state_r is not None and np.abs(state_r).sum() > 0
+        else float("nan")
+    )
     frac = raw / rand if rand > 0 else float("nan")
-    return EVD(raw=raw, normalized=norm, random=rand, fraction=frac, optimal_value=opt, policy_value=opt - raw)
+    return EVD(
+        raw=raw, normalized=norm, random=rand, fraction=frac, optimal_value=opt, policy_value=opt - raw
+    )
 
 
 def leaf_evd(problem: LeafProblem, learned_reward: np.ndarray, *, tol: float = 1e-10) -> EVD:
@@ -146,6 +161,20 @@ def leaf_evd(problem: LeafProblem, learned_reward: np.ndarray, *, tol: float = 1
         initial=problem.start_distribution(),
         tol=tol,
     )
+
+
+def hierarchical_evd(graph: Any, policy: Any) -> EVD:
+    """EVD of a hierarchical policy executed by call and return on the flat task (exact).
+
+    The true reward is ``graph.mdp``'s own reward (what the executor pays): ``V*`` is the flat
+    optimum, ``V^pi`` the exact value of call-and-return execution (:func:`hmdp.execution.evaluate`),
+    ``nu0 = mdp.initial``, and the random baseline is the uniform policy over primitive actions.
+    """
+    from hmdp.execution import evaluate
+
+    mdp = graph.mdp
+    ev = evaluate(graph, policy, start=mdp.initial)
+    return evd(mdp, values=np.asarray(ev.values), initial=mdp.initial)
 
 
 def nll(
@@ -196,7 +225,7 @@ def _mhd_points(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def mhd(a: Any, b: Any, *, paired: bool | None = None) -> float:
-    """Modified Hausdorff distance between two trajectories or two sets of trajectories.
+    """Compute the modified Hausdorff distance between two trajectories or two sets of trajectories.
 
     Parameters
     ----------

@@ -22,7 +22,7 @@ __all__ = ["TabularEnv"]
 InvalidAction = Literal["raise", "stay"]
 
 
-class TabularEnv(gymnasium.Env[int, int]):
+class TabularEnv(gymnasium.Env[Any, Any]):
     """Any :class:`~hmdp.TabularMDP` as a gymnasium environment.
 
     Observations are state indices (``Discrete(S)``), actions are action indices
@@ -129,7 +129,7 @@ class TabularEnv(gymnasium.Env[int, int]):
                 raise ModelError(
                     f"action {self.mdp.actions[a]!r} is not available in state {s} "
                     f"{self.mdp.space.state(s)!r}; available: "
-                    f"{', '.join(n for n, ok in zip(self.mdp.actions, self.mdp.available[s], strict=True) if ok)}"
+                    f"{', '.join(self.mdp.actions[int(k)] for k in np.flatnonzero(self.mdp.available[s]))}"
                 )
             s2, p, r = s, 1.0, self.invalid_reward
         else:
@@ -144,7 +144,9 @@ class TabularEnv(gymnasium.Env[int, int]):
         self.elapsed_steps += 1
         terminated = bool(self.mdp.terminal[s2])
         truncated = (
-            not terminated and self.max_episode_steps is not None and self.elapsed_steps >= self.max_episode_steps
+            not terminated
+            and self.max_episode_steps is not None
+            and self.elapsed_steps >= self.max_episode_steps
         )
         info = {"prob": p, "action_mask": self._mask[s2].copy(), "state": self.mdp.space.state(s2)}
         return s2, r, terminated, bool(truncated), info

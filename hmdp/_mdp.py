@@ -196,10 +196,14 @@ class TabularMDP:
         )
         unknown = set(changes) - set(fields)
         if unknown:
-            raise ModelTypeError(f"unknown field(s) {', '.join(sorted(unknown))}; fields: {', '.join(fields)}")
+            raise ModelTypeError(
+                f"unknown field(s) {', '.join(sorted(unknown))}; fields: {', '.join(fields)}"
+            )
         fields.update(changes)
         if "rewards" in changes:
-            fields["rewards"] = _expand_rewards(np.asarray(changes["rewards"], dtype=np.float64), self.n_actions)
+            fields["rewards"] = _expand_rewards(
+                np.asarray(changes["rewards"], dtype=np.float64), self.n_actions
+            )
         return TabularMDP(**fields)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -231,7 +235,8 @@ class TabularMDP:
                 k = int(np.flatnonzero(bad)[0])
                 row = int(np.searchsorted(T.indptr, k, side="right") - 1)
                 raise ModelError(
-                    f"{self._pair(row)}: transition probability to state {int(T.indices[k])} is {float(data[k])!r}"
+                    f"{self._pair(row)}: transition probability to state {int(T.indices[k])} "
+                    f"is {float(data[k])!r}"
                 )
         keep = (avail & ~term[:, None]).reshape(-1)
         sums = np.asarray(T.sum(axis=1)).ravel()
@@ -278,7 +283,9 @@ class TabularMDP:
             raise ModelError("gamma = 1 needs terminal states (proper termination); this MDP has none")
         T = self.transitions.tocoo()
         # reversed graph s' -> s, searched from the terminal states
-        reached = _reachable(S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(self.terminal))
+        reached = _reachable(
+            S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(self.terminal)
+        )
         stuck = ~reached & ~self.terminal
         if stuck.any():
             s = int(np.flatnonzero(stuck)[0])
@@ -323,7 +330,9 @@ class TabularMDP:
                 raise ModelError("P is empty: need at least one action")
             mats = [_as_csr(m, f"P[{a}]") for a, m in enumerate(P)]
         else:
-            raise ModelTypeError(f"P must be an array (A, S, S) or a list of matrices; got {type(P).__name__}")
+            raise ModelTypeError(
+                f"P must be an array (A, S, S) or a list of matrices; got {type(P).__name__}"
+            )
         A = len(mats)
         S = mats[0].shape[0]
         for a, m in enumerate(mats):
@@ -337,11 +346,21 @@ class TabularMDP:
         if Rarr.ndim == 3:
             if Rarr.shape != (A, S, S):
                 raise ModelError(f"R of ndim 3 must have shape (A, S, S) = ({A}, {S}, {S}); got {Rarr.shape}")
-            Rsa = np.stack([np.asarray(mats[a].multiply(Rarr[a]).sum(axis=1)).ravel() for a in range(A)], axis=1)
+            Rsa = np.stack(
+                [np.asarray(mats[a].multiply(Rarr[a]).sum(axis=1)).ravel() for a in range(A)], axis=1
+            )
         else:
             Rsa = _expand_rewards(Rarr, A, S)
-        return cls(T, Rsa, gamma, terminal=terminal, initial=initial, available=available, space=space,
-                   actions=actions)
+        return cls(
+            T,
+            Rsa,
+            gamma,
+            terminal=terminal,
+            initial=initial,
+            available=available,
+            space=space,
+            actions=actions,
+        )
 
     @classmethod
     def from_table(
@@ -401,8 +420,16 @@ class TabularMDP:
         rows = s * A + a
         T = sp.csr_matrix((p, (rows, s2)), shape=(S * A, S))
         Rsa = np.bincount(rows, weights=p * r, minlength=S * A).reshape(S, A)
-        return cls(T, Rsa, gamma, terminal=terminal, initial=initial, available=available, space=space,
-                   actions=actions)
+        return cls(
+            T,
+            Rsa,
+            gamma,
+            terminal=terminal,
+            initial=initial,
+            available=available,
+            space=space,
+            actions=actions,
+        )
 
     @classmethod
     def from_step(
@@ -462,7 +489,9 @@ class TabularMDP:
                         ) from None
                     k = nxt if isinstance(nxt, (int, np.integer)) else space.index(nxt)
                     if not 0 <= int(k) < S:
-                        raise ModelError(f"step({st!r}, {name!r}): next state index {k} out of range [0, {S})")
+                        raise ModelError(
+                            f"step({st!r}, {name!r}): next state index {k} out of range [0, {S})"
+                        )
                     rf = float(r)
                     if not np.isfinite(rf):
                         raise ModelError(f"state {i} {st!r}, action {name!r}: reward is {rf!r}")
@@ -470,11 +499,23 @@ class TabularMDP:
                     cols.append(int(k))
                     probs.append(float(p))
                     rsum[row] += float(p) * rf
-        T = sp.csr_matrix((np.asarray(probs, dtype=np.float64), (np.asarray(rows, dtype=np.int64),
-                                                                 np.asarray(cols, dtype=np.int64))),
-                          shape=(S * A, S))
-        return cls(T, rsum.reshape(S, A), gamma, terminal=term, initial=initial, available=avail,
-                   space=space, actions=actions)
+        T = sp.csr_matrix(
+            (
+                np.asarray(probs, dtype=np.float64),
+                (np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)),
+            ),
+            shape=(S * A, S),
+        )
+        return cls(
+            T,
+            rsum.reshape(S, A),
+            gamma,
+            terminal=term,
+            initial=initial,
+            available=avail,
+            space=space,
+            actions=actions,
+        )
 
     @classmethod
     def from_gymnasium(cls, env: Any, gamma: float) -> TabularMDP:
@@ -584,8 +625,16 @@ class TabularMDP:
             S, A = z["rewards"].shape
             T = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=(S * A, S))
             space = FactoredSpace([(n, v) for n, v in meta["space"]])
-            return cls(T, z["rewards"], meta["gamma"], terminal=z["terminal"], initial=z["initial"],
-                       available=z["available"], space=space, actions=meta["actions"])
+            return cls(
+                T,
+                z["rewards"],
+                meta["gamma"],
+                terminal=z["terminal"],
+                initial=z["initial"],
+                available=z["available"],
+                space=space,
+                actions=meta["actions"],
+            )
 
 
 # ---- module helpers ---------------------------------------------------------------------------
@@ -641,7 +690,9 @@ def _as_bool(value: Any, where: str) -> bool:
 
 def _predicate_mask(space: FactoredSpace, pred: Any, what: str) -> np.ndarray:
     if callable(pred):
-        return np.fromiter((_as_bool(pred(st), f"{what}({st!r})") for st in space), dtype=bool, count=space.size)
+        return np.fromiter(
+            (_as_bool(pred(st), f"{what}({st!r})") for st in space), dtype=bool, count=space.size
+        )
     return _bool_mask(pred, (space.size,), what)
 
 
@@ -670,8 +721,14 @@ def _gym_space_and_actions(u: Any, S: int, A: int) -> tuple[FactoredSpace, tuple
     if actions is None or len(actions) != A:
         actions = tuple(f"a{i}" for i in range(A))
     if name == "TaxiEnv" and S == 500:
-        space = FactoredSpace([("row", 5), ("col", 5), ("passenger", ["R", "G", "Y", "B", "taxi"]),
-                               ("destination", ["R", "G", "Y", "B"])])
+        space = FactoredSpace(
+            [
+                ("row", 5),
+                ("col", 5),
+                ("passenger", ["R", "G", "Y", "B", "taxi"]),
+                ("destination", ["R", "G", "Y", "B"]),
+            ]
+        )
     elif hasattr(u, "nrow") and hasattr(u, "ncol") and u.nrow * u.ncol == S:
         space = FactoredSpace([("row", int(u.nrow)), ("col", int(u.ncol))])
     elif hasattr(u, "shape") and len(u.shape) == 2 and u.shape[0] * u.shape[1] == S:

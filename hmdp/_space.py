@@ -134,9 +134,7 @@ class State:
         space = object.__getattribute__(self, "_space")
         pos = space._position.get(name)
         if pos is None:
-            raise AttributeError(
-                f"state has no variable {name!r}; variables: {', '.join(space.names)}"
-            )
+            raise AttributeError(f"state has no variable {name!r}; variables: {', '.join(space.names)}")
         return object.__getattribute__(self, "_values")[pos]
 
     def __setattr__(self, name: str, value: object) -> None:
@@ -148,9 +146,7 @@ class State:
         for name, value in changes.items():
             pos = self._space._position.get(name)
             if pos is None:
-                raise SpaceError(
-                    f"unknown variable {name!r}; variables: {', '.join(self._space.names)}"
-                )
+                raise SpaceError(f"unknown variable {name!r}; variables: {', '.join(self._space.names)}")
             self._space.variables[pos].code(value)
             values[pos] = value
         return State(self._space, tuple(values))
@@ -310,7 +306,9 @@ class FactoredSpace:
             missing = [n for n in self.names if n not in kwargs]
             extra = [n for n in kwargs if n not in self._position]
             if extra:
-                raise SpaceError(f"unknown variable(s) {', '.join(extra)}; variables: {', '.join(self.names)}")
+                raise SpaceError(
+                    f"unknown variable(s) {', '.join(extra)}; variables: {', '.join(self.names)}"
+                )
             if missing:
                 raise SpaceError(f"missing value(s) for {', '.join(missing)}")
             args = tuple(kwargs[n] for n in self.names)
@@ -376,9 +374,7 @@ class FactoredSpace:
         if cols.dtype.kind not in "iu":
             raise ModelTypeError(f"encode expects integer codes; got dtype {cols.dtype}")
         if cols.shape[-1:] != (len(self.shape),):
-            raise SpaceError(
-                f"encode expects codes of shape (n, {len(self.shape)}); got {cols.shape}"
-            )
+            raise SpaceError(f"encode expects codes of shape (n, {len(self.shape)}); got {cols.shape}")
         shape = np.asarray(self.shape)
         bad = (cols < 0) | (cols >= shape)
         if bad.any():

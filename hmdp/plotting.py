@@ -20,7 +20,9 @@ Functions
 - :func:`plot_episode`: an executed episode's path, coloured by the active subtask.
 - :func:`plot_call_stack`: the call stack over time (which subtask is active at each depth).
 - :func:`plot_task_graph`: the task graph, children below parents.
-- :func:`plot_subtask_values`: one value map per subtask of a hierarchical solution.
+- :func:`plot_subtask_values`, :func:`plot_solution`, :func:`solution_panels`: one value map
+  per subtask of a hierarchical solution, each over its abstract states.
+- :func:`plot_subtask_policy`: one subtask's policy (e.g. Nav(R)) as arrows.
 """
 
 from __future__ import annotations
@@ -46,9 +48,12 @@ __all__ = [
     "plot_call_stack",
     "plot_episode",
     "plot_policy",
+    "plot_solution",
+    "plot_subtask_policy",
     "plot_subtask_values",
     "plot_task_graph",
     "plot_values",
+    "solution_panels",
     "value_grid",
 ]
 
@@ -124,8 +129,14 @@ def _slice_mask(space: FactoredSpace, codes: np.ndarray, fixed: Mapping[str, Has
     return mask
 
 
-def _free_variables(space: FactoredSpace, row: str, col: str, fixed: Mapping[str, Hashable] | None) -> list[str]:
-    return [n for n in space.names if n not in (row, col) and n not in (fixed or {}) and space.variable(n).size > 1]
+def _free_variables(
+    space: FactoredSpace, row: str, col: str, fixed: Mapping[str, Hashable] | None
+) -> list[str]:
+    return [
+        n
+        for n in space.names
+        if n not in (row, col) and n not in (fixed or {}) and space.variable(n).size > 1
+    ]
 
 
 def value_grid(
@@ -266,7 +277,9 @@ def _move_actions(
     return {a: table[n.lower()] for a, n in enumerate(actions) if n.lower() in table}
 
 
-def _new_axes(ax: Axes | None, grid: tuple[int, int] | None = None, size: tuple[float, float] | None = None) -> Axes:
+def _new_axes(
+    ax: Axes | None, grid: tuple[int, int] | None = None, size: tuple[float, float] | None = None
+) -> Axes:
     if ax is not None:
         return ax
     figure, _ = _mpl()
@@ -307,8 +320,25 @@ def _draw_grid(
         else:
             y = (r0 + r1) / 2
             ax.plot([c0 - 0.5, c0 + 0.5], [y, y], color="black", lw=lw, solid_capstyle="butt")
-    for (r, c), text in (labels or {}).items():
-        ax.text(c - 0.42, r - 0.42, str(text), ha="left", va="top", fontsize=9, fontweight="bold", color="crimson")
+    for (r, c), text in _cell_labels(labels).items():
+        ax.text(
+            c - 0.42, r - 0.42, str(text), ha="left", va="top", fontsize=9, fontweight="bold", color="crimson"
+        )
+
+
+def _cell_labels(labels: Mapping[Any, Any] | None) -> dict[tuple[int, int], str]:
+    """Labels as cell -> text; a mapping text -> cell (a domain's ``landmarks``) is inverted."""
+    out: dict[tuple[int, int], str] = {}
+    for k, v in (labels or {}).items():
+        if isinstance(k, tuple):
+            out[(int(k[0]), int(k[1]))] = str(v)
+        elif isinstance(v, tuple) and len(v) == 2:
+            out[(int(v[0]), int(v[1]))] = str(k)
+        else:
+            raise ModelTypeError(
+                f"labels must map (row, col) -> text or text -> (row, col); got {k!r}: {v!r}"
+            )
+    return out
 
 
 def plot_values(
@@ -365,13 +395,24 @@ def plot_values(
             for c in range(W):
                 if np.isfinite(grid[r, c]):
                     light = (grid[r, c] - lo) < 0.6 * (hi - lo + 1e-12)
-                    ax.text(c, r + 0.25, f"{grid[r, c]:.3g}", ha="center", va="center", fontsize=7,
-                            color="white" if light else "black")
+                    ax.text(
+                        c,
+                        r + 0.25,
+                        f"{grid[r, c]:.3g}",
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="white" if light else "black",
+                    )
     _draw_grid(ax, H, W, _resolve_walls(walls, space, fixed, row, col, None), labels)
     if title is None:
         shown = ", ".join(f"{k}={v}" for k, v in (fixed or {}).items())
         free = _free_variables(sp, row, col, fixed)
-        title = "values" + (f" ({shown})" if shown else "") + (f", {reduce} over {', '.join(free)}" if free else "")
+        title = (
+            "values"
+            + (f" ({shown})" if shown else "")
+            + (f", {reduce} over {', '.join(free)}" if free else "")
+        )
     ax.set_title(title, fontsize=10)
     return _finish(ax, path)
 
@@ -424,8 +465,11 @@ def plot_policy(
     free = _free_variables(sp, row, col, fixed)
     if free:
         raise ModelError(f"plot_policy needs fixed values for {', '.join(free)} (pass fixed={{...}})")
-    names = _policy_names(sp, policy, actions if actions is not None else (
-        space.actions if isinstance(space, TabularMDP) else None))
+    names = _policy_names(
+        sp,
+        policy,
+        actions if actions is not None else (space.actions if isinstance(space, TabularMDP) else None),
+    )
     ax = _new_axes(ax, (H, W))
     if values is not None:
         grid = value_grid(sp, values, fixed=fixed, row=row, col=col)
@@ -454,8 +498,18 @@ def plot_policy(
             us.append(d[1])
             vs.append(d[0])  # data coordinates; the row axis points down
     if xs:
-        ax.quiver(xs, ys, us, vs, angles="xy", scale_units="xy", scale=2.2, pivot="middle", width=0.006,
-                  color="black")
+        ax.quiver(
+            xs,
+            ys,
+            us,
+            vs,
+            angles="xy",
+            scale_units="xy",
+            scale=2.2,
+            pivot="middle",
+            width=0.006,
+            color="black",
+        )
     _draw_grid(ax, H, W, _resolve_walls(walls, space, fixed, row, col, directions), labels)
     if title is None:
         shown = ", ".join(f"{k}={v}" for k, v in (fixed or {}).items())
@@ -469,7 +523,9 @@ def _policy_names(space: FactoredSpace, policy: Any, actions: Sequence[str] | No
     if isinstance(policy, np.ndarray) and policy.dtype.kind in "f" and policy.ndim == 2:
         if policy.shape[0] != S:
             raise ModelError(f"policy probabilities must have shape (S, A) with S = {S}; got {policy.shape}")
-        policy = np.where(np.isfinite(policy).all(axis=1), np.argmax(np.nan_to_num(policy, nan=-1.0), axis=1), -1)
+        policy = np.where(
+            np.isfinite(policy).all(axis=1), np.argmax(np.nan_to_num(policy, nan=-1.0), axis=1), -1
+        )
     arr = policy if isinstance(policy, np.ndarray) else np.asarray(policy, dtype=object)
     if arr.shape != (S,):
         raise ModelError(f"policy must have shape (S,) = ({S},) or (S, A); got {arr.shape}")
@@ -509,7 +565,7 @@ def plot_episode(
     ax: Axes | None = None,
     path: str | os.PathLike[str] | None = None,
 ) -> Figure:
-    """An executed episode's path on the grid, each step coloured by its active subtask.
+    """Draw an executed episode's path on the grid, each step coloured by its active subtask.
 
     Parameters
     ----------
@@ -535,12 +591,7 @@ def plot_episode(
     sp = states[0].space
     H, W = _grid_shape(sp, row, col)
     ax = _new_axes(ax, (H, W))
-    order: list[str] = []
-    for st in stacks:
-        name = _level_name(st, level)
-        if name not in order:
-            order.append(name)
-    colour = _subtask_colours(order)
+    colour = _subtask_colours(_stack_names(stacks))
     pts = np.array([(getattr(s, col), getattr(s, row)) for s in states], dtype=np.float64)
     # small offsets so that repeated visits to a cell stay visible
     jitter = np.linspace(-0.18, 0.18, len(states)) if len(states) > 1 else np.zeros(1)
@@ -550,19 +601,37 @@ def plot_episode(
         name = _level_name(stacks[t], level)
         (x0, y0), (x1, y1) = pts_j[t], pts_j[t + 1]
         if (x0, y0) == (x1, y1) or pts[t].tolist() == pts[t + 1].tolist():
-            ax.plot([x0], [y0], marker="*", ms=10, color=colour[name], zorder=3,
-                    label=None if name in drawn else name)
+            ax.plot(
+                [x0],
+                [y0],
+                marker="*",
+                ms=10,
+                color=colour[name],
+                zorder=3,
+                label=None if name in drawn else name,
+            )
             label = episode.actions[t] if t < len(episode.actions) else ""
-            ax.annotate(str(label), (x0, y0), textcoords="offset points", xytext=(5, 5), fontsize=7,
-                        color=colour[name])
+            ax.annotate(
+                str(label),
+                (x0, y0),
+                textcoords="offset points",
+                xytext=(5, 5),
+                fontsize=7,
+                color=colour[name],
+            )
         else:
-            ax.annotate("", xy=(x1, y1), xytext=(x0, y0),
-                        arrowprops={"arrowstyle": "->", "color": colour[name], "lw": 1.8}, zorder=2)
+            ax.annotate(
+                "",
+                xy=(x1, y1),
+                xytext=(x0, y0),
+                arrowprops={"arrowstyle": "->", "color": colour[name], "lw": 1.8},
+                zorder=2,
+            )
             if name not in drawn:
                 ax.plot([], [], color=colour[name], lw=2, label=name)
         drawn.add(name)
-    ax.plot([pts_j[0, 0]], [pts_j[0, 1]], marker="o", ms=9, mfc="none", mec="black", label="start")
-    ax.plot([pts_j[-1, 0]], [pts_j[-1, 1]], marker="s", ms=9, mfc="none", mec="black", label="end")
+    ax.plot([pts_j[0, 0]], [pts_j[0, 1]], marker="o", ms=9, mfc="none", mec="black", color="black", label="start")
+    ax.plot([pts_j[-1, 0]], [pts_j[-1, 1]], marker="s", ms=9, mfc="none", mec="black", color="black", label="end")
     _draw_grid(ax, H, W, _resolve_walls(walls, mdp, None, row, col, None), labels)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     if title is None:
@@ -570,6 +639,16 @@ def plot_episode(
         title = f"episode: {len(episode.actions)} steps, return {total:g}"
     ax.set_title(title, fontsize=10)
     return _finish(ax, path)
+
+
+def _stack_names(stacks: Sequence[Sequence[str]]) -> list[str]:
+    """Subtask names in order of first appearance, root first (the colour order of every picture)."""
+    names: list[str] = []
+    for st in stacks:
+        for n in st:
+            if n not in names:
+                names.append(n)
+    return names
 
 
 def _level_name(stack: Sequence[str], level: int) -> str:
@@ -587,7 +666,7 @@ def plot_call_stack(
     ax: Axes | None = None,
     path: str | os.PathLike[str] | None = None,
 ) -> Figure:
-    """The call stack over time: one row per depth, a coloured bar per active call.
+    """Draw the call stack over time: one row per depth, a coloured bar per call.
 
     Parameters
     ----------
@@ -603,12 +682,15 @@ def plot_call_stack(
     stacks = [tuple(s) for s in episode.stacks]
     if not stacks:
         raise ModelError("plot_call_stack: the episode has no steps")
+    # a frame id per (step, depth): the Episode's call ids when present, else the stack prefix
+    ids = getattr(episode, "call_ids", None)
+    frames = (
+        [tuple(i) for i in ids]
+        if ids is not None
+        else [tuple(st[: d + 1] for d in range(len(st))) for st in stacks]
+    )
     depth = max(len(s) for s in stacks)
-    names: list[str] = []
-    for s in stacks:
-        for n in s:
-            if n not in names:
-                names.append(n)
+    names = _stack_names(stacks)
     colour = _subtask_colours(names)
     n_steps = len(stacks)
     ax = _new_axes(ax, size=(min(16.0, 2.5 + 0.25 * n_steps), 1.2 + 0.6 * (depth + 1)))
@@ -618,20 +700,18 @@ def plot_call_stack(
             if len(stacks[t]) <= d:
                 t += 1
                 continue
-            # a call at depth d lasts while the stack prefix up to d is unchanged
-            prefix = stacks[t][: d + 1]
             u = t + 1
-            while u < n_steps and stacks[u][: d + 1] == prefix:
+            while u < n_steps and len(frames[u]) > d and frames[u][d] == frames[t][d]:
                 u += 1
-            name = prefix[-1]
+            name = stacks[t][d]
             ax.broken_barh([(t, u - t)], (d - 0.4, 0.8), facecolors=colour[name], edgecolors="white")
             if u - t >= max(2, n_steps // 40):
                 ax.text((t + u) / 2, d, name, ha="center", va="center", fontsize=7)
             t = u
     for t, a in enumerate(episode.actions):
         if n_steps <= 60:
-            ax.text(t + 0.5, depth - 0.1, str(a), rotation=90, ha="center", va="bottom", fontsize=6)
-    ax.set_ylim(depth + 1.2 if n_steps <= 60 else depth - 0.4, -0.6)
+            ax.text(t + 0.5, depth - 0.45, str(a), rotation=90, ha="center", va="top", fontsize=6)
+    ax.set_ylim(depth + 0.35 if n_steps <= 60 else depth - 0.4, -0.6)
     ax.set_xlim(0, n_steps)
     ax.set_yticks(range(depth))
     ax.set_yticklabels(["root"] + [f"depth {d}" for d in range(1, depth)])
@@ -649,7 +729,7 @@ def plot_task_graph(
     ax: Axes | None = None,
     path: str | os.PathLike[str] | None = None,
 ) -> Figure:
-    """The task graph, root on top, children below their parents, primitives at the bottom.
+    """Draw the task graph: root on top, children below their parents, primitives at the bottom.
 
     Parameters
     ----------
@@ -666,7 +746,9 @@ def plot_task_graph(
 
     G = graph.to_networkx() if hasattr(graph, "to_networkx") else graph
     if not isinstance(G, nx.DiGraph):
-        raise ModelTypeError(f"plot_task_graph needs a TaskGraph or a networkx.DiGraph; got {type(graph).__name__}")
+        raise ModelTypeError(
+            f"plot_task_graph needs a TaskGraph or a networkx.DiGraph; got {type(graph).__name__}"
+        )
     roots = [n for n in G.nodes if G.in_degree(n) == 0]
     depth: dict[Any, int] = {}
     for n in nx.topological_sort(G):  # longest path from a root: parents strictly above children
@@ -682,7 +764,9 @@ def plot_task_graph(
     pos: dict[Any, tuple[float, float]] = {}
     for d, members in layers.items():
         # keep the order of a depth-first walk from the roots, so siblings sit together
-        rank = {n: i for i, n in enumerate(nx.dfs_preorder_nodes(G, source=roots[0]))} if len(roots) == 1 else {}
+        rank = (
+            {n: i for i, n in enumerate(nx.dfs_preorder_nodes(G, source=roots[0]))} if len(roots) == 1 else {}
+        )
         members.sort(key=lambda n: (rank.get(n, len(rank)), str(n)))
         k = len(members)
         for i, n in enumerate(members):
@@ -691,13 +775,27 @@ def plot_task_graph(
     ax = _new_axes(ax, size=(max(5.0, 1.3 * widest), 1.2 + 1.3 * (bottom + 1)))
     for u, v in G.edges:
         (x0, y0), (x1, y1) = pos[u], pos[v]
-        ax.annotate("", xy=(x1, y1 + 0.18), xytext=(x0, y0 - 0.18),
-                    arrowprops={"arrowstyle": "->", "color": "gray", "lw": 1.0, "shrinkA": 0, "shrinkB": 0})
+        ax.annotate(
+            "",
+            xy=(x1, y1 + 0.18),
+            xytext=(x0, y0 - 0.18),
+            arrowprops={"arrowstyle": "->", "color": "gray", "lw": 1.0, "shrinkA": 0, "shrinkB": 0},
+        )
     for n, (x, y) in pos.items():
         primitive = G.out_degree(n) == 0
-        ax.text(x, y, str(n), ha="center", va="center", fontsize=8,
-                bbox={"boxstyle": "round,pad=0.3" if not primitive else "square,pad=0.25",
-                      "fc": "white" if primitive else "lightsteelblue", "ec": "black"})
+        ax.text(
+            x,
+            y,
+            str(n),
+            ha="center",
+            va="center",
+            fontsize=8,
+            bbox={
+                "boxstyle": "round,pad=0.3" if not primitive else "square,pad=0.25",
+                "fc": "white" if primitive else "lightsteelblue",
+                "ec": "black",
+            },
+        )
     ax.set_xlim(-0.05, 1.05)
     ax.set_ylim(-bottom - 0.5, 0.5)
     ax.axis("off")
@@ -749,10 +847,168 @@ def plot_subtask_values(
     axes = np.atleast_1d(fig.subplots(nrows, ncols)).ravel()
     wall_set = grid_walls(walls, row=row, col=col) if isinstance(walls, TabularMDP) else walls
     for ax, (name, (space, values)) in zip(axes, panels.items(), strict=False):
-        plot_values(space, values, fixed=(fixed or {}).get(name), reduce=reduce, row=row, col=col,
-                    walls=wall_set if wall_set is not None else set(), labels=labels, title=name, ax=ax)
+        plot_values(
+            space,
+            values,
+            fixed=(fixed or {}).get(name),
+            reduce=reduce,
+            row=row,
+            col=col,
+            walls=wall_set if wall_set is not None else set(),
+            labels=labels,
+            title=name,
+            ax=ax,
+        )
     for ax in axes[n:]:
         ax.axis("off")
     if path is not None:
         fig.savefig(os.fspath(path), format="png")
     return fig
+
+
+# ---- hierarchical solutions -------------------------------------------------------------------------
+def _contexts(solution: Any) -> tuple[FactoredSpace, list[tuple[tuple[str, ...], Any, FactoredSpace]]]:
+    """(full space, [(path, subtask solution, abstract space)]) of a solve_hierarchy result or a saved one."""
+    from hmdp.abstraction._projection import Projection
+
+    sols = getattr(solution, "solutions", None)
+    if not isinstance(sols, Mapping) or not sols:
+        raise ModelTypeError(
+            "expected a hierarchical solution (solve_hierarchy or load_solution); "
+            f"got {type(solution).__name__}"
+        )
+    full: Any = getattr(solution, "space", None)
+    out: list[tuple[tuple[str, ...], Any, FactoredSpace]] = []
+    for path, sol in sols.items():
+        proj = getattr(sol, "projection", None)
+        if proj is None:
+            if not isinstance(full, FactoredSpace):
+                raise ModelTypeError("a saved solution needs its .space")
+            proj = Projection(full, list(sol.abstraction))
+        full = proj.full
+        out.append((tuple(path), sol, proj.space))
+    return full, out
+
+
+def _pick(contexts: list[tuple[tuple[str, ...], Any, FactoredSpace]], key: str | tuple[str, ...]) -> Any:
+    for path, sol, space in contexts:
+        if path == key or (isinstance(key, str) and path[-1] == key):
+            return path, sol, space
+    raise ModelError(
+        f"no subtask solution for {key!r}; contexts: {', '.join(' > '.join(p) for p, _, _ in contexts)}"
+    )
+
+
+def solution_panels(
+    solution: Any, subtasks: Sequence[str | tuple[str, ...]] | None = None
+) -> dict[str, tuple[FactoredSpace, np.ndarray]]:
+    """Per-subtask values over each subtask's abstract space, for :func:`plot_subtask_values`.
+
+    Parameters
+    ----------
+    solution : HierarchySolution or SavedSolution
+        A :func:`~hmdp.solvers.solve_hierarchy` result or a :func:`~hmdp.io.load_solution` one.
+    subtasks : sequence of names or paths, optional
+        Which subtasks (a name picks its first calling context); all contexts by default.
+
+    Returns
+    -------
+    dict name -> (abstract space, values (n_abstract,) with NaN on inactive states)
+    """
+    _, contexts = _contexts(solution)
+    chosen = contexts if subtasks is None else [_pick(contexts, k) for k in subtasks]
+    out: dict[str, tuple[FactoredSpace, np.ndarray]] = {}
+    for path, sol, space in chosen:
+        vals = np.full(space.size, np.nan)
+        vals[np.asarray(sol.states, dtype=np.int64)] = np.asarray(sol.values, dtype=np.float64)
+        label = path[-1] if sum(1 for p, _, _ in chosen if p[-1] == path[-1]) == 1 else " > ".join(path)
+        out[label] = (space, vals)
+    return out
+
+
+def plot_solution(
+    solution: Any,
+    *,
+    subtasks: Sequence[str | tuple[str, ...]] | None = None,
+    fixed: Mapping[str, Mapping[str, Hashable]] | None = None,
+    walls: TabularMDP | set[tuple[tuple[int, int], tuple[int, int]]] | None = None,
+    labels: Mapping[tuple[int, int], str] | None = None,
+    reduce: str = "max",
+    ncols: int = 4,
+    path: str | os.PathLike[str] | None = None,
+) -> Figure:
+    """One value map per subtask of a hierarchical solution (each over its abstract states).
+
+    Parameters
+    ----------
+    solution : HierarchySolution or SavedSolution
+    subtasks : sequence of names or paths, optional
+        Which panels; every calling context by default.
+    fixed : dict panel name -> dict, optional
+        Slices of the kept variables other than row and col (Get keeps ``passenger``);
+        otherwise ``reduce`` combines them.
+    walls, labels, reduce, ncols, path
+        As for :func:`plot_subtask_values`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    panels = solution_panels(solution, subtasks)
+    return plot_subtask_values(
+        panels, fixed=fixed, walls=walls, labels=labels, reduce=reduce, ncols=ncols, path=path
+    )
+
+
+def plot_subtask_policy(
+    solution: Any,
+    subtask: str | tuple[str, ...],
+    *,
+    fixed: Mapping[str, Hashable] | None = None,
+    show_values: bool = True,
+    walls: TabularMDP | set[tuple[tuple[int, int], tuple[int, int]]] | None = None,
+    labels: Mapping[tuple[int, int], str] | None = None,
+    directions: Mapping[str, tuple[int, int]] | None = None,
+    ax: Axes | None = None,
+    path: str | os.PathLike[str] | None = None,
+) -> Figure:
+    """Draw a subtask's policy over its abstract states: moves as arrows, other children as text.
+
+    Parameters
+    ----------
+    solution : HierarchySolution or SavedSolution
+    subtask : str or path
+        The subtask (a name picks its first calling context), e.g. ``"Nav(R)"``.
+    fixed : dict, optional
+        Values of kept variables other than row and col.
+    show_values : bool
+        Draw the subtask's values underneath.
+    walls, labels, directions, ax, path
+        As for :func:`plot_policy`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    _, contexts = _contexts(solution)
+    p, sol, space = _pick(contexts, subtask)
+    states = np.asarray(sol.states, dtype=np.int64)
+    pol = np.full(space.size, -1, dtype=np.int64)
+    pol[states] = np.asarray(sol.policy, dtype=np.int64)
+    vals = None
+    if show_values:
+        vals = np.full(space.size, np.nan)
+        vals[states] = np.asarray(sol.values, dtype=np.float64)
+    return plot_policy(
+        space,
+        pol,
+        actions=list(sol.children),
+        fixed=fixed,
+        values=vals,
+        directions=directions,
+        walls=walls if walls is not None else set(),
+        labels=labels,
+        title=f"{' > '.join(p)}: policy",
+        ax=ax,
+        path=path,
+    )

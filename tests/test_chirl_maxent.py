@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from hmdp import SMDP, TabularMDP
 from chirl import demo_statistics, maxent_step
 from chirl.metrics import nll as nll_metric
+from hmdp import SMDP, TabularMDP
 
 
 def random_mdp(rng, S=12, A=3, gamma=0.9, n_term=2, k=3):
@@ -33,7 +33,9 @@ def random_smdp_with_macros(rng, S=10, A_prim=2, A_macro=2, gamma=0.9):
             succ = rng.choice(S, size=3, replace=False)
             W[s * A + a, succ] = gamma * rng.dirichlet(np.ones(3))
         for a in range(A_macro):
-            exits = rng.choice(np.arange(2, S), size=2, replace=False)  # a macro returns to non-terminal states
+            exits = rng.choice(
+                np.arange(2, S), size=2, replace=False
+            )  # a macro returns to non-terminal states
             W[s * A + A_prim + a, exits] = rng.uniform(0.2, 0.45, size=2)  # E[gamma^N 1{exit = s'}]
     avail = np.ones((S, A), dtype=bool)
     avail[3, 0] = False  # an unavailable primitive

@@ -143,7 +143,7 @@ def test_reset_from_given_state_and_render() -> None:
     mdp = _chain(4)
     env = make_env(mdp, render_mode="ansi")
     assert env.render() == "(not reset)\n"
-    obs, info = env.reset(options={"state": 2})
+    obs, _ = env.reset(options={"state": 2})
     assert obs == 2 and env.state == mdp.space.state(2)
     env.step("left")
     assert env.render() == "State(state=1)  (left)\n"
@@ -155,7 +155,7 @@ def test_bad_actions_raise() -> None:
         env.step(0)
     env.reset(seed=0)
     env.step(1)  # to state 1, where 'jump' is unavailable
-    with pytest.raises(ModelError, match="'jump' is not available in state 1.*available: left, right"):
+    with pytest.raises(ModelError, match=r"'jump' is not available in state 1.*available: left, right"):
         env.step(2)
     with pytest.raises(ModelError, match="out of range"):
         env.step(5)

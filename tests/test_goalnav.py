@@ -28,7 +28,6 @@ def ref_goalnav(desc: list[str], slip: float, gamma: float) -> TabularMDP:
             ch = desc[1 + r][2 * c + 1]
             if ch.strip():
                 locs[ch] = (r, c)
-    names = ["R", "G", "Y", "B"]
     space = goalnav.space(n, 4)
 
     def go(r, c, m):
@@ -40,8 +39,12 @@ def ref_goalnav(desc: list[str], slip: float, gamma: float) -> TabularMDP:
             return (r, c + 1) if desc[1 + r][2 * c + 2] == ":" else (r, c)
         return (r, c - 1) if desc[1 + r][2 * c] == ":" else (r, c)
 
-    side = {"south": ("east", "west"), "north": ("east", "west"), "east": ("north", "south"),
-            "west": ("north", "south")}
+    side = {
+        "south": ("east", "west"),
+        "north": ("east", "west"),
+        "east": ("north", "south"),
+        "west": ("north", "south"),
+    }
 
     def step(s, a):
         goal = locs[s.destination]
@@ -53,8 +56,9 @@ def ref_goalnav(desc: list[str], slip: float, gamma: float) -> TabularMDP:
         for p, cell in outs:
             yield p, (*cell, s.destination), 5.0 if cell == goal else 0.0
 
-    return TabularMDP.from_step(space, list(goalnav.ACTIONS), step, gamma,
-                                terminal=lambda s: (s.row, s.col) == locs[s.destination])
+    return TabularMDP.from_step(
+        space, list(goalnav.ACTIONS), step, gamma, terminal=lambda s: (s.row, s.col) == locs[s.destination]
+    )
 
 
 @pytest.mark.parametrize(("n", "slip"), [(5, 0.2), (5, 0.0), (5, 0.5), (8, 0.2)])
@@ -76,7 +80,7 @@ def test_paper_setting_numbers():
     assert m.n_states == 100 and m.n_actions == 4 and m.gamma == 0.95
     assert d.landmarks == {"R": (0, 0), "G": (0, 4), "Y": (4, 0), "B": (4, 3)}
     assert int(m.terminal.sum()) == 4
-    # from (1, 0) heading for R: north succeeds w.p. 0.8 (+5 on arrival); east/west slips: east open, west wall
+    # from (1, 0) heading for R: north succeeds w.p. 0.8 (+5 on arrival); slips east (open) or west (edge)
     s = m.space.index((1, 0, "R"))
     idx, p = m.successors(s, m.action_index("north"))
     got = {m.space.state(i)[:2]: q for i, q in zip(idx.tolist(), p.tolist(), strict=True)}
@@ -110,8 +114,10 @@ def test_views_are_the_blocks_of_the_flat_model():
         np.testing.assert_array_equal(v.features, np.eye(25))
         np.testing.assert_allclose(m.initial, np.where(m.terminal, 0.0, 1 / 24))
     # the destination never changes
-    assert np.allclose(T.sum(axis=(4, 5))[:, :, np.arange(4), :, np.arange(4)].transpose(1, 2, 0, 3)[
-        ~flat.terminal.reshape(5, 5, 4)], 1.0)
+    moved = T.sum(axis=(4, 5))  # [row, col, dest, action, dest']
+    live = ~flat.terminal.reshape(5, 5, 4)
+    expect = np.eye(4)[np.nonzero(live)[2]][:, None, :]  # [live, 1, dest']
+    np.testing.assert_allclose(moved[live], np.broadcast_to(expect, moved[live].shape), atol=1e-15)
 
 
 def d_loc(name):

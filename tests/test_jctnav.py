@@ -197,7 +197,7 @@ def test_features_are_one_hot_blocks(dom: jctnav.JctNavDomain) -> None:
     F = dom.features
     assert F.shape == (N * N, 36) and F.dtype == np.float64
     assert len(dom.feature_names) == 36
-    assert dom.feature_names[:9] == tuple(f"lane={k}" for k in range(8)) + ("lane=none",)
+    assert dom.feature_names[:9] == (*(f"lane={k}" for k in range(8)), "lane=none")
     assert set(np.unique(F)) == {0.0, 1.0}
     assert (F[:, :9].sum(axis=1) == 1).all()
     for j in range(9):
@@ -219,11 +219,8 @@ def test_window_by_hand(fixed: jctnav.JctNavDomain) -> None:
     # south arm next to the divider (col 16) on its east side
     assert window(25, 17) == ["divider", "on_road", "on_road"] * 3
     # west-arm exit cell in the north edge lane: top row off-road, left column off the grid
-    assert window(10, 0) == ["off_road", "off_road", "off_road", "off_road", "on_road", "on_road"] + [
-        "off_road",
-        "on_road",
-        "on_road",
-    ]
+    off, on = "off_road", "on_road"
+    assert window(10, 0) == [off, off, off, off, on, on, off, on, on]
     # the entry road continues below the bottom edge; off-road below the other bottom cells
     assert window(N - 1, 18) == ["on_road"] * 9
     assert window(N - 1, 2) == ["off_road"] * 9

@@ -1,4 +1,4 @@
-"""TabularMDP: the construction paths agree, gymnasium's toy-text models entry by entry, persistence, errors."""
+"""TabularMDP: construction paths agree, gymnasium toy-text models entry by entry, persistence, errors."""
 
 from __future__ import annotations
 
@@ -12,9 +12,8 @@ from hypothesis import strategies as st
 
 from hmdp import SMDP, FactoredSpace, ModelError, ModelTypeError, SpaceError, TabularMDP
 
-
-# ---- a small hand-made model, built four ways ----------------------------------------------------
-# states (x, y) with x in 0..2, y in {"lo", "hi"}; (2, "hi") is terminal; action "jump" is unavailable at x = 0
+# ---- a small hand-made model, built four ways ---------------------------------------------
+# states (x, y), x in 0..2, y in {"lo", "hi"}; (2, "hi") is terminal; "jump" is unavailable at x = 0
 SPACE = FactoredSpace([("x", 3), ("y", ["lo", "hi"])])
 ACTIONS = ["stay", "right", "jump"]
 
@@ -57,16 +56,33 @@ def small_dense():
 
 
 def test_from_step_arrays_table_agree():
-    m1 = TabularMDP.from_step(SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available)
+    m1 = TabularMDP.from_step(
+        SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available
+    )
     P, R, term, avail = small_dense()
     m2 = TabularMDP.from_arrays(P, R, 0.9, term, available=avail, space=SPACE, actions=ACTIONS)
-    m3 = TabularMDP.from_arrays([sp.csr_matrix(P[a]) for a in range(3)], R, 0.9, term, available=avail,
-                                space=SPACE, actions=ACTIONS)
-    rows = [(SPACE.index(s), a, SPACE.index(n) if not isinstance(n, int) else n, p, r)
-            for s in SPACE for a, name in enumerate(ACTIONS) for p, n, r in small_step(s, name)]
+    m3 = TabularMDP.from_arrays(
+        [sp.csr_matrix(P[a]) for a in range(3)], R, 0.9, term, available=avail, space=SPACE, actions=ACTIONS
+    )
+    rows = [
+        (SPACE.index(s), a, SPACE.index(n) if not isinstance(n, int) else n, p, r)
+        for s in SPACE
+        for a, name in enumerate(ACTIONS)
+        for p, n, r in small_step(s, name)
+    ]
     cols = [np.array(c) for c in zip(*rows, strict=True)]
-    m4 = TabularMDP.from_table(SPACE, ACTIONS, state=cols[0], action=cols[1], next_state=cols[2],
-                               probability=cols[3], reward=cols[4], gamma=0.9, terminal=term, available=avail)
+    m4 = TabularMDP.from_table(
+        SPACE,
+        ACTIONS,
+        state=cols[0],
+        action=cols[1],
+        next_state=cols[2],
+        probability=cols[3],
+        reward=cols[4],
+        gamma=0.9,
+        terminal=term,
+        available=avail,
+    )
     for m in (m2, m3, m4):
         assert abs(m.transitions - m1.transitions).max() < 1e-15
         np.testing.assert_allclose(m.rewards, m1.rewards, atol=1e-15)
@@ -82,7 +98,10 @@ def test_from_step_arrays_table_agree():
     # the merged duplicate successor
     j = SPACE.index((1, "lo"))
     idx, p = m1.successors(j, 2)
-    assert dict(zip(idx.tolist(), p.tolist(), strict=True)) == {SPACE.index((0, "lo")): 0.5, SPACE.index((1, "hi")): 0.5}
+    assert dict(zip(idx.tolist(), p.tolist(), strict=True)) == {
+        SPACE.index((0, "lo")): 0.5,
+        SPACE.index((1, "hi")): 0.5,
+    }
     assert m1.rewards[j, 2] == pytest.approx(0.5 * 2.0 + 0.25 * 1.0)
     # default initial: uniform over non-terminal states
     np.testing.assert_allclose(m1.initial, np.where(term, 0, 1 / 5))
@@ -90,7 +109,7 @@ def test_from_step_arrays_table_agree():
 
 
 def test_reward_forms_in_from_arrays():
-    P, R, term, _ = small_dense()
+    P, _, _, _ = small_dense()
     state_r = np.arange(6.0)
     m = TabularMDP.from_arrays(P, state_r, 0.9)
     np.testing.assert_array_equal(m.rewards, np.repeat(state_r[:, None], 3, axis=1))
@@ -119,7 +138,9 @@ def test_caller_matrix_is_not_modified():
 
 
 def test_to_smdp_is_the_weight_form():
-    m = TabularMDP.from_step(SPACE, ACTIONS, small_step, 0.8, terminal=small_terminal, available=small_available)
+    m = TabularMDP.from_step(
+        SPACE, ACTIONS, small_step, 0.8, terminal=small_terminal, available=small_available
+    )
     w = m.to_smdp()
     assert isinstance(w, SMDP) and w is m.to_smdp()
     assert w.indptr.dtype == np.int64 and w.indices.dtype == np.int32
@@ -129,7 +150,9 @@ def test_to_smdp_is_the_weight_form():
 
 
 def test_replace_and_indices():
-    m = TabularMDP.from_step(SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available)
+    m = TabularMDP.from_step(
+        SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available
+    )
     m2 = m.replace(rewards=np.ones(6), gamma=0.5)
     assert m2.gamma == 0.5 and m2.rewards[0, 0] == 1.0 and m2.rewards[0, 2] == 0.0  # unavailable: zeroed
     assert m.gamma == 0.9
@@ -159,7 +182,9 @@ def assert_same(a: TabularMDP, b: TabularMDP) -> None:
 
 
 def test_pickle_round_trip():
-    m = TabularMDP.from_step(SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available)
+    m = TabularMDP.from_step(
+        SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available
+    )
     m.to_smdp()
     m2 = pickle.loads(pickle.dumps(m))
     assert_same(m, m2)
@@ -175,15 +200,16 @@ def test_npz_round_trip(tmp_path):
     assert_same(m, TabularMDP.load(path))
     m.save(tmp_path / "bare")  # numpy adds .npz
     assert_same(m, TabularMDP.load(tmp_path / "bare"))
-    small = TabularMDP.from_step(SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal,
-                                 available=small_available)
+    small = TabularMDP.from_step(
+        SPACE, ACTIONS, small_step, 0.9, terminal=small_terminal, available=small_available
+    )
     small.save(str(tmp_path / "small.npz"))
     assert_same(small, TabularMDP.load(str(tmp_path / "small.npz")))
     # no pickle inside: loading with allow_pickle=False works and the file holds plain arrays
     with np.load(path, allow_pickle=False) as z:
         assert set(z.files) >= {"header", "indptr", "indices", "data", "rewards", "terminal", "initial"}
     np.savez(tmp_path / "other.npz", header=np.array('{"format": "x"}'))
-    with pytest.raises(ModelError, match="is not an hmdp.TabularMDP file"):
+    with pytest.raises(ModelError, match=r"is not an hmdp\.TabularMDP file"):
         TabularMDP.load(tmp_path / "other.npz")
 
 
@@ -266,8 +292,11 @@ def two_state(P=None, R=None, gamma=0.9, **kw):
 
 def test_non_stochastic_row():
     P = np.array([[[0.5, 0.4], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])
-    with pytest.raises(ModelError, match=r"state 0 State\(x='a', y=0\), action 'a0': transition probabilities "
-                                         r"sum to 0.9, expected 1 \(1 such state-action pairs\)"):
+    with pytest.raises(
+        ModelError,
+        match=r"state 0 State\(x='a', y=0\), action 'a0': transition probabilities "
+        r"sum to 0.9, expected 1 \(1 such state-action pairs\)",
+    ):
         two_state(P)
     P = np.zeros((2, 2, 2))  # an available pair with no successor at all
     with pytest.raises(ModelError, match="sum to 0, expected 1"):
@@ -277,8 +306,11 @@ def test_non_stochastic_row():
 @pytest.mark.parametrize("bad", [-0.5, float("nan"), float("inf")])
 def test_bad_probability(bad):
     P = np.array([[[0.5, 0.5], [0.0, 1.0]], [[1.0, 0.0], [1.0 - bad if bad == -0.5 else 0.0, bad]]])
-    with pytest.raises(ModelError, match=rf"state 1 State\(x='b', y=0\), action 'a1': transition probability "
-                                         rf"to state 1 is {bad!r}"):
+    with pytest.raises(
+        ModelError,
+        match=rf"state 1 State\(x='b', y=0\), action 'a1': transition probability "
+        rf"to state 1 is {bad!r}",
+    ):
         two_state(P)
 
 
@@ -291,9 +323,19 @@ def test_bad_reward(bad):
 
 
 def test_bad_reward_in_from_table_and_from_step():
-    with pytest.raises(ModelError, match=r"from_table: reward of state 0 State\(x=0, y='lo'\), action 'stay' is nan"):
-        TabularMDP.from_table(SPACE, ACTIONS, state=[0], action=[0], next_state=[0], probability=[1.0],
-                              reward=[float("nan")], gamma=0.9)
+    with pytest.raises(
+        ModelError, match=r"from_table: reward of state 0 State\(x=0, y='lo'\), action 'stay' is nan"
+    ):
+        TabularMDP.from_table(
+            SPACE,
+            ACTIONS,
+            state=[0],
+            action=[0],
+            next_state=[0],
+            probability=[1.0],
+            reward=[float("nan")],
+            gamma=0.9,
+        )
 
     def step(s, a):
         yield 1.0, s, float("inf")
@@ -316,12 +358,17 @@ def test_gamma_type():
 
 
 def test_gamma_one_needs_proper_termination():
-    with pytest.raises(ModelError, match=r"gamma = 1 needs terminal states \(proper termination\); this MDP has none"):
+    with pytest.raises(
+        ModelError, match=r"gamma = 1 needs terminal states \(proper termination\); this MDP has none"
+    ):
         two_state(gamma=1.0)
     # state 'b' loops on itself under every action and cannot reach the terminal state 'a'
     P = np.array([[[1.0, 0.0], [0.0, 1.0]], [[1.0, 0.0], [0.0, 1.0]]])
-    with pytest.raises(ModelError, match=r"gamma = 1 needs proper termination, but state 1 State\(x='b', y=0\) "
-                                         r"cannot reach a terminal state under any policy \(1 such states\)"):
+    with pytest.raises(
+        ModelError,
+        match=r"gamma = 1 needs proper termination, but state 1 State\(x='b', y=0\) "
+        r"cannot reach a terminal state under any policy \(1 such states\)",
+    ):
         two_state(P, gamma=1.0, terminal=np.array([True, False]))
     # one action reaching the terminal state is enough
     P[1, 1] = [1.0, 0.0]
@@ -329,7 +376,9 @@ def test_gamma_one_needs_proper_termination():
 
 
 def test_state_with_no_available_action():
-    with pytest.raises(ModelError, match=r"state 1 State\(x='b', y=0\) is not terminal and has no available action"):
+    with pytest.raises(
+        ModelError, match=r"state 1 State\(x='b', y=0\) is not terminal and has no available action"
+    ):
         two_state(available=np.array([[True, True], [False, False]]))
     # terminal states need no action
     m = two_state(available=np.array([[True, True], [False, False]]), terminal=np.array([False, True]))
@@ -368,7 +417,9 @@ def test_shape_and_kind_errors():
         TabularMDP.from_arrays(P, R, 0.9, actions=["a", "a", "b"])
     with pytest.raises(ModelError, match="space has 4 states but rewards have 6 rows"):
         TabularMDP.from_arrays(P, R, 0.9, space=FactoredSpace([("z", 4)]))
-    with pytest.raises(ModelError, match=r"transitions must have shape \(S\*A, S\) = \(18, 6\); got \(6, 6\)"):
+    with pytest.raises(
+        ModelError, match=r"transitions must have shape \(S\*A, S\) = \(18, 6\); got \(6, 6\)"
+    ):
         TabularMDP(sp.csr_matrix(P[0]), R, 0.9)
     with pytest.raises(ModelError, match=r"rewards must have shape \(S, A\); got shape \(6,\)"):
         TabularMDP(sp.csr_matrix((18, 6)), R[:, 0], 0.9)
@@ -388,7 +439,9 @@ def test_initial_errors():
 
 
 def test_from_table_errors():
-    kw = dict(state=[0, 0], action=[0, 0], next_state=[1, 0], probability=[0.5, 0.5], reward=[0.0, 0.0], gamma=0.9)
+    kw = dict(
+        state=[0, 0], action=[0, 0], next_state=[1, 0], probability=[0.5, 0.5], reward=[0.0, 0.0], gamma=0.9
+    )
     with pytest.raises(ModelError, match=r"from_table: next_state\[1\] = 6 out of range \[0, 6\)"):
         TabularMDP.from_table(SPACE, ACTIONS, **{**kw, "next_state": [1, 6]})
     with pytest.raises(ModelError, match=r"from_table: action\[0\] = 3 out of range \[0, 3\)"):
@@ -398,8 +451,11 @@ def test_from_table_errors():
     with pytest.raises(ModelError, match="from_table: probability has 1 entries, state has 2"):
         TabularMDP.from_table(SPACE, ACTIONS, **{**kw, "probability": [1.0]})
     # the rows not given are empty: not stochastic
-    with pytest.raises(ModelError, match=r"state 0 State\(x=0, y='lo'\), action 'right': transition "
-                                         r"probabilities sum to 0"):
+    with pytest.raises(
+        ModelError,
+        match=r"state 0 State\(x=0, y='lo'\), action 'right': transition "
+        r"probabilities sum to 0",
+    ):
         TabularMDP.from_table(SPACE, ACTIONS, **kw)
 
 
@@ -407,8 +463,11 @@ def test_from_step_errors():
     def bad_item(s, a):
         yield 1.0, s
 
-    with pytest.raises(ModelTypeError, match=r"step\(State\(x=0, y='lo'\), 'stay'\) must yield "
-                                             r"\(probability, next_state, reward\); got \(1.0, State"):
+    with pytest.raises(
+        ModelTypeError,
+        match=r"step\(State\(x=0, y='lo'\), 'stay'\) must yield "
+        r"\(probability, next_state, reward\); got \(1.0, State",
+    ):
         TabularMDP.from_step(SPACE, ACTIONS, bad_item, 0.9)
 
     def out_of_range(s, a):
@@ -422,7 +481,9 @@ def test_from_step_errors():
 
     with pytest.raises(SpaceError, match=r"variable 'y': unknown value 'mid'; known: 'lo', 'hi'"):
         TabularMDP.from_step(SPACE, ACTIONS, unknown_value, 0.9)
-    with pytest.raises(ModelTypeError, match=r"terminal\(State\(x=0, y='lo'\)\) must return a bool; got 'no'"):
+    with pytest.raises(
+        ModelTypeError, match=r"terminal\(State\(x=0, y='lo'\)\) must return a bool; got 'no'"
+    ):
         TabularMDP.from_step(SPACE, ACTIONS, small_step, 0.9, terminal=lambda s: "no")
     with pytest.raises(ModelTypeError, match="space must be a FactoredSpace"):
         TabularMDP.from_step(6, ACTIONS, small_step, 0.9)
@@ -452,9 +513,17 @@ def test_random_from_arrays_equals_from_table(case):
     A, S, _ = P.shape
     m1 = TabularMDP.from_arrays(P, R, 0.9, term)
     a, s, s2 = np.nonzero(P)
-    m2 = TabularMDP.from_table(FactoredSpace([("state", S)]), [f"a{i}" for i in range(A)], state=s, action=a,
-                               next_state=s2, probability=P[a, s, s2], reward=R[s, a],
-                               gamma=0.9, terminal=term)
+    m2 = TabularMDP.from_table(
+        FactoredSpace([("state", S)]),
+        [f"a{i}" for i in range(A)],
+        state=s,
+        action=a,
+        next_state=s2,
+        probability=P[a, s, s2],
+        reward=R[s, a],
+        gamma=0.9,
+        terminal=term,
+    )
     np.testing.assert_allclose(m1.transitions.toarray(), m2.transitions.toarray(), atol=1e-15)
     np.testing.assert_allclose(m1.rewards, m2.rewards, atol=1e-12)
     dense = m1.transitions.toarray().reshape(S, A, S)

@@ -63,7 +63,7 @@ def test_value_grid_errors(taxi) -> None:
         plotting.value_grid(mdp, V[:10])
     with pytest.raises(ModelError, match="reduce must be"):
         plotting.value_grid(mdp, V, reduce="median")
-    with pytest.raises(ModelError, match="no variable 'x'.*row= and col="):
+    with pytest.raises(ModelError, match=r"no variable 'x'.*row= and col="):
         plotting.value_grid(mdp, V, row="x")
     with pytest.raises(ModelError, match="unknown value 'Z'"):
         plotting.value_grid(mdp, V, fixed={"passenger": "Z"})
@@ -144,7 +144,9 @@ def test_abstract_space_policy_with_children_names(taxi, tmp_path) -> None:
     children = ["north", "south", "east", "west"]
     policy = np.array([1 if r < 4 else 3 for r in range(5) for c in range(5)])  # south, then west
     policy[0] = -1  # the target cell: no choice
-    fig = plotting.plot_policy(nav, policy, actions=children, walls=mdp, labels=LABELS, path=tmp_path / "nav.png")
+    fig = plotting.plot_policy(
+        nav, policy, actions=children, walls=mdp, labels=LABELS, path=tmp_path / "nav.png"
+    )
     q = fig.axes[0].collections[-1]
     assert len(q.U) == 24
     assert len(fig.axes[0].lines) == 6  # walls read off the flat model
@@ -154,8 +156,18 @@ def test_plot_task_graph_from_networkx(tmp_path) -> None:
     import networkx as nx
 
     G = nx.DiGraph()
-    G.add_edges_from([("Root", "Get"), ("Root", "Put"), ("Get", "pickup"), ("Get", "Nav(R)"), ("Put", "Nav(R)"),
-                      ("Put", "dropoff"), ("Nav(R)", "north"), ("Nav(R)", "south")])
+    G.add_edges_from(
+        [
+            ("Root", "Get"),
+            ("Root", "Put"),
+            ("Get", "pickup"),
+            ("Get", "Nav(R)"),
+            ("Put", "Nav(R)"),
+            ("Put", "dropoff"),
+            ("Nav(R)", "north"),
+            ("Nav(R)", "south"),
+        ]
+    )
     fig = plotting.plot_task_graph(G, path=tmp_path / "graph.png")
     _png_size(tmp_path / "graph.png")
     pos = {t.get_text(): t.get_position() for t in fig.axes[0].texts if t.get_text()}  # arrows are empty

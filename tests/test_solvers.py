@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, find, given, settings
 from hypothesis import strategies as st
 
 from hmdp import SMDP, ConvergenceError, ConvergenceWarning, ModelError, ModelTypeError, TabularMDP
@@ -32,6 +32,11 @@ any_model = st.one_of(mdps(), smdps())
 
 def _scale(v: np.ndarray) -> float:
     return 1.0 + float(np.abs(v).max())
+
+
+def _example(strategy):
+    """One deterministic draw of a strategy (hypothesis' ``find`` with a fixed database-free search)."""
+    return find(strategy, lambda m: m.n_states >= 3, settings=settings(database=None, derandomize=True))
 
 
 def _random_mdp(S: int, A: int = 3, k: int = 3, gamma: float = 0.9, seed: int = 0) -> TabularMDP:
@@ -75,7 +80,7 @@ def test_value_iteration_gamma_one_proper(model, method):
 
 
 def test_value_iteration_tol_zero_runs_exact_sweeps():
-    model = mdps(terminal=True, unavailable=True, gamma=0.9, min_states=4).example()
+    model = _example(mdps(terminal=True, unavailable=True, gamma=0.9, min_states=4))
     d = ref.dense(model)
     v = np.where(d.terminal, d.tv, 0.0)
     for _ in range(7):
@@ -172,11 +177,11 @@ def test_policy_iteration_exact_and_modified(model):
 
 
 def test_policy_iteration_policy0_and_improper_start():
-    model = proper_mdps().example()
+    model = _example(proper_mdps())
     res = policy_iteration(model, policy0=value_iteration(model).policy)
     assert res.converged and res.iterations == 1
     # a self-loop that never terminates is refused at gamma = 1
-    T = sp.csr_matrix(np.array([[0.0, 1.0], [0.0, 1.0], [1.0, 0.0], [1.0, 0.0]]))  # S=2, A=2
+    T = sp.csr_matrix(np.array([[0.0, 1.0], [0.0, 1.0], [1.0, 0.0], [0.0, 1.0]]))  # S=2, A=2
     m = TabularMDP(T, -np.ones((2, 2)), 1.0, terminal=np.array([True, False]))
     with pytest.raises(ModelError, match="never terminates from state 1"):
         policy_iteration(m, policy0=np.array([0, 1]))
@@ -243,7 +248,7 @@ def test_soft_finite_horizon_matches_imitation_recursion(model, horizon, data):
 
 
 def test_soft_finite_horizon_terminal_states_hold_value():
-    model = mdps(terminal=True, min_states=3).example()
+    model = _example(mdps(terminal=True, min_states=3))
     r = np.arange(model.n_states, dtype=float)
     res = soft_value_iteration(model, rewards=r, horizon=4)
     term = model.terminal
@@ -272,7 +277,7 @@ def test_occupancy_counts_terminal_arrivals_once():
 
 
 def test_occupancy_gamma_one_proper():
-    model = proper_mdps().example()
+    model = _example(proper_mdps())
     pol = value_iteration(model).policy
     start = np.random.default_rng(0).normal(size=model.n_states)
     expect = ref.occupancy(model, pol, start)
@@ -395,7 +400,7 @@ def test_bad_occupancy_arguments(small):
     with pytest.raises(ModelError, match=r"finite-horizon policy must have shape \(H, 3, 2\)"):
         occupancy(small, np.ones((2, 3, 3)) / 3, np.ones(3))
     bad = np.full((2, 3, 2), 0.5)
-    bad[1, 1] = [0.5, 0.5]
+    bad[0, 1] = [1.0, 0.0]
     with pytest.raises(ModelError, match="policy at step 1: policy puts probability 0.5 on action 1 in state 1"):
         occupancy(small, bad, np.ones(3))
     with pytest.raises(ModelError, match="method must be one of 'exact', 'iterative'; got 'lu'"):

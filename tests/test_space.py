@@ -13,7 +13,12 @@ from hypothesis import strategies as st
 
 from hmdp import FactoredSpace, ModelTypeError, SpaceError, State, Variable
 
-TAXI_VARS = [("row", 5), ("col", 5), ("passenger", ["R", "G", "Y", "B", "taxi"]), ("destination", ["R", "G", "Y", "B"])]
+TAXI_VARS = [
+    ("row", 5),
+    ("col", 5),
+    ("passenger", ["R", "G", "Y", "B", "taxi"]),
+    ("destination", ["R", "G", "Y", "B"]),
+]
 
 
 @pytest.fixture
@@ -119,7 +124,9 @@ def test_spec_round_trip(taxi_space):
 
 # ---- errors ----------------------------------------------------------------------------------------
 def test_unknown_value_messages(taxi_space):
-    with pytest.raises(SpaceError, match=r"variable 'passenger': unknown value 'X'; known: 'R', 'G', 'Y', 'B', 'taxi'"):
+    with pytest.raises(
+        SpaceError, match=r"variable 'passenger': unknown value 'X'; known: 'R', 'G', 'Y', 'B', 'taxi'"
+    ):
         taxi_space.index((0, 0, "X", "R"))
     with pytest.raises(SpaceError, match=r"variable 'row': unknown value 5; known: 0, 1, 2, 3, 4"):
         taxi_space.make(5, 0, "R", "G")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import pickle
 import time
 
 import numpy as np
@@ -57,8 +59,12 @@ def ref_model(n: int, k: int, slip: float, fickle: bool, gamma: float, f: float 
     space = taxi.space(n, k, fickle)
     names = space.variable("destination").values
     delta = {"south": (1, 0), "north": (-1, 0), "east": (0, 1), "west": (0, -1)}
-    lateral = {"south": ("east", "west"), "north": ("west", "east"), "east": ("north", "south"),
-               "west": ("south", "north")}
+    lateral = {
+        "south": ("east", "west"),
+        "north": ("west", "east"),
+        "east": ("north", "south"),
+        "west": ("south", "north"),
+    }
 
     def blocked(r: int, c: int, m: str) -> bool:
         if m == "south":
@@ -107,11 +113,18 @@ def ref_model(n: int, k: int, slip: float, fickle: bool, gamma: float, f: float 
     def terminal(st):
         return st.passenger == st.destination and (st.row, st.col) == locs[names.index(st.destination)]
 
-    init = np.array([
-        st.passenger != "taxi" and st.passenger != st.destination and (not fickle or st.fickle == "pending")
-        for st in space
-    ], dtype=float)
-    return TabularMDP.from_step(space, taxi.ACTIONS, step, gamma, terminal=terminal, initial=init / init.sum())
+    init = np.array(
+        [
+            st.passenger != "taxi"
+            and st.passenger != st.destination
+            and (not fickle or st.fickle == "pending")
+            for st in space
+        ],
+        dtype=float,
+    )
+    return TabularMDP.from_step(
+        space, taxi.ACTIONS, step, gamma, terminal=terminal, initial=init / init.sum()
+    )
 
 
 def assert_same_model(a: TabularMDP, b: TabularMDP, atol: float = 0.0) -> None:
@@ -170,8 +183,9 @@ def test_every_entry_of_gymnasium_P(rainy):
 
 def test_map_and_landmarks_are_gymnasiums():
     u = gym.make("Taxi-v4").unwrapped
-    assert taxi.render_map(5, 4) == [line.decode() for line in u.desc.tobytes().splitlines()] or \
-        taxi.render_map(5, 4) == ["".join(c.decode() for c in row) for row in u.desc]
+    assert taxi.render_map(5, 4) == [
+        line.decode() for line in u.desc.tobytes().splitlines()
+    ] or taxi.render_map(5, 4) == ["".join(c.decode() for c in row) for row in u.desc]
     assert list(taxi.landmarks(5, 4).values()) == u.locs
     assert list(taxi.landmarks(5, 4)) == ["R", "G", "Y", "B"]
     d = taxi.make()
@@ -181,12 +195,16 @@ def test_map_and_landmarks_are_gymnasiums():
 def test_policy_driven_in_gymnasium_gets_our_values():
     """Optimal values of our model equal the mean return of its greedy policy in gymnasium's env."""
     mdp = taxi.make(gamma=0.9).mdp
-    # dense value iteration (independent of hmdp.solvers)
-    P = mdp.transitions.toarray().reshape(500, 6, 500)
+    # plain value iteration with scipy (independent of hmdp.solvers), to 1e-13
+    T = mdp.transitions
     V = np.zeros(500)
-    for _ in range(2000):
-        V = (mdp.rewards + 0.9 * P @ V).max(axis=1)
-    pi = (mdp.rewards + 0.9 * P @ V).argmax(axis=1)
+    for _ in range(5000):
+        new = (mdp.rewards + 0.9 * (T @ V).reshape(500, 6)).max(axis=1)
+        done = np.abs(new - V).max() < 1e-13
+        V = new
+        if done:
+            break
+    pi = (mdp.rewards + 0.9 * (T @ V).reshape(500, 6)).argmax(axis=1)
     env = gym.make("Taxi-v4")
     total = 0.0
     for ep in range(300):
@@ -245,7 +263,7 @@ def test_fickle_equals_gymnasium_step_in_distribution(rainy):
                         assert r2 == r
                         changed_dest = coin and not u.fickle_step
                         w = pc * prob * (1 / 3 if changed_dest else 1.0)
-                        gr, gc, gp, gd = u.decode(s2)
+                        gr, gc, _, _ = u.decode(s2)
                         moved = (gr, gc) != (st.row, st.col)
                         settle = st.fickle == "settled" or (st.passenger == "taxi" and moved)
                         key = 2 * int(s2) + int(settle)
@@ -262,8 +280,9 @@ def test_fickle_with_zero_probability_projects_to_plain_taxi():
     fick = taxi.make(size=6, terminals=5, slip=0.2, fickle=True, fickle_probability=0.0).mdp
     T = fick.transitions.toarray().reshape(plain.n_states, 2, 6, plain.n_states, 2).sum(axis=4)
     for flag in range(2):
-        np.testing.assert_allclose(T[:, flag], plain.transitions.toarray().reshape(plain.n_states, 6, -1),
-                                   atol=1e-15)
+        np.testing.assert_allclose(
+            T[:, flag], plain.transitions.toarray().reshape(plain.n_states, 6, -1), atol=1e-15
+        )
         np.testing.assert_array_equal(fick.rewards.reshape(-1, 2, 6)[:, flag], plain.rewards)
 
 
@@ -314,7 +333,7 @@ def test_vectorized_equals_from_step(n, k, slip, fickle):
 
 def test_domain_features_and_params():
     d = taxi.make(size=6, terminals=5, slip=0.1)
-    assert isinstance(d, Domain) and d.name == "taxi" and d.graph is None
+    assert isinstance(d, Domain) and d.name == "taxi" and d.graph.root.name == "Root"
     assert d.features.shape == (d.mdp.n_states, 4) and d.features.dtype == np.float64
     assert d.feature_names == ("row", "col", "passenger", "destination")
     np.testing.assert_array_equal(d.features, d.mdp.space.decode())
@@ -325,6 +344,17 @@ def test_domain_features_and_params():
     assert f.mdp.space.variable("fickle").values == ("pending", "settled")
     assert np.count_nonzero(f.mdp.initial) == 300
     assert "taxi" in repr(d)
+    assert taxi.make(**d.params).mdp.n_states == d.mdp.n_states
+    assert f.params["fickle_probability"] == 0.3 and "fickle_probability" not in d.params
+
+
+def test_domain_pickles():
+    # the model, features and layout; the task graph's own pickling is tested with hmdp.taskgraph
+    d = dataclasses.replace(taxi.make(size=6, terminals=5, slip=0.2, fickle=True), graph=None)
+    d2 = pickle.loads(pickle.dumps(d))
+    assert (d2.mdp.transitions != d.mdp.transitions).nnz == 0
+    np.testing.assert_array_equal(d2.features, d.features)
+    assert d2.landmarks == d.landmarks and d2.params == d.params and d2.mdp.space == d.mdp.space
 
 
 def test_sizes_and_counts():

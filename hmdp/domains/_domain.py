@@ -54,7 +54,9 @@ class Domain:
     def __post_init__(self) -> None:
         S = self.mdp.n_states
         if self.features.shape[:1] != (S,) or self.features.ndim != 2:
-            raise ModelError(f"domain {self.name!r}: features must have shape ({S}, d); got {self.features.shape}")
+            raise ModelError(
+                f"domain {self.name!r}: features must have shape ({S}, d); got {self.features.shape}"
+            )
         if len(self.feature_names) != self.features.shape[1]:
             raise ModelError(
                 f"domain {self.name!r}: {len(self.feature_names)} feature names for "

@@ -23,7 +23,7 @@ Landmarks. The first four are placed as in the 5x5 map, scaled: R = (0, 0),
 G = (0, N-1), Y = (N-1, 0), B = (N-1, ceil(3N/5)) (the first column of block column 3,
 just east of the bottom wall, as B is at N = 5). Landmarks beyond the fourth are taken,
 in row-major order, from the points of an m x m lattice, m = ceil(sqrt(k)), with
-coordinates ``round(i (N-1) / (m-1))``, skipping cells already used (then from all cells
+coordinates ``i (N-1) / (m-1)`` rounded half up, skipping cells already used (then from all cells
 in row-major order, should the lattice run out). Names: R, G, Y, B, then the other
 capital letters in alphabetical order (A, C, D, E, F, H, ...), 26 in all; beyond 26
 landmarks, ``L26, L27, ...``.
@@ -39,6 +39,7 @@ whose intended direction is blocked stays put with probability 1 (no lateral dri
 from __future__ import annotations
 
 import math
+
 import numpy as np
 
 from hmdp._errors import ModelError, ModelTypeError
@@ -66,7 +67,9 @@ BASE_MAP: tuple[str, ...] = (
 )
 _BASE = 5
 # _BASE_WALL_EAST[r, c]: wall between columns c and c+1 of row r in the 5x5 map
-_BASE_WALL_EAST = np.array([[BASE_MAP[1 + r][2 * c + 2] == "|" for c in range(_BASE - 1)] for r in range(_BASE)])
+_BASE_WALL_EAST = np.array(
+    [[BASE_MAP[1 + r][2 * c + 2] == "|" for c in range(_BASE - 1)] for r in range(_BASE)]
+)
 
 MOVES: tuple[str, ...] = ("south", "north", "east", "west")
 _DELTA = ((1, 0), (-1, 0), (0, 1), (0, -1))  # per move: (d_row, d_col)
@@ -111,7 +114,9 @@ def walls(size: int = 5) -> np.ndarray:
     n = _check_size(size)
     block = (np.arange(n) * _BASE) // n  # [N] block index of each row / column
     differ = block[:-1] != block[1:]  # [N-1] the column boundary is a block boundary
-    left = np.minimum(block[:-1], _BASE - 2)  # [N-1] block column west of each boundary (clipped where no boundary)
+    left = np.minimum(
+        block[:-1], _BASE - 2
+    )  # [N-1] block column west of each boundary (clipped where no boundary)
     return differ[None, :] & _BASE_WALL_EAST[block[:, None], left[None, :]]
 
 
@@ -151,7 +156,7 @@ def landmarks(size: int = 5, terminals: int = 4) -> dict[str, tuple[int, int]]:
 
 
 def render_map(size: int = 5, terminals: int = 4) -> list[str]:
-    """The layout drawn as gymnasium draws Taxi's map (equal to it at size 5, 4 terminals).
+    """Draw the layout as gymnasium draws Taxi's map (equal to it at size 5, 4 terminals).
 
     Single-letter landmarks are drawn by their letter, others (``L26``, ...) by ``*``.
     """
@@ -222,4 +227,3 @@ def move_outcomes(
         r2, c2, _ = _target(row, col, side, wall, size)
         out.append((np.where(blocked, 0.0, lateral), r2, c2))
     return out
-

@@ -53,6 +53,7 @@ import numpy as np
 from hmdp._errors import SpaceError
 from hmdp._mdp import TabularMDP
 from hmdp._space import FactoredSpace
+from hmdp.domains import goalnav_graph
 from hmdp.domains._domain import Domain
 from hmdp.domains._grid import MOVES, check_int, check_probability, landmark_names, landmarks, move_outcomes
 
@@ -78,7 +79,7 @@ def _check(size: object, terminals: object, slip: object) -> tuple[int, int, flo
 
 
 def space(size: int = 5, terminals: int = 4) -> FactoredSpace:
-    """The flat GoalNav state space ``row, col, destination``."""
+    """Return the flat GoalNav state space ``row, col, destination``."""
     n, k, _ = _check(size, terminals, 0.0)
     return FactoredSpace([("row", n), ("col", n), ("destination", landmark_names(k))])
 
@@ -104,18 +105,34 @@ def _build(
             keep = p > 0
             nxt = s + (r2 - row) * rad[0] + (c2 - col) * rad[1]
             arrive = (r2 == goal_row) & (c2 == goal_col)
-            parts.append((s[keep], np.full(int(keep.sum()), a), nxt[keep], p[keep],
-                          np.where(arrive, GOAL_REWARD, 0.0)[keep]))
+            parts.append(
+                (
+                    s[keep],
+                    np.full(int(keep.sum()), a),
+                    nxt[keep],
+                    p[keep],
+                    np.where(arrive, GOAL_REWARD, 0.0)[keep],
+                )
+            )
     terminal = (row == goal_row) & (col == goal_col)
     initial = ~terminal / np.count_nonzero(~terminal)
     cat = [np.concatenate([part[i] for part in parts]) for i in range(5)]
-    return TabularMDP.from_table(sp_, ACTIONS, state=cat[0], action=cat[1], next_state=cat[2],
-                                 probability=cat[3], reward=cat[4], gamma=gamma, terminal=terminal,
-                                 initial=initial)
+    return TabularMDP.from_table(
+        sp_,
+        ACTIONS,
+        state=cat[0],
+        action=cat[1],
+        next_state=cat[2],
+        probability=cat[3],
+        reward=cat[4],
+        gamma=gamma,
+        terminal=terminal,
+        initial=initial,
+    )
 
 
 def make_mdp(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> TabularMDP:
-    """The flat GoalNav model over ``(row, col, destination)`` (see the module docstring).
+    """Build the flat GoalNav model over ``(row, col, destination)`` (see the module docstring).
 
     Parameters
     ----------
@@ -147,7 +164,8 @@ def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: in
     -------
     Domain
         ``.mdp`` (S = N^2 k states, 4 actions), ``.features`` one-hot cells (S, N^2),
-        ``.state_reward`` (S,) +5 in goal states, ``.landmarks`` the destinations' cells.
+        ``.state_reward`` (S,) +5 in goal states, ``.landmarks`` the destinations' cells,
+        ``.graph`` the task graph Root -> Nav(t) (:func:`hmdp.domains.goalnav_graph.build`).
     """
     mdp = make_mdp(gamma, size, slip=slip, terminals=terminals)
     n = mdp.space.variable("row").size
@@ -158,6 +176,7 @@ def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: in
         mdp=mdp,
         features=feats,
         feature_names=names,
+        graph=goalnav_graph.build(mdp),
         landmarks=landmarks(n, terminals),
         state_reward=np.where(mdp.terminal, GOAL_REWARD, 0.0),
         params=dict(gamma=float(gamma), size=n, slip=float(slip), terminals=int(terminals)),
@@ -165,7 +184,7 @@ def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: in
 
 
 def destination_rewards(size: int = 5, terminals: int = 4) -> dict[str, np.ndarray]:
-    """True state reward of each destination (context) on the cells.
+    """Return the true state reward of each destination (context) on the cells.
 
     Returns
     -------
@@ -185,7 +204,7 @@ def destination_rewards(size: int = 5, terminals: int = 4) -> dict[str, np.ndarr
 def view(
     destination: str, gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4
 ) -> Domain:
-    """The navigation MDP of one destination on the ``(row, col)`` cells alone.
+    """Build the navigation MDP of one destination on the ``(row, col)`` cells alone.
 
     Its model equals the block of the flat model where ``destination`` is fixed (same
     transitions, arrival rewards, terminal goal cell); its start is uniform over the other cells.
@@ -209,7 +228,7 @@ def view(
         raise SpaceError(f"unknown destination {destination!r}; destinations: {', '.join(locs)}")
     r, c = locs[destination]
     sp_ = FactoredSpace([("row", n), ("col", n)])
-    mdp = _build(sp_, n, np.int64(r), np.int64(c), slip, gamma)
+    mdp = _build(sp_, n, np.asarray(r), np.asarray(c), slip, gamma)
     return Domain(
         name=f"goalnav[{destination}]",
         mdp=mdp,
@@ -217,8 +236,9 @@ def view(
         feature_names=_cell_features(n, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))[1],
         landmarks={destination: (r, c)},
         state_reward=destination_rewards(n, k)[destination],
-        params=dict(destination=destination, gamma=float(gamma), size=n, slip=float(slip),
-                    terminals=int(terminals)),
+        params=dict(
+            destination=destination, gamma=float(gamma), size=n, slip=float(slip), terminals=int(terminals)
+        ),
     )
 
 

@@ -121,6 +121,7 @@ __all__ = [
     "RULES",
     "Expert",
     "JctNavDomain",
+    "Layout",
     "Rollouts",
     "layout",
     "make",
@@ -270,7 +271,7 @@ def _rng(rng: int | np.random.Generator | None, what: str) -> np.random.Generato
 
 
 def _features(lay: Layout) -> tuple[np.ndarray, tuple[str, ...]]:
-    """The 36 one-hot feature columns of every cell (module docstring), shape (N^2, 36)."""
+    """Compute the 36 one-hot feature columns of every cell (module docstring), shape (N^2, 36)."""
     n = lay.size
     S = n * n
     lane = lay.lane_map.reshape(-1).astype(np.int64)
@@ -446,7 +447,7 @@ class JctNavDomain(Domain):
             ) from None
 
     def reward(self, context: Any) -> np.ndarray:
-        """The true state reward ``R(s)`` of a context (module docstring), shape (S,)."""
+        """Return the true state reward ``R(s)`` of a context (module docstring), shape (S,)."""
         rule, intention = self.contexts[self.context_index(context)]
         lay = self._layout
         rm = lay.road_map.reshape(-1)
@@ -473,7 +474,9 @@ class JctNavDomain(Domain):
         return d / d.sum()
 
     def mdp_for(self, context: Any) -> TabularMDP:
-        """The flat model of a context: shared dynamics, its reward (paid on arrival at terminals), its start.
+        """Return the flat model of a context: the shared dynamics, its reward and its start.
+
+        Terminal rewards are paid on arrival:
 
         ``rewards[s, a] = R(s) + gamma * sum_{s' terminal} T(s, a, s') R(s')``.
         """
@@ -484,7 +487,7 @@ class JctNavDomain(Domain):
         return mdp.replace(rewards=rsa, initial=self.initial(context))
 
     def expert(self, context: Any, *, tol: float = 1e-12) -> Expert:
-        """The optimal policy of a context, by value iteration on :meth:`mdp_for` (cached).
+        """Solve for the optimal policy of a context by value iteration on :meth:`mdp_for` (cached).
 
         Actions whose Q is within ``_TIE`` (1e-10) of the best are ties, and the first of them
         in :data:`ACTIONS` order is chosen, so the policy does not depend on how the solver
@@ -727,10 +730,10 @@ def plot(
     for rr in range(n):
         for cc in range(n):
             lab = int(lay.lane_map[rr, cc])
-            if lab < NO_LANE and (rr == n // 2 or cc == n // 2 or rr == 1 or cc == 1 or cc == n - 2):
+            if lab < NO_LANE and (rr in (1, n - 2) or cc in (1, n - 2)):
                 ax.text(cc, rr, str(lab), ha="center", va="center", fontsize=5, color="white")
     if rollouts is not None:
-        sel = range(rollouts.n_episodes)
+        sel: list[int] = list(range(rollouts.n_episodes))
         if context is not None:
             k = domain.context_index(context)
             sel = [i for i in sel if rollouts.episode_contexts[i] == k]

@@ -101,6 +101,7 @@ import numpy as np
 from hmdp._errors import ModelTypeError
 from hmdp._mdp import TabularMDP
 from hmdp._space import FactoredSpace
+from hmdp.domains import taxi_graph
 from hmdp.domains._domain import Domain
 from hmdp.domains._grid import (
     BASE_MAP,
@@ -144,7 +145,7 @@ def _check(size: object, terminals: object) -> tuple[int, int]:
 
 
 def space(size: int = 5, terminals: int = 4, fickle: bool = False) -> FactoredSpace:
-    """The Taxi state space: ``row, col, passenger, destination`` (and ``fickle``)."""
+    """Return the Taxi state space: ``row, col, passenger, destination`` (and ``fickle``)."""
     n, k = _check(size, terminals)
     names = landmark_names(k)
     variables: list[tuple[str, int | tuple[str, ...]]] = [
@@ -167,7 +168,7 @@ def make_mdp(
     *,
     fickle_probability: float = 0.3,
 ) -> TabularMDP:
-    """The flat Taxi model (see the module docstring); :func:`make` wraps it in a :class:`Domain`.
+    """Build the flat Taxi model (see the module docstring); :func:`make` wraps it in a :class:`Domain`.
 
     Parameters
     ----------
@@ -234,12 +235,13 @@ def make_mdp(
             # no trigger: the flag is unchanged
             emit(s, a, nxt, np.where(trig, 0.0, p), STEP_REWARD)
             # trigger: the flag settles; the destination stays w.p. 1 - f or moves to each other one
-            settled = nxt + rad[4]
-            emit(s, a, settled, np.where(trig, p * (1.0 - fickle_p), 0.0), STEP_REWARD)
+            t = np.flatnonzero(trig & (p > 0))
+            t_src, t_p, t_dst = s[t], p[t], dst[t]
+            settled = nxt[t] + rad[4]
+            emit(t_src, a, settled, t_p * (1.0 - fickle_p), STEP_REWARD)
             for j in range(1, k):
-                new_dst = (dst + j) % k
-                emit(s, a, settled + (new_dst - dst) * rad[3], np.where(trig, p * fickle_p / (k - 1), 0.0),
-                     STEP_REWARD)
+                new_dst = (t_dst + j) % k
+                emit(t_src, a, settled + (new_dst - t_dst) * rad[3], t_p * (fickle_p / (k - 1)), STEP_REWARD)
 
     ones = np.ones(S)
     # ---- pickup: a waiting passenger at the taxi's cell boards --------------------------------
@@ -293,18 +295,22 @@ def make(
     Domain
         ``.mdp`` the flat model; ``.features`` the value codes of the state variables as
         floats, shape (S, 4) (``row, col, passenger, destination``; 5 with ``fickle``);
-        ``.landmarks`` the landmark cells; ``.graph`` the MAXQ task graph (None until
-        :mod:`hmdp.taskgraph` provides it).
+        ``.landmarks`` the landmark cells; ``.graph`` the MAXQ task graph
+        (:func:`hmdp.domains.taxi_graph.build`).
     """
     mdp = make_mdp(size, terminals, slip, fickle, gamma, fickle_probability=fickle_probability)
+    params: dict[str, object] = dict(
+        size=int(size), terminals=int(terminals), slip=float(slip), fickle=bool(fickle), gamma=float(gamma)
+    )
+    if fickle:
+        params["fickle_probability"] = float(fickle_probability)
     features = mdp.space.decode().astype(np.float64)  # [S, 4 or 5]
     return Domain(
         name="taxi",
         mdp=mdp,
         features=features,
         feature_names=mdp.space.names,
-        graph=None,
+        graph=taxi_graph.build(mdp, landmarks(size, terminals)),
         landmarks=landmarks(size, terminals),
-        params=dict(size=int(size), terminals=int(terminals), slip=float(slip), fickle=bool(fickle),
-                    gamma=float(gamma), fickle_probability=float(fickle_probability)),
+        params=params,
     )

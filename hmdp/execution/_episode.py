@@ -106,7 +106,7 @@ class Episode:
         return float(np.sum(self.rewards * gamma ** np.arange(len(self.rewards))))
 
     def calls_of(self, subtask: str) -> tuple[Call, ...]:
-        """The calls of one subtask (by bound name), in order."""
+        """Return the calls of one subtask (by bound name), in order."""
         return tuple(c for c in self.calls if c.subtask == subtask)
 
     def decisions(self) -> Iterator[tuple[Call, Decision]]:

@@ -15,17 +15,22 @@ The maths and the stopping rules are in the module docstrings of
 """
 
 from hmdp.solvers._flat import policy_evaluation, policy_iteration, value_iteration
+from hmdp.solvers._hierarchy import HierarchySolution, SolvedPolicy, SubtaskSolution, solve_hierarchy
 from hmdp.solvers._occupancy import occupancy
 from hmdp.solvers._results import PolicyIterationResult, SoftValueIterationResult, ValueIterationResult
 from hmdp.solvers._soft import soft_value_iteration
 
 __all__ = [
+    "HierarchySolution",
     "PolicyIterationResult",
     "SoftValueIterationResult",
+    "SolvedPolicy",
+    "SubtaskSolution",
     "ValueIterationResult",
     "occupancy",
     "policy_evaluation",
     "policy_iteration",
     "soft_value_iteration",
+    "solve_hierarchy",
     "value_iteration",
 ]

@@ -67,6 +67,8 @@ logger = logging.getLogger("hmdp.solvers")
 #: rows keeping at least this much weight are treated as undiscounted (gamma = 1)
 UNDISCOUNTED = 1.0 - 1e-12
 _ROW_TOL = 1e-9
+#: below this many states, or on one thread, kernels run serially (no parallel launch)
+PARALLEL_MIN_STATES = 20_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,7 +162,7 @@ def _prepare(smdp: SMDP) -> Prepared:
         row = int(np.searchsorted(indptr, bad, side="right") - 1)
         s, a = divmod(row, A)
         raise ModelError(
-            f"state {s}, action {a}: weight {weights[bad]!r} to successor {int(indices[bad])} "
+            f"state {s}, action {a}: weight {float(weights[bad])!r} to successor {int(indices[bad])} "
             f"(weights must be finite and >= 0, successors in [0, {S}))"
         )
     total = total.reshape(S, A)
@@ -173,10 +175,10 @@ def _prepare(smdp: SMDP) -> Prepared:
     bad_r = active & ~np.isfinite(R)
     if bad_r.any():
         s, a = np.argwhere(bad_r)[0]
-        raise ModelError(f"state {s}, action {a}: reward is {R[s, a]!r}")
+        raise ModelError(f"state {s}, action {a}: reward is {float(R[s, a])!r}")
     if not np.isfinite(tv[term]).all():
         s = int(np.flatnonzero(term & ~np.isfinite(tv))[0])
-        raise ModelError(f"terminal state {s}: terminal value is {tv[s]!r}")
+        raise ModelError(f"terminal state {s}: terminal value is {float(tv[s])!r}")
     stuck = ~term & ~avail.any(axis=1)
     if stuck.any():
         s = int(np.flatnonzero(stuck)[0])
@@ -200,6 +202,34 @@ def _prepare(smdp: SMDP) -> Prepared:
         rho_lo=rho_lo,
         rho_hi=rho_hi,
     )
+
+
+def use_parallel(prep: Prepared) -> bool:
+    """Whether the parallel wrappers pay off: enough states and more than one numba thread."""
+    return prep.n_states >= PARALLEL_MIN_STATES and numba.get_num_threads() > 1
+
+
+def chunked(prep: Prepared, serial: Any, par: Any, *args: Any) -> tuple[float, float]:
+    """Run a range kernel over all states, serially or over chunks in parallel; (min, max) of its change.
+
+    ``serial(*args, lo, hi)`` returns ``(min, max)``; ``par(*args, n_chunks, min_out, max_out)``
+    writes them per chunk. Both compute every state the same way, so results agree exactly.
+    """
+    if use_parallel(prep):
+        nc = prep.n_chunks
+        lo, hi = np.empty(nc), np.empty(nc)
+        par(*args, nc, lo, hi)
+        return float(lo.min()), float(hi.max())
+    a, b = serial(*args, 0, prep.n_states)
+    return float(a), float(b)
+
+
+def chunked_map(prep: Prepared, serial: Any, par: Any, *args: Any) -> None:
+    """Like :func:`chunked` for kernels without a reduction."""
+    if use_parallel(prep):
+        par(*args, prep.n_chunks)
+    else:
+        serial(*args, 0, prep.n_states)
 
 
 # ---- arguments ----------------------------------------------------------------------------------
@@ -250,7 +280,7 @@ def check_vector(x: Any, n: int, name: str) -> np.ndarray:
     bad = ~np.isfinite(arr)
     if bad.any():
         s = int(np.flatnonzero(bad)[0])
-        raise ModelError(f"{name}[{s}] is {arr[s]!r}; entries must be finite")
+        raise ModelError(f"{name}[{s}] is {float(arr[s])!r}; entries must be finite")
     return arr
 
 
@@ -304,7 +334,7 @@ def check_policy(prep: Prepared, policy: Any) -> tuple[np.ndarray | None, np.nda
         bad = nonterm[:, None] & (~np.isfinite(probs) | (probs < 0))
         if bad.any():
             s, a = np.argwhere(bad)[0]
-            raise ModelError(f"policy probability of action {a} in state {s} is {probs[s, a]!r}")
+            raise ModelError(f"policy probability of action {a} in state {s} is {float(probs[s, a])!r}")
         sums = probs.sum(axis=1)
         off = nonterm & (np.abs(sums - 1.0) > 1e-8)
         if off.any():

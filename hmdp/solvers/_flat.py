@@ -33,6 +33,8 @@ from hmdp.solvers._common import (
     check_proper,
     check_tol,
     check_vector,
+    chunked,
+    chunked_map,
     future_steps,
     macqueen,
     not_converged,
@@ -63,7 +65,17 @@ def _start_values(prep: Prepared, values0: Any) -> np.ndarray:
 
 def _q_and_policy(prep: Prepared, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = np.empty((prep.n_states, prep.n_actions))
-    K.q_values(
+    chunked_map(prep, K.q_range, K.q_values, *_args(prep), v, q)
+    policy = np.argmax(q, axis=1).astype(np.int64)
+    term = prep.terminal
+    if term.any():
+        policy[term] = np.argmax(prep.available[term], axis=1)
+    return q, policy
+
+
+def _args(prep: Prepared) -> tuple[np.ndarray, ...]:
+    """Return the model arrays every Bellman kernel takes first."""
+    return (
         prep.indptr,
         prep.indices,
         prep.weights,
@@ -71,15 +83,7 @@ def _q_and_policy(prep: Prepared, v: np.ndarray) -> tuple[np.ndarray, np.ndarray
         prep.terminal,
         prep.terminal_values,
         prep.available,
-        v,
-        q,
-        prep.n_chunks,
     )
-    policy = np.argmax(q, axis=1).astype(np.int64)
-    term = prep.terminal
-    if term.any():
-        policy[term] = np.argmax(prep.available[term], axis=1)
-    return q, policy
 
 
 def _onehot(prep: Prepared, policy: np.ndarray) -> np.ndarray:
@@ -89,38 +93,29 @@ def _onehot(prep: Prepared, policy: np.ndarray) -> np.ndarray:
 
 
 class _Sweeper:
-    """Jacobi Bellman sweeps with the stopping rule of :mod:`hmdp.solvers._common`."""
+    """Jacobi Bellman sweeps with the stopping rule of :mod:`hmdp.solvers._common`.
 
-    def __init__(self, prep: Prepared) -> None:
+    ``greedy=True`` also records the greedy action of each sweep in ``self.greedy`` (needed
+    by modified policy iteration and by the gamma = 1 certificate; slightly slower).
+    """
+
+    def __init__(self, prep: Prepared, greedy: bool = False) -> None:
         self.prep = prep
-        nc = prep.n_chunks
         self.out = np.empty(prep.n_states)
         self.greedy = np.zeros(prep.n_states, dtype=np.int64)
-        self.dmin = np.empty(nc)
-        self.dmax = np.empty(nc)
         self.undiscounted = prep.rho_hi >= UNDISCOUNTED
+        self.record = greedy or self.undiscounted
         self.steps_estimate = 1.0  # gamma = 1: last computed expected further steps of a greedy policy
 
     def sweep(self, v: np.ndarray) -> tuple[np.ndarray, float, float]:
         """``T v`` (a new buffer swapped with ``v``), and min / max of ``T v - v`` off terminals."""
         p = self.prep
-        K.bellman_sweep(
-            p.indptr,
-            p.indices,
-            p.weights,
-            p.rewards,
-            p.terminal,
-            p.terminal_values,
-            p.available,
-            v,
-            self.out,
-            self.greedy,
-            p.n_chunks,
-            self.dmin,
-            self.dmax,
-        )
+        if self.record:
+            dmin, dmax = chunked(p, K.greedy_range, K.greedy_sweep, *_args(p), v, self.out, self.greedy)
+        else:
+            dmin, dmax = chunked(p, K.sweep_range, K.bellman_sweep, *_args(p), v, self.out)
         new, self.out = self.out, v
-        return new, float(self.dmin.min()), float(self.dmax.max())
+        return new, dmin, dmax
 
     def bound(self, dmin: float, dmax: float, tol: float, certify: bool) -> tuple[float, float, float]:
         """``(shift, bound of the shifted values, bound of the unshifted values)``."""
@@ -254,20 +249,11 @@ def _vi_gauss_seidel(
     it = 0
     while it < max_iter:
         it += 1
-        K.bellman_sweep_gs(
-            prep.indptr,
-            prep.indices,
-            prep.weights,
-            prep.rewards,
-            prep.terminal,
-            prep.terminal_values,
-            prep.available,
-            v,
-            v_old,
-            nb,
-            dabs,
-        )
-        res = float(dabs.max())
+        if nb == 1:
+            res = float(K.gs_range(*_args(prep), v, v, 0, prep.n_states))
+        else:
+            K.gs_sweep(*_args(prep), v, v_old, nb, dabs)
+            res = float(dabs.max())
         if not sw.undiscounted:
             bound = rho / (1.0 - rho) * res
             if tol > 0 and bound <= tol:
@@ -360,46 +346,19 @@ def _evaluate_iterative(
     rho_lo: float,
     rho_hi: float,
 ) -> tuple[np.ndarray, int, float, bool]:
-    S, nc = prep.n_states, prep.n_chunks
+    S = prep.n_states
     v = np.zeros(S)
     v[prep.terminal] = prep.terminal_values[prep.terminal]
     out = np.empty(S)
-    dmin_c, dmax_c = np.empty(nc), np.empty(nc)
+    head = _args(prep)[:6]
     steps = future_steps(prep, probs) if rho_hi >= UNDISCOUNTED else None
     bound = np.inf
     for it in range(1, max_iter + 1):
         if det is not None:
-            K.policy_sweep(
-                prep.indptr,
-                prep.indices,
-                prep.weights,
-                prep.rewards,
-                prep.terminal,
-                prep.terminal_values,
-                det,
-                v,
-                out,
-                nc,
-                dmin_c,
-                dmax_c,
-            )
+            dmin, dmax = chunked(prep, K.policy_range, K.policy_sweep, *head, det, v, out)
         else:
-            K.stochastic_policy_sweep(
-                prep.indptr,
-                prep.indices,
-                prep.weights,
-                prep.rewards,
-                prep.terminal,
-                prep.terminal_values,
-                probs,
-                v,
-                out,
-                nc,
-                dmin_c,
-                dmax_c,
-            )
+            dmin, dmax = chunked(prep, K.stochastic_range, K.stochastic_policy_sweep, *head, probs, v, out)
         v, out = out, v
-        dmin, dmax = float(dmin_c.min()), float(dmax_c.max())
         if not np.isfinite(dmin):
             return v, it, 0.0, True
         if rho_hi < UNDISCOUNTED:
@@ -543,11 +502,11 @@ def _pi_exact(prep: Prepared, policy0: Any, max_iter: int, strict: bool) -> Poli
 
 
 def _pi_modified(prep: Prepared, tol: float, max_iter: int, m: int, strict: bool) -> PolicyIterationResult:
-    S, nc = prep.n_states, prep.n_chunks
-    sw = _Sweeper(prep)
+    S = prep.n_states
+    sw = _Sweeper(prep, greedy=True)
     v = _start_values(prep, None)
     tmp = np.empty(S)
-    dmin_c, dmax_c = np.empty(nc), np.empty(nc)
+    head = _args(prep)[:6]
     conv = False
     bound = np.inf
     sweeps = 0
@@ -562,20 +521,7 @@ def _pi_modified(prep: Prepared, tol: float, max_iter: int, m: int, strict: bool
                 break
         greedy = sw.greedy
         for _ in range(m):
-            K.policy_sweep(
-                prep.indptr,
-                prep.indices,
-                prep.weights,
-                prep.rewards,
-                prep.terminal,
-                prep.terminal_values,
-                greedy,
-                v,
-                tmp,
-                nc,
-                dmin_c,
-                dmax_c,
-            )
+            chunked(prep, K.policy_range, K.policy_sweep, *head, greedy, v, tmp)
             v, tmp = tmp, v
         sweeps += m
     if not conv:

@@ -46,10 +46,104 @@ def row_mass(indptr, indices, weights, terminal, total_out, live_out):  # pragma
 
 
 # ---- hard Bellman sweeps -----------------------------------------------------------------
+# Each sweep is a serial kernel over a state range [lo, hi) plus a parallel wrapper that
+# runs it on n_chunks chunks; callers use the serial kernel directly for small models or
+# one thread (no parallel launch). Keeping the loop in a separate serial function also
+# lets LLVM optimize it as well as a plain @njit loop (inlined prange bodies ran ~1.5x
+# slower). Indices are read as uint32 (validated non-negative), which drops the
+# negative-index wraparound test from the gather; argmax is branch-free.
+
+
+@njit(cache=True)
+def sweep_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, lo, hi
+):  # pragma: no cover - jitted
+    """Jacobi sweep ``v_out = max_a R + W v`` on states [lo, hi); returns (min, max) of ``v_out - v``.
+
+    The min / max run over non-terminal states (+inf / -inf when there are none).
+    """
+    n_actions = rewards.shape[1]
+    dmin = np.inf
+    dmax = -np.inf
+    for s in range(lo, hi):
+        if terminal[s]:
+            v_out[s] = terminal_values[s]
+            continue
+        best = -np.inf
+        for a in range(n_actions):
+            if available[s, a]:
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v[np.uint32(indices[k])]
+                best = max(best, acc)
+        v_out[s] = best
+        d = best - v[s]
+        dmin = min(dmin, d)
+        dmax = max(dmax, d)
+    return dmin, dmax
 
 
 @njit(cache=True, parallel=True)
 def bellman_sweep(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v,
+    v_out,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """:func:`sweep_range` over ``n_chunks`` chunks in parallel; per-chunk min / max in ``d*_out``."""
+    n_states = rewards.shape[0]
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        a, b = sweep_range(
+            indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, lo, hi
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
+
+
+@njit(cache=True)
+def greedy_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, policy_out, lo, hi
+):  # pragma: no cover - jitted
+    """:func:`sweep_range` that also writes the greedy action (first maximizer) to ``policy_out``."""
+    n_actions = rewards.shape[1]
+    dmin = np.inf
+    dmax = -np.inf
+    for s in range(lo, hi):
+        if terminal[s]:
+            v_out[s] = terminal_values[s]
+            policy_out[s] = 0
+            continue
+        best = -np.inf
+        arg = 0
+        for a in range(n_actions):
+            if available[s, a]:
+                row = s * n_actions + a
+                acc = rewards[s, a]
+                for k in range(indptr[row], indptr[row + 1]):
+                    acc += weights[k] * v[np.uint32(indices[k])]
+                arg = a if acc > best else arg
+                best = max(best, acc)
+        v_out[s] = best
+        policy_out[s] = arg
+        d = best - v[s]
+        dmin = min(dmin, d)
+        dmax = max(dmax, d)
+    return dmin, dmax
+
+
+@njit(cache=True, parallel=True)
+def greedy_sweep(
     indptr,
     indices,
     weights,
@@ -64,45 +158,60 @@ def bellman_sweep(
     dmin_out,
     dmax_out,
 ):  # pragma: no cover - jitted
-    """One Jacobi sweep ``v_out = max_a R + W v`` with the greedy action in ``policy_out``.
-
-    ``dmin_out`` / ``dmax_out`` [n_chunks] get the min / max of ``v_out - v`` over the
-    non-terminal states of each chunk (+inf / -inf for a chunk without any).
-    """
-    n_states, n_actions = rewards.shape
+    """:func:`greedy_range` over ``n_chunks`` chunks in parallel."""
+    n_states = rewards.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        dmin = np.inf
-        dmax = -np.inf
-        for s in range(lo, hi):
-            if terminal[s]:
-                v_out[s] = terminal_values[s]
-                policy_out[s] = 0
-                continue
-            best = -np.inf
-            arg = 0
-            for a in range(n_actions):
-                if not available[s, a]:
-                    continue
+        a, b = greedy_range(
+            indptr,
+            indices,
+            weights,
+            rewards,
+            terminal,
+            terminal_values,
+            available,
+            v,
+            v_out,
+            policy_out,
+            lo,
+            hi,
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
+
+
+@njit(cache=True)
+def gs_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_old, lo, hi
+):  # pragma: no cover - jitted
+    """Gauss-Seidel on block [lo, hi), in place on ``v``; other blocks are read from ``v_old``.
+
+    Returns max |change| over the block. With lo = 0, hi = S this is plain Gauss-Seidel
+    (``v_old`` unused).
+    """
+    n_actions = rewards.shape[1]
+    dabs = 0.0
+    for s in range(lo, hi):
+        if terminal[s]:
+            v[s] = terminal_values[s]
+            continue
+        best = -np.inf
+        for a in range(n_actions):
+            if available[s, a]:
                 row = s * n_actions + a
                 acc = rewards[s, a]
                 for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[indices[k]]
-                if acc > best:
-                    best = acc
-                    arg = a
-            v_out[s] = best
-            policy_out[s] = arg
-            d = best - v[s]
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-        dmin_out[c] = dmin
-        dmax_out[c] = dmax
+                    j = np.uint32(indices[k])
+                    acc += weights[k] * (v[j] if (j >= lo and j < hi) else v_old[j])
+                best = max(best, acc)
+        dabs = max(dabs, abs(best - v[s]))
+        v[s] = best
+    return dabs
 
 
 @njit(cache=True, parallel=True)
-def bellman_sweep_gs(
+def gs_sweep(
     indptr,
     indices,
     weights,
@@ -115,14 +224,11 @@ def bellman_sweep_gs(
     n_blocks,
     dabs_out,
 ):  # pragma: no cover - jitted
-    """One block Gauss-Seidel sweep, in place on ``v``.
+    """Block Gauss-Seidel: blocks run in parallel, each reads its own new values, others' old ones.
 
-    States are split into ``n_blocks`` contiguous blocks; inside a block states are
-    updated in order, reading the new values of their own block and the values of
-    other blocks from the start of the sweep (``v_old``, overwritten here). With one
-    block this is plain Gauss-Seidel. ``dabs_out`` [n_blocks] gets max |change|.
+    ``v_old`` is overwritten with ``v`` first; ``dabs_out`` [n_blocks] gets max |change|.
     """
-    n_states, n_actions = rewards.shape
+    n_states = rewards.shape[0]
     for b in prange(n_blocks):
         lo = n_states * b // n_blocks
         hi = n_states * (b + 1) // n_blocks
@@ -131,28 +237,34 @@ def bellman_sweep_gs(
     for b in prange(n_blocks):
         lo = n_states * b // n_blocks
         hi = n_states * (b + 1) // n_blocks
-        dabs = 0.0
-        for s in range(lo, hi):
-            if terminal[s]:
-                v[s] = terminal_values[s]
-                continue
-            best = -np.inf
+        dabs_out[b] = gs_range(
+            indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_old, lo, hi
+        )
+
+
+@njit(cache=True)
+def q_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, available, v, q_out, lo, hi
+):  # pragma: no cover - jitted
+    """``q_out[s, a] = R(s, a) + sum_s' W(s, a, s') v(s')`` on [lo, hi); -inf where unavailable.
+
+    At a terminal state every entry is its fixed value ``terminal_values[s]``.
+    """
+    n_actions = rewards.shape[1]
+    for s in range(lo, hi):
+        if terminal[s]:
             for a in range(n_actions):
-                if not available[s, a]:
-                    continue
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    j = indices[k]
-                    if j >= lo and j < hi:
-                        acc += weights[k] * v[j]
-                    else:
-                        acc += weights[k] * v_old[j]
-                if acc > best:
-                    best = acc
-            dabs = max(dabs, abs(best - v_old[s]))
-            v[s] = best
-        dabs_out[b] = dabs
+                q_out[s, a] = terminal_values[s]
+            continue
+        for a in range(n_actions):
+            if not available[s, a]:
+                q_out[s, a] = -np.inf
+                continue
+            row = s * n_actions + a
+            acc = rewards[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                acc += weights[k] * v[np.uint32(indices[k])]
+            q_out[s, a] = acc
 
 
 @njit(cache=True, parallel=True)
@@ -168,31 +280,39 @@ def q_values(
     q_out,
     n_chunks,
 ):  # pragma: no cover - jitted
-    """``q_out[s, a] = R(s, a) + sum_s' W(s, a, s') v(s')``; -inf where unavailable.
-
-    At a terminal state every entry is its fixed value ``terminal_values[s]``.
-    """
-    n_states, n_actions = rewards.shape
+    """:func:`q_range` over ``n_chunks`` chunks in parallel."""
+    n_states = rewards.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        for s in range(lo, hi):
-            if terminal[s]:
-                for a in range(n_actions):
-                    q_out[s, a] = terminal_values[s]
-                continue
-            for a in range(n_actions):
-                if not available[s, a]:
-                    q_out[s, a] = -np.inf
-                    continue
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[indices[k]]
-                q_out[s, a] = acc
+        q_range(indptr, indices, weights, rewards, terminal, terminal_values, available, v, q_out, lo, hi)
 
 
 # ---- fixed-policy sweeps -------------------------------------------------------------------
+
+
+@njit(cache=True)
+def policy_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
+):  # pragma: no cover - jitted
+    """Jacobi sweep of a deterministic policy on [lo, hi): ``v_out = R_pi + W_pi v``; (min, max) of change."""
+    n_actions = rewards.shape[1]
+    dmin = np.inf
+    dmax = -np.inf
+    for s in range(lo, hi):
+        if terminal[s]:
+            v_out[s] = terminal_values[s]
+            continue
+        a = policy[s]
+        row = s * n_actions + a
+        acc = rewards[s, a]
+        for k in range(indptr[row], indptr[row + 1]):
+            acc += weights[k] * v[np.uint32(indices[k])]
+        v_out[s] = acc
+        d = acc - v[s]
+        dmin = min(dmin, d)
+        dmax = max(dmax, d)
+    return dmin, dmax
 
 
 @njit(cache=True, parallel=True)
@@ -210,28 +330,45 @@ def policy_sweep(
     dmin_out,
     dmax_out,
 ):  # pragma: no cover - jitted
-    """One Jacobi sweep of a deterministic policy: ``v_out = R_pi + W_pi v``."""
-    n_states, n_actions = rewards.shape
+    """:func:`policy_range` over ``n_chunks`` chunks in parallel."""
+    n_states = rewards.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        dmin = np.inf
-        dmax = -np.inf
-        for s in range(lo, hi):
-            if terminal[s]:
-                v_out[s] = terminal_values[s]
+        a, b = policy_range(
+            indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
+
+
+@njit(cache=True)
+def stochastic_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, pi, v, v_out, lo, hi
+):  # pragma: no cover - jitted
+    """Jacobi sweep of a stochastic policy ``pi`` [S, A] on [lo, hi); (min, max) of change."""
+    n_actions = rewards.shape[1]
+    dmin = np.inf
+    dmax = -np.inf
+    for s in range(lo, hi):
+        if terminal[s]:
+            v_out[s] = terminal_values[s]
+            continue
+        tot = 0.0
+        for a in range(n_actions):
+            p = pi[s, a]
+            if p == 0.0:
                 continue
-            a = policy[s]
             row = s * n_actions + a
             acc = rewards[s, a]
             for k in range(indptr[row], indptr[row + 1]):
-                acc += weights[k] * v[indices[k]]
-            v_out[s] = acc
-            d = acc - v[s]
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-        dmin_out[c] = dmin
-        dmax_out[c] = dmax
+                acc += weights[k] * v[np.uint32(indices[k])]
+            tot += p * acc
+        v_out[s] = tot
+        d = tot - v[s]
+        dmin = min(dmin, d)
+        dmax = max(dmax, d)
+    return dmin, dmax
 
 
 @njit(cache=True, parallel=True)
@@ -249,36 +386,55 @@ def stochastic_policy_sweep(
     dmin_out,
     dmax_out,
 ):  # pragma: no cover - jitted
-    """One Jacobi sweep of a stochastic policy ``pi`` [S, A]: ``v_out = R_pi + W_pi v``."""
-    n_states, n_actions = rewards.shape
+    """:func:`stochastic_range` over ``n_chunks`` chunks in parallel."""
+    n_states = rewards.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        dmin = np.inf
-        dmax = -np.inf
-        for s in range(lo, hi):
-            if terminal[s]:
-                v_out[s] = terminal_values[s]
-                continue
-            tot = 0.0
-            for a in range(n_actions):
-                p = pi[s, a]
-                if p == 0.0:
-                    continue
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[indices[k]]
-                tot += p * acc
-            v_out[s] = tot
-            d = tot - v[s]
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-        dmin_out[c] = dmin
-        dmax_out[c] = dmax
+        a, b = stochastic_range(
+            indptr, indices, weights, rewards, terminal, terminal_values, pi, v, v_out, lo, hi
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
 
 
 # ---- soft (log-sum-exp) sweeps ---------------------------------------------------------------
+
+
+@njit(cache=True)
+def soft_range(
+    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, temperature, lo, hi
+):  # pragma: no cover - jitted
+    """Jacobi sweep ``v_out = t log sum_a exp((R + W v) / t)`` on [lo, hi) (streaming log-sum-exp)."""
+    n_actions = rewards.shape[1]
+    inv_t = 1.0 / temperature
+    dmin = np.inf
+    dmax = -np.inf
+    for s in range(lo, hi):
+        if terminal[s]:
+            v_out[s] = terminal_values[s]
+            continue
+        m = -np.inf
+        tot = 0.0
+        for a in range(n_actions):
+            if not available[s, a]:
+                continue
+            row = s * n_actions + a
+            acc = rewards[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                acc += weights[k] * v[np.uint32(indices[k])]
+            x = acc * inv_t
+            if x > m:
+                tot = tot * np.exp(m - x) + 1.0
+                m = x
+            else:
+                tot += np.exp(x - m)
+        val = temperature * (m + np.log(tot))
+        v_out[s] = val
+        d = val - v[s]
+        dmin = min(dmin, d)
+        dmax = max(dmax, d)
+    return dmin, dmax
 
 
 @njit(cache=True, parallel=True)
@@ -297,40 +453,92 @@ def soft_sweep(
     dmin_out,
     dmax_out,
 ):  # pragma: no cover - jitted
-    """One Jacobi sweep ``v_out = t log sum_a exp((R + W v) / t)`` (streaming log-sum-exp)."""
-    n_states, n_actions = rewards.shape
-    inv_t = 1.0 / temperature
+    """:func:`soft_range` over ``n_chunks`` chunks in parallel."""
+    n_states = rewards.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        dmin = np.inf
-        dmax = -np.inf
-        for s in range(lo, hi):
-            if terminal[s]:
-                v_out[s] = terminal_values[s]
-                continue
-            m = -np.inf
-            tot = 0.0
+        a, b = soft_range(
+            indptr,
+            indices,
+            weights,
+            rewards,
+            terminal,
+            terminal_values,
+            available,
+            v,
+            v_out,
+            temperature,
+            lo,
+            hi,
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
+
+
+@njit(cache=True)
+def soft_step_range(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v_next,
+    temperature,
+    q_out,
+    v_out,
+    pi_out,
+    lo,
+    hi,
+):  # pragma: no cover - jitted
+    """Soft backup from ``v_next`` on [lo, hi): ``q_out`` [S, A], ``v_out`` [S] and ``pi_out`` [S, A].
+
+    ``pi_out[s] = exp((q - v) / t)`` over available actions (0 elsewhere); at a terminal
+    state ``v_out`` is its fixed value, ``q_out`` that value for every action and
+    ``pi_out`` uniform over the available actions (over all when none is).
+    """
+    n_actions = rewards.shape[1]
+    inv_t = 1.0 / temperature
+    for s in range(lo, hi):
+        if terminal[s]:
+            n_av = 0
             for a in range(n_actions):
-                if not available[s, a]:
-                    continue
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[indices[k]]
-                x = acc * inv_t
-                if x > m:
-                    tot = tot * np.exp(m - x) + 1.0
-                    m = x
+                q_out[s, a] = terminal_values[s]
+                if available[s, a]:
+                    n_av += 1
+            for a in range(n_actions):
+                if n_av == 0:
+                    pi_out[s, a] = 1.0 / n_actions
+                elif available[s, a]:
+                    pi_out[s, a] = 1.0 / n_av
                 else:
-                    tot += np.exp(x - m)
-            val = temperature * (m + np.log(tot))
-            v_out[s] = val
-            d = val - v[s]
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-        dmin_out[c] = dmin
-        dmax_out[c] = dmax
+                    pi_out[s, a] = 0.0
+            v_out[s] = terminal_values[s]
+            continue
+        m = -np.inf
+        for a in range(n_actions):
+            if not available[s, a]:
+                q_out[s, a] = -np.inf
+                continue
+            row = s * n_actions + a
+            acc = rewards[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                acc += weights[k] * v_next[np.uint32(indices[k])]
+            q_out[s, a] = acc
+            m = max(m, acc * inv_t)
+        tot = 0.0
+        for a in range(n_actions):
+            if available[s, a]:
+                tot += np.exp(q_out[s, a] * inv_t - m)
+        val = temperature * (m + np.log(tot))
+        v_out[s] = val
+        for a in range(n_actions):
+            if available[s, a]:
+                pi_out[s, a] = np.exp((q_out[s, a] - val) * inv_t)
+            else:
+                pi_out[s, a] = 0.0
 
 
 @njit(cache=True, parallel=True)
@@ -349,55 +557,27 @@ def soft_step(
     pi_out,
     n_chunks,
 ):  # pragma: no cover - jitted
-    """Soft backup from ``v_next``: ``q_out`` [S, A], ``v_out`` [S] and ``pi_out`` [S, A].
-
-    ``pi_out[s] = exp((q - v) / t)`` over available actions (0 elsewhere); at a terminal
-    state ``v_out`` is its fixed value, ``q_out`` that value for every action and
-    ``pi_out`` uniform over the available actions (over all when none is).
-    """
-    n_states, n_actions = rewards.shape
-    inv_t = 1.0 / temperature
+    """:func:`soft_step_range` over ``n_chunks`` chunks in parallel."""
+    n_states = rewards.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        for s in range(lo, hi):
-            if terminal[s]:
-                n_av = 0
-                for a in range(n_actions):
-                    q_out[s, a] = terminal_values[s]
-                    if available[s, a]:
-                        n_av += 1
-                for a in range(n_actions):
-                    if n_av == 0:
-                        pi_out[s, a] = 1.0 / n_actions
-                    elif available[s, a]:
-                        pi_out[s, a] = 1.0 / n_av
-                    else:
-                        pi_out[s, a] = 0.0
-                v_out[s] = terminal_values[s]
-                continue
-            m = -np.inf
-            for a in range(n_actions):
-                if not available[s, a]:
-                    q_out[s, a] = -np.inf
-                    continue
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v_next[indices[k]]
-                q_out[s, a] = acc
-                m = max(m, acc * inv_t)
-            tot = 0.0
-            for a in range(n_actions):
-                if available[s, a]:
-                    tot += np.exp(q_out[s, a] * inv_t - m)
-            val = temperature * (m + np.log(tot))
-            v_out[s] = val
-            for a in range(n_actions):
-                if available[s, a]:
-                    pi_out[s, a] = np.exp((q_out[s, a] - val) * inv_t)
-                else:
-                    pi_out[s, a] = 0.0
+        soft_step_range(
+            indptr,
+            indices,
+            weights,
+            rewards,
+            terminal,
+            terminal_values,
+            available,
+            v_next,
+            temperature,
+            q_out,
+            v_out,
+            pi_out,
+            lo,
+            hi,
+        )
 
 
 # ---- forward (occupancy) propagation -----------------------------------------------------------

@@ -22,6 +22,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from hmdp._errors import ModelError
+from hmdp.solvers import _horizon_kernels as HK
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import (
     UNDISCOUNTED,
@@ -144,11 +145,17 @@ def _finite_horizon(prep: Prepared, pi: np.ndarray, x0: np.ndarray, per_step: bo
         raise ModelError(f"a finite-horizon policy must have shape (H, {S}, {A}); got {pi.shape}")
     H = pi.shape[0]
     D = np.empty((H + 1, S))
-    D[0] = x0
-    for t in range(H):
-        try:
-            _, probs = check_policy(prep, pi[t])
-        except ModelError as exc:
-            raise ModelError(f"policy at step {t}: {exc}") from None
-        K.push_forward(prep.indptr, prep.indices, prep.weights, prep.terminal, probs, D[t], D[t + 1])
+    bad = 0
+    if pi.dtype.kind in "fiu" and pi.dtype != bool:  # all H steps in one call, checking pi on the way
+        probs = np.ascontiguousarray(pi, dtype=np.float64)
+        bad = HK.push_forward_fh(prep.indptr, prep.indices, prep.weights, prep.terminal, prep.available, probs,
+                                 x0, 1e-8, D)
+    if bad >= 0:  # step by step: raises check_policy's message for the first invalid step
+        D[0] = x0
+        for t in range(H):
+            try:
+                _, probs_t = check_policy(prep, pi[t])
+            except ModelError as exc:
+                raise ModelError(f"policy at step {t}: {exc}") from None
+            K.push_forward(prep.indptr, prep.indices, prep.weights, prep.terminal, probs_t, D[t], D[t + 1])
     return D if per_step else D.sum(axis=0)

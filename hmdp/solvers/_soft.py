@@ -23,11 +23,14 @@ from typing import Any
 import numpy as np
 
 from hmdp._errors import ModelError, ModelTypeError
+from hmdp.solvers import _horizon_kernels as HK
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
     check_tol,
+    chunked,
+    chunked_map,
     future_steps,
     macqueen,
     not_converged,
@@ -52,14 +55,14 @@ def _rewards(prep: Prepared, rewards: Any) -> tuple[np.ndarray, np.ndarray]:
         bad = ~np.isfinite(r)
         if bad.any():
             s = int(np.flatnonzero(bad)[0])
-            raise ModelError(f"reward of state {s} is {r[s]!r}")
+            raise ModelError(f"reward of state {s} is {float(r[s])!r}")
         R = np.ascontiguousarray(np.broadcast_to(r[:, None], (S, A)))
         return R, np.where(prep.terminal, r, 0.0)
     if r.shape == (S, A):
         bad = prep.active & ~np.isfinite(r)
         if bad.any():
             s, a = np.argwhere(bad)[0]
-            raise ModelError(f"reward of state {s}, action {a} is {r[s, a]!r}")
+            raise ModelError(f"reward of state {s}, action {a} is {float(r[s, a])!r}")
         return np.ascontiguousarray(np.where(prep.active, r, 0.0)), prep.terminal_values
     raise ModelError(f"rewards must have shape (S,) = ({S},) or (S, A) = ({S}, {A}); got {r.shape}")
 
@@ -125,11 +128,15 @@ def soft_value_iteration(
         V = np.empty((H, S))
         Q = np.empty((H, S, A))
         PI = np.empty((H, S, A))
-        with threads(n_threads):
-            nxt = np.zeros(S)  # nothing is collected after the horizon
-            for t in range(H - 1, -1, -1):
-                K.soft_step(*args, nxt, temp, Q[t], V[t], PI[t], nc)
-                nxt = V[t]
+        if nc == 1:  # small model: all H steps in one serial call (no per-step launch)
+            n = S * A
+            HK.soft_backward_fh(*args, temp, Q, V, PI, np.empty(n), np.empty(n), np.empty(n, dtype=np.int64))
+        else:
+            with threads(n_threads):
+                nxt = np.zeros(S)  # nothing is collected after the horizon
+                for t in range(H - 1, -1, -1):
+                    chunked_map(prep, K.soft_step_range, K.soft_step, *args, nxt, temp, Q[t], V[t], PI[t])
+                    nxt = V[t]
         return SoftValueIterationResult(
             values=V,
             q=Q,
@@ -144,7 +151,6 @@ def soft_value_iteration(
 
     v = np.where(prep.terminal, tv, 0.0)
     out = np.empty(S)
-    dmin_c, dmax_c = np.empty(nc), np.empty(nc)
     q = np.empty((S, A))
     pi = np.empty((S, A))
     undiscounted = prep.rho_hi >= UNDISCOUNTED
@@ -156,9 +162,8 @@ def soft_value_iteration(
     it = 0
     with threads(n_threads):
         for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
-            K.soft_sweep(*args, v, out, temp, nc, dmin_c, dmax_c)
+            dmin, dmax = chunked(prep, K.soft_range, K.soft_sweep, *args, v, out, temp)
             v, out = out, v
-            dmin, dmax = float(dmin_c.min()), float(dmax_c.max())
             if not np.isfinite(dmin):
                 bound = raw = 0.0
                 conv = tol > 0
@@ -172,7 +177,7 @@ def soft_value_iteration(
                 res = max(abs(dmin), abs(dmax))
                 if res * steps_est <= tol:
                     # certificate with the current soft policy (lower side; see _common)
-                    K.soft_step(*args, out, temp, q, np.empty(S), pi, nc)
+                    chunked_map(prep, K.soft_step_range, K.soft_step, *args, out, temp, q, np.empty(S), pi)
                     n = future_steps(prep, pi)
                     steps_est = n if n is not None else 2 * steps_est
                     bound = raw = res * n if n is not None else np.inf
@@ -187,7 +192,7 @@ def soft_value_iteration(
         else:
             bound = raw
         vv = np.empty(S)
-        K.soft_step(*args, v, temp, q, vv, pi, nc)
+        chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
     res = max(abs(dmin), abs(dmax)) if np.isfinite(dmin) else 0.0
     if not conv and tol > 0:
         not_converged("soft_value_iteration", it, bound, tol, strict)

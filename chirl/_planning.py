@@ -1,0 +1,240 @@
+"""From learned leaf rewards to a hierarchical policy executed by call and return.
+
+The learned reward of each context is a state reward on its subtask's abstract
+states. Planning is bottom-up, as in the seed paper's appendix ("Execution of the
+learned policy"):
+
+1. :func:`hmdp.solvers.solve_hierarchy` with ``rewards`` and ``terminal_rewards`` set
+   to the learned rewards solves every subtask, children first, so each parent's
+   macro actions carry the exit kernels of the *learned* child policies;
+2. each learned context's leaf model (its subtask's SMDP in that solution) is solved by
+   value iteration with the learned state reward,
+   ``Q(x, a) = R_kappa(x) + sum_x' W(x, a, x') V(x')``: the same Bellman equation CHIRL
+   trained on (macro actions are transitions of the leaf model, their inner rewards
+   belong to the child's own context);
+3. the greedy leaf policies, one per call path, form a :class:`LearnedPolicy`, which the
+   executor runs by call and return (:func:`hmdp.execution.execute`); its exact value
+   on the flat MDP comes from :func:`hmdp.execution.evaluate`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from chirl._hierarchy import Context
+from chirl._maxent import state_reward_model
+from chirl._problems import LeafProblem, _exit_keys, leaf_rewards_to_abstract
+from hmdp._hpolicy import HierarchicalPolicy
+
+__all__ = ["ExecutionReport", "LearnedPolicy", "PlanResult", "evaluate_policy", "plan"]
+
+
+class LearnedPolicy(HierarchicalPolicy):
+    """Greedy policies of learned leaf rewards, one per call path; other callers delegate.
+
+    Parameters
+    ----------
+    graph : TaskGraph
+    leaves : mapping path -> (solution, children, policy)
+        For each learned call path (root first): the subtask solution whose ``index(full states)``
+        gives SMDP rows, its children names (column order of ``policy``) and the chosen column per
+        active row ``(n,)``.
+    fallback : HierarchicalPolicy
+        Used for call paths without a learned leaf (the dummy root).
+    """
+
+    deterministic = True
+
+    def __init__(
+        self,
+        graph: Any,
+        leaves: Mapping[tuple[str, ...], tuple[Any, Sequence[str], np.ndarray]],
+        fallback: HierarchicalPolicy,
+    ) -> None:
+        super().__init__(graph)
+        self.fallback = fallback
+        self._leaves: dict[tuple[str, ...], tuple[Any, tuple[str, ...], np.ndarray, np.ndarray]] = {}
+        for path, (proj, children, policy) in leaves.items():
+            kids = tuple(children)
+            graph_kids = tuple(graph.subtask(path[-1]).children)
+            col = {k: i for i, k in enumerate(graph_kids)}
+            to_graph = np.array([col[k] for k in kids], dtype=np.int64)
+            self._leaves[tuple(path)] = (proj, kids, np.asarray(policy, dtype=np.int64), to_graph)
+
+    @property
+    def paths(self) -> tuple[tuple[str, ...], ...]:
+        """The learned call paths."""
+        return tuple(self._leaves)
+
+    def act(self, stack: Sequence[str], state: Any) -> str:
+        """Return the child the caller ``stack[-1]`` picks at ``state`` (greedy for the learned reward)."""
+        path = tuple(stack)
+        leaf = self._leaves.get(path)
+        if leaf is None:
+            return self.fallback.act(stack, state)
+        sol, kids, policy, _ = leaf
+        x = int(np.asarray(sol.index(np.array([self._state_index(state)], dtype=np.int64)))[0])
+        if x < 0:
+            from hmdp import ExecutionError
+
+            raise ExecutionError(f"caller {path[-1]!r} is not active at state {state!r}")
+        return kids[int(policy[x])]
+
+    def choices(self, stack: Sequence[str], states: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`act`: column of the chosen child in ``graph[stack[-1]].children``."""
+        path = tuple(stack)
+        leaf = self._leaves.get(path)
+        if leaf is None:
+            return self.fallback.choices(stack, states)
+        sol, _, policy, to_graph = leaf
+        x = np.asarray(sol.index(np.asarray(states, dtype=np.int64)), dtype=np.int64)
+        if (x < 0).any():
+            from hmdp import ExecutionError
+
+            bad = int(np.asarray(states)[np.flatnonzero(x < 0)[0]])
+            raise ExecutionError(f"caller {path[-1]!r} is not active at state {bad}")
+        return to_graph[policy[x]]
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """Result of :func:`plan`."""
+
+    policy: LearnedPolicy  # the executable hierarchical policy
+    solution: Any  # HierarchySolution of solve_hierarchy with the learned rewards
+    leaf_values: dict[tuple[str, ...], np.ndarray]  # path -> [n + n_exit] optimal leaf values (SMDP rows)
+    leaf_policies: dict[tuple[str, ...], np.ndarray]  # path -> [n + n_exit] chosen child column per row
+
+
+def plan(
+    graph: Any,
+    problems: Iterable[LeafProblem] | Mapping[Context, LeafProblem],
+    rewards: Mapping[Context, np.ndarray] | Mapping[str, np.ndarray],
+    *,
+    tol: float = 1e-10,
+) -> PlanResult:
+    """Plan with learned leaf rewards into a :class:`LearnedPolicy` (see the module docstring).
+
+    Parameters
+    ----------
+    graph : hmdp.taskgraph.TaskGraph
+    problems : leaf problems from :func:`chirl.taskgraph_problems` (they carry paths and projections)
+    rewards : mapping context (or label) -> float array (S_kappa,)
+        Learned leaf rewards on each problem's leaf states (:meth:`chirl.CHIRL.rewards`).
+    tol : float
+        Tolerance of the solves.
+    """
+    from hmdp.solvers import solve_hierarchy, value_iteration
+
+    probs = list(problems.values()) if isinstance(problems, Mapping) else list(problems)
+    by_label = {p.context.label: p for p in probs}
+    path_rewards: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
+    for key, r in rewards.items():
+        label = key.label if isinstance(key, Context) else str(key)
+        p = by_label.get(label)
+        if p is None:
+            raise KeyError(f"no leaf problem for context {label!r}")
+        if p.path is None or p.solution is None:
+            raise ValueError(f"context {label!r}: plan() needs task-graph leaf problems (taskgraph_problems)")
+        arr = np.ascontiguousarray(r, dtype=np.float64)
+        if arr.shape != (p.n_states,):
+            raise ValueError(f"context {label!r}: reward must have shape ({p.n_states},); got {arr.shape}")
+        path_rewards[p.path] = leaf_rewards_to_abstract(p.solution, arr)
+    S_flat = graph.mdp.n_states
+    abstraction = any(int(p.solution.projection.size) != S_flat for p in probs if p.solution is not None)
+    hs = solve_hierarchy(
+        graph,
+        abstraction=abstraction,
+        check=False,
+        tol=tol,
+        rewards={k: v[0] for k, v in path_rewards.items()},
+        terminal_rewards={k: v[1] for k, v in path_rewards.items()},
+    )
+    leaves: dict[tuple[str, ...], tuple[Any, Sequence[str], np.ndarray]] = {}
+    values: dict[tuple[str, ...], np.ndarray] = {}
+    policies: dict[tuple[str, ...], np.ndarray] = {}
+    nt = 1 if S_flat < 50_000 else None
+    for path, (r_abs, rt_abs) in path_rewards.items():
+        sol = hs.solutions[path]
+        keys = _exit_keys(sol)
+        rows = np.concatenate(
+            [
+                r_abs[np.asarray(sol.states, dtype=np.int64)],
+                rt_abs[np.asarray(sol.projection.project(keys), dtype=np.int64)],
+            ]
+            if keys.size
+            else [r_abs[np.asarray(sol.states, dtype=np.int64)]]
+        )
+        vi = value_iteration(state_reward_model(sol.smdp, rows), tol=tol, n_threads=nt)
+        pol = np.asarray(vi.policy, dtype=np.int64)
+        leaves[path] = (sol, tuple(sol.children), pol)
+        values[path] = np.asarray(vi.values)
+        policies[path] = pol
+    return PlanResult(
+        policy=LearnedPolicy(graph, leaves, hs.policy),
+        solution=hs,
+        leaf_values=values,
+        leaf_policies=policies,
+    )
+
+
+@dataclass(frozen=True)
+class ExecutionReport:
+    """Call-and-return execution of a hierarchical policy on the flat task."""
+
+    success_rate: float  # fraction of episodes whose root returned within max_steps
+    mean_return: float  # mean undiscounted return per episode
+    mean_discounted_return: float  # mean discounted return per episode
+    mean_length: float  # mean primitive steps per episode
+    exact_value: float  # sum_s nu0(s) V^pi(s), exact (hmdp.execution.evaluate)
+    episodes: int  # number of episodes run
+
+
+def evaluate_policy(
+    graph: Any,
+    policy: HierarchicalPolicy,
+    *,
+    episodes: int = 200,
+    max_steps: int = 200,
+    rng: int | np.random.Generator | None = 0,
+    start: int | None = None,
+) -> ExecutionReport:
+    """Execute a hierarchical policy by call and return from ``mdp.initial``; success, return, exact value.
+
+    An episode succeeds when the root returns (its task is done or the MDP terminates) within
+    ``max_steps`` primitive steps (Taxi: 200, as gymnasium). ``start`` fixes the start state
+    (default: sampled from ``mdp.initial``); ``rng`` seeds starts and transitions.
+    """
+    from hmdp import ExecutionError
+    from hmdp.execution import evaluate, execute
+
+    mdp = graph.mdp
+    gen = np.random.default_rng(rng)
+    ok = 0
+    rets, disc, lens = [], [], []
+    for _ in range(int(episodes)):
+        s0 = int(gen.choice(mdp.n_states, p=mdp.initial)) if start is None else start
+        seed = int(gen.integers(2**31 - 1))
+        try:
+            ep: Any = execute(graph, policy, s0, rng=seed, max_steps=max_steps)
+            ok += bool(ep.terminated)
+        except ExecutionError as exc:  # past max_steps: a failure, its partial episode still counts
+            ep = getattr(exc, "episode", None)
+            if ep is None:
+                raise
+        rets.append(float(np.sum(ep.rewards)))
+        disc.append(ep.discounted_return(mdp.gamma))
+        lens.append(len(ep))
+    ev = evaluate(graph, policy)
+    return ExecutionReport(
+        success_rate=ok / max(int(episodes), 1),
+        mean_return=float(np.mean(rets)) if rets else float("nan"),
+        mean_discounted_return=float(np.mean(disc)) if disc else float("nan"),
+        mean_length=float(np.mean(lens)) if lens else float("nan"),
+        exact_value=float(ev.value),
+        episodes=int(episodes),
+    )

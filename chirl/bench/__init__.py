@@ -1,0 +1,52 @@
+"""Sweeps of learners over data sizes and repeats: ``chirl bench``.
+
+A sweep is every cell ``(method, domain, grid size, trajectories, repeat)`` of a plan
+(:func:`plan_cells`); :func:`run_sweep` runs the cells without a row in ``DIR/results.csv``
+(:class:`ResultStore`), appends each row as its cell completes (so an interrupted sweep resumes
+where it stopped), and runs them in this process, on joblib worker processes, or on a Dask
+cluster through dask.distributed's joblib backend, all on one code path. One cell is one call of
+a cell function (:class:`CellFunction`); the default, :func:`train_cell`, is the training code of
+``chirl train``. Figures are drawn from the CSV alone by :mod:`chirl.plots`.
+"""
+
+from chirl.bench._cells import (
+    BenchError,
+    Cell,
+    CellFunction,
+    CellOutcome,
+    CellResult,
+    derive_seed,
+    execute_cell,
+    library_versions,
+    plan_cells,
+    resolve_cell_function,
+)
+from chirl.bench._cli import QUICK, QuickSettings, add_bench_arguments, parse_int_list, run_bench
+from chirl.bench._store import COLUMNS, KEY_COLUMNS, ResultStore
+from chirl.bench._sweep import SweepReport, run_sweep
+from chirl.bench._train import check_cell, train_cell
+
+__all__ = [
+    "COLUMNS",
+    "KEY_COLUMNS",
+    "QUICK",
+    "BenchError",
+    "Cell",
+    "CellFunction",
+    "CellOutcome",
+    "CellResult",
+    "QuickSettings",
+    "ResultStore",
+    "SweepReport",
+    "add_bench_arguments",
+    "check_cell",
+    "derive_seed",
+    "execute_cell",
+    "library_versions",
+    "parse_int_list",
+    "plan_cells",
+    "resolve_cell_function",
+    "run_bench",
+    "run_sweep",
+    "train_cell",
+]

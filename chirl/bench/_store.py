@@ -1,0 +1,212 @@
+"""The results file of a sweep: ``DIR/results.csv``, one row per completed cell, resumable.
+
+Durability: a row is written only when its cell has completed, as one ``write`` of one whole
+line followed by ``flush`` and ``os.fsync``, by the one process that drives the sweep (workers
+only compute). A kill can therefore leave at most a partial *last* line, with no newline at its
+end; :meth:`ResultStore.repair` truncates it away before a resumed sweep appends, and the cell
+it belonged to runs again. Any other malformed line is corruption and raises
+:class:`~chirl.bench.BenchError` rather than being dropped silently.
+
+A lock (``fcntl.flock`` on ``DIR/.results.lock``) keeps two sweeps from appending to one
+directory at the same time.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from chirl.bench._cells import BenchError, CellOutcome
+
+__all__ = ["COLUMNS", "KEY_COLUMNS", "ResultStore"]
+
+logger = logging.getLogger(__name__)
+
+COLUMNS: tuple[str, ...] = (
+    "method",
+    "domain",
+    "size",
+    "trajectories",
+    "repeat",
+    "seed",
+    "epochs",
+    "evd",
+    "evd_normalized",
+    "evd_random",
+    "evd_fraction",
+    "nll",
+    "seconds_per_epoch",
+    "seconds",
+    "success_rate",
+    "options",
+    "hmdp_version",
+    "chirl_version",
+    "torch_version",
+    "numpy_version",
+    "host",
+    "timestamp",
+)
+"""Columns of ``results.csv``, in order."""
+
+KEY_COLUMNS: tuple[str, ...] = ("domain", "size", "method", "trajectories", "repeat", "epochs", "options")
+"""Columns that identify a cell (:attr:`chirl.bench.Cell.key`, in this order)."""
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))  # shortest round-trip form; "nan" for NaN
+
+
+class ResultStore:
+    """Append-only CSV of completed cells in ``directory/results.csv``.
+
+    Parameters
+    ----------
+    directory : path
+        The sweep directory (created when missing).
+    """
+
+    FILENAME = "results.csv"
+
+    def __init__(self, directory: str | os.PathLike[str]) -> None:
+        self.directory = Path(directory)
+        self.path = self.directory / self.FILENAME
+        self._header = ",".join(COLUMNS) + "\n"
+
+    # ---- reading ---------------------------------------------------------------------------
+    def repair(self) -> int:
+        """Drop a partial last line left by a kill; returns the number of bytes removed.
+
+        Also writes the header into a missing or empty file (or one holding only a partial header).
+        """
+        self.directory.mkdir(parents=True, exist_ok=True)
+        if not self.path.exists():
+            self._write_header()
+            return 0
+        with open(self.path, "rb+") as f:
+            data = f.read()
+            cut = data.rfind(b"\n") + 1
+            dropped = len(data) - cut
+            if dropped:
+                logger.warning(
+                    "%s: dropping a partial last line of %d bytes (a sweep was killed mid-write): %r",
+                    self.path,
+                    dropped,
+                    data[cut : cut + 80],
+                )
+                f.truncate(cut)
+                f.flush()
+                os.fsync(f.fileno())
+        if cut == 0:
+            self._write_header()
+        return dropped
+
+    def _write_header(self) -> None:
+        with open(self.path, "w", newline="") as f:
+            f.write(self._header)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def rows(self) -> list[dict[str, str]]:
+        """All complete rows (strings), in file order; a partial last line is ignored, not removed."""
+        if not self.path.exists():
+            return []
+        data = self.path.read_bytes()
+        data = data[: data.rfind(b"\n") + 1]
+        return self.parse(data.decode(), source=str(self.path))
+
+    @staticmethod
+    def parse(text: str, *, source: str = "results.csv") -> list[dict[str, str]]:
+        """Rows of a results file's text (without a partial last line); checks the header and widths."""
+        if not text:
+            return []
+        reader = csv.reader(io.StringIO(text))
+        header = next(reader, None)
+        if header is None:
+            return []
+        if tuple(header) != COLUMNS:
+            raise BenchError(
+                f"{source}: header {header!r} is not this harness's columns {list(COLUMNS)!r}; "
+                "write the sweep to a fresh directory"
+            )
+        rows = []
+        for i, rec in enumerate(reader, start=2):
+            if len(rec) != len(COLUMNS):
+                raise BenchError(f"{source}, line {i}: {len(rec)} fields, expected {len(COLUMNS)}: {rec!r}")
+            rows.append(dict(zip(COLUMNS, rec, strict=True)))
+        return rows
+
+    def done(self) -> set[tuple[str, ...]]:
+        """Keys (:attr:`Cell.key`) of the cells with a row."""
+        keys: set[tuple[str, ...]] = set()
+        dup = 0
+        for row in self.rows():
+            k = tuple(row[c] for c in KEY_COLUMNS)
+            dup += k in keys
+            keys.add(k)
+        if dup:
+            logger.warning("%s: %d duplicate cell row(s); the first of each counts", self.path, dup)
+        return keys
+
+    # ---- writing ---------------------------------------------------------------------------
+    def append(self, outcome: CellOutcome) -> None:
+        """Append the row of a completed cell: one write of one line, flush, fsync."""
+        if outcome.result is None:
+            raise BenchError(f"cell {outcome.cell.label()} failed: it has no row")
+        c, r, v = outcome.cell, outcome.result, outcome.versions
+        values: Sequence[str] = (
+            c.method,
+            c.domain,
+            "" if c.size is None else str(c.size),
+            str(c.trajectories),
+            str(c.repeat),
+            str(c.seed),
+            str(r.epochs),
+            _fmt(r.evd),
+            _fmt(r.evd_normalized),
+            _fmt(r.evd_random),
+            _fmt(r.evd_fraction),
+            _fmt(r.nll),
+            _fmt(r.seconds_per_epoch),
+            _fmt(outcome.seconds),
+            _fmt(r.success_rate),
+            c.options_json,
+            v.get("hmdp", ""),
+            v.get("chirl", ""),
+            v.get("torch", ""),
+            v.get("numpy", ""),
+            outcome.host,
+            outcome.finished,
+        )
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(values)
+        line = buf.getvalue()
+        if line.count("\n") != 1:
+            raise BenchError(f"cell {c.label()}: a field holds a newline; refusing to write {line!r}")
+        with open(self.path, "a", newline="") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+    @contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the directory's sweep lock; raises :class:`BenchError` when another sweep holds it."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock
+            yield
+            return
+        with open(self.directory / ".results.lock", "a") as lf:
+            try:
+                fcntl.flock(lf.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError as exc:
+                raise BenchError(f"another sweep is writing {os.fspath(self.directory)!r}") from exc
+            try:
+                yield
+            finally:
+                fcntl.flock(lf.fileno(), fcntl.LOCK_UN)

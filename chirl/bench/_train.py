@@ -1,0 +1,90 @@
+"""The real cell function: one ``chirl train`` run (:func:`chirl.cli.train`) on a sweep cell.
+
+A cell's ``size`` is the domain's grid side (``--size``); its options are split between the
+domain (:data:`chirl.cli.DOMAIN_OPTIONS`: ``slip``, ``terminals``, ``map_seed``, ``gamma``), the
+learner's hyper-parameters (``lr``, ``l1``, ``l2``; default the paper's for the domain), the
+evaluation (``episodes``, default 200) and further learner keyword arguments
+(``learner_options``, a mapping). The task of a (domain, options) pair is built once per worker
+process and reused by every cell that worker runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from chirl.bench._cells import BenchError, Cell, CellResult
+
+__all__ = ["TRAIN_OPTIONS", "check_cell", "train_cell"]
+
+TRAIN_OPTIONS = ("lr", "l1", "l2", "episodes", "device", "learner_options")
+"""Cell options passed to :func:`chirl.cli.train` itself (the rest go to the domain)."""
+
+
+def _split(cell: Cell) -> tuple[dict[str, Any], dict[str, Any]]:
+    from chirl.baselines import METHODS
+    from chirl.cli import DOMAIN_OPTIONS
+
+    if cell.method not in METHODS:
+        raise BenchError(
+            f"cell {cell.label()}: unknown method {cell.method!r}; methods: {', '.join(METHODS)}"
+        )
+    known = DOMAIN_OPTIONS.get(cell.domain)
+    if known is None:
+        raise BenchError(
+            f"cell {cell.label()}: unknown domain {cell.domain!r}; domains: {', '.join(DOMAIN_OPTIONS)}"
+        )
+    opts = dict(cell.options)
+    train_opts = {k: opts.pop(k) for k in TRAIN_OPTIONS if k in opts}
+    domain_opts = dict(opts)
+    if "size" in domain_opts:
+        raise BenchError(
+            f"cell {cell.label()}: give the grid side as the cell's size (--sizes), not an option"
+        )
+    bad = [k for k in domain_opts if k not in known]
+    if bad:
+        allowed = [k for k in known if k != "size"] + list(TRAIN_OPTIONS)
+        raise BenchError(
+            f"cell {cell.label()}: unknown option(s) {', '.join(bad)}; options: {', '.join(allowed)}"
+        )
+    if cell.size is not None:
+        if "size" not in known:
+            raise BenchError(f"domain {cell.domain!r} has no grid size; drop --sizes")
+        domain_opts["size"] = int(cell.size)
+    return domain_opts, train_opts
+
+
+def check_cell(cell: Cell) -> None:
+    """Raise :class:`~chirl.bench.BenchError` when the cell's method, domain or options are unknown."""
+    _split(cell)
+
+
+def train_cell(cell: Cell) -> CellResult | Mapping[str, Any]:
+    """Train ``cell.method`` on ``cell.domain`` from ``cell.trajectories`` expert trajectories and score it.
+
+    Parameters
+    ----------
+    cell : Cell
+
+    Returns
+    -------
+    CellResult
+        EVD (raw, normalised, of the random policy, as a fraction of it) of the learned reward's
+        policy on the flat task, the final demonstration NLL, seconds per epoch, the success rate,
+        and the run's other numbers in ``extra``.
+    """
+    from chirl.cli import train
+
+    domain_opts, train_opts = _split(cell)
+    out = train(
+        cell.domain,
+        method=cell.method,
+        trajectories=int(cell.trajectories),
+        epochs=int(cell.epochs),
+        seed=int(cell.seed),
+        episodes=int(train_opts.pop("episodes", 200)),
+        domain_options=domain_opts,
+        progress=False,
+        **train_opts,
+    )
+    return CellResult.from_mapping({**out, "nll": out.get("final_nll")})

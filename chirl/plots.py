@@ -1,0 +1,526 @@
+"""Figures of the seed paper from sweep results alone (``results.csv`` written by ``chirl bench``).
+
+* :func:`figure_comparison` (paper Figure 4): one row of panels per domain, EVD and training
+  time (seconds per epoch) against the number of trajectories on a log axis; a mean line and a
+  standard-deviation band per method.
+* :func:`figure_ablation` (Figure 5a): the same two panels on Taxi for CHIRL, HIRL (data
+  sharing) and CHIRL without state abstraction.
+* :func:`figure_scaling` (Figure 5b): seconds per epoch (and EVD) against the Taxi grid side,
+  per method, with the ratio of each method's time to CHIRL's written at the largest grid.
+
+Nothing is recomputed: every number is a mean or standard deviation (``ddof=1``; 0 for a single
+repeat) over the rows of a group. ``chirl plot DIR [DIR ...]`` writes every figure the rows
+support, as PNG and SVG. matplotlib is the optional ``plot`` extra; figures are built without
+pyplot, so no display is needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import math
+import os
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from chirl.bench._cells import BenchError
+from chirl.bench._store import ResultStore
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+__all__ = [
+    "METHOD_STYLE",
+    "Series",
+    "add_plot_arguments",
+    "figure_ablation",
+    "figure_comparison",
+    "figure_scaling",
+    "load_results",
+    "plot_results",
+    "run_plot",
+    "series",
+]
+
+logger = logging.getLogger(__name__)
+
+#: label and colour of each method (others get the next colours of matplotlib's cycle)
+METHOD_STYLE: dict[str, tuple[str, str]] = {
+    "chirl": ("CHIRL", "#1f77b4"),
+    "hirl": ("HIRL", "#ff7f0e"),
+    "deepirl": ("DeepMaxEntIRL", "#2ca02c"),
+    "maxent": ("MaxEnt", "#d62728"),
+    "chirl-noabs": ("CHIRL-NoAbs", "#9467bd"),
+}
+_EXTRA_COLOURS = ("#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
+
+DOMAIN_TITLES = {"goalnav": "GoalNav", "jctnav": "JctNav", "taxi": "Taxi"}
+DOMAIN_ORDER = ("goalnav", "jctnav", "taxi")
+DEFAULT_SIZES = {"taxi": 5, "goalnav": 5, "jctnav": 32}  # the domains' default grid sides
+
+METRIC_LABELS = {
+    "evd": "EVD",
+    "evd_normalized": "EVD / |R*|_1",
+    "evd_fraction": "EVD / EVD(random)",
+    "nll": "NLL",
+    "seconds_per_epoch": "seconds per epoch",
+    "success_rate": "success rate",
+}
+
+_INT_COLUMNS = ("trajectories", "repeat", "seed", "epochs")
+_FLOAT_COLUMNS = (
+    "evd",
+    "evd_normalized",
+    "evd_random",
+    "evd_fraction",
+    "nll",
+    "seconds_per_epoch",
+    "seconds",
+    "success_rate",
+)
+
+
+# ---- reading -------------------------------------------------------------------------------------
+def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+    """Rows of one or more sweeps, typed: ints, floats, ``size`` an int (the domain default when blank).
+
+    Parameters
+    ----------
+    sources : iterable of path
+        Sweep directories (holding ``results.csv``) or results files.
+
+    Returns
+    -------
+    list of dict
+        One dict per row with the columns of :data:`chirl.bench.COLUMNS`; a row present in two
+        sources (same cell) is kept once.
+    """
+    rows: list[dict[str, Any]] = []
+    seen: set[tuple[Any, ...]] = set()
+    for src in sources:
+        p = Path(src)
+        path = p / ResultStore.FILENAME if p.is_dir() else p
+        if not path.exists():
+            raise BenchError(f"no results file at {os.fspath(path)!r}")
+        data = path.read_bytes()
+        for raw in ResultStore.parse(data[: data.rfind(b"\n") + 1].decode(), source=str(path)):
+            row: dict[str, Any] = dict(raw)
+            for c in _INT_COLUMNS:
+                row[c] = int(raw[c])
+            for c in _FLOAT_COLUMNS:
+                row[c] = float(raw[c]) if raw[c] else math.nan
+            row["size"] = int(raw["size"]) if raw["size"] else DEFAULT_SIZES.get(raw["domain"], 0)
+            key = (row["domain"], row["size"], row["method"], row["trajectories"], row["repeat"])
+            key += (row["epochs"], row["options"])
+            if key in seen:
+                continue
+            seen.add(key)
+            rows.append(row)
+    return rows
+
+
+@dataclass(frozen=True)
+class Series:
+    """One line of a figure: a method's mean and standard deviation of a metric along ``x``."""
+
+    method: str  # method name
+    x: np.ndarray  # [n] x values, increasing
+    mean: np.ndarray  # [n] mean of the metric over the rows at each x
+    std: np.ndarray  # [n] sample standard deviation (ddof=1; 0 for one row)
+    count: np.ndarray  # [n] int: rows at each x
+
+
+def series(rows: Sequence[Mapping[str, Any]], metric: str, *, x: str = "trajectories") -> dict[str, Series]:
+    """Mean and standard deviation of ``metric`` per method and ``x`` value (NaN rows skipped).
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        Typed rows (:func:`load_results`), already restricted to one panel.
+    metric : str
+        A float column (``evd``, ``seconds_per_epoch``, ...).
+    x : str
+        The grouping column (``trajectories`` or ``size``).
+
+    Returns
+    -------
+    dict
+        method -> :class:`Series`, in the order methods first appear.
+    """
+    groups: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        v = float(r[metric])
+        if math.isfinite(v):
+            groups[r["method"]][int(r[x])].append(v)
+        else:
+            groups[r["method"]]  # keep the method's place in the order
+    out = {}
+    for m, by_x in groups.items():
+        if not by_x:
+            continue
+        xs = np.array(sorted(by_x), dtype=np.int64)
+        vals = [np.asarray(by_x[int(k)]) for k in xs]
+        out[m] = Series(
+            method=m,
+            x=xs,
+            mean=np.array([v.mean() for v in vals]),
+            std=np.array([v.std(ddof=1) if v.size > 1 else 0.0 for v in vals]),
+            count=np.array([v.size for v in vals], dtype=np.int64),
+        )
+    return out
+
+
+def _latest_epochs(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """Per (domain, size, method, options), keep the rows of the largest epoch count."""
+    best: dict[tuple[Any, ...], int] = {}
+    for r in rows:
+        k = (r["domain"], r["size"], r["method"], r["options"])
+        best[k] = max(best.get(k, 0), r["epochs"])
+    kept = [r for r in rows if r["epochs"] == best[(r["domain"], r["size"], r["method"], r["options"])]]
+    if len(kept) < len(rows):
+        logger.info(
+            "plots: %d rows with fewer epochs than their group's largest are left out", len(rows) - len(kept)
+        )
+    return kept
+
+
+def _select(
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    domain: str,
+    size: int | None = None,
+    methods: Sequence[str] | None = None,
+) -> list[Mapping[str, Any]]:
+    sel = [r for r in rows if r["domain"] == domain and (methods is None or r["method"] in methods)]
+    if size is not None:
+        sel = [r for r in sel if r["size"] == size]
+    return sel
+
+
+def _panel_size(rows: Sequence[Mapping[str, Any]], domain: str) -> int | None:
+    """Grid side shown for a domain in Figure 4: its default when present, else its smallest."""
+    sizes = {r["size"] for r in rows if r["domain"] == domain}
+    if not sizes:
+        return None
+    d = DEFAULT_SIZES.get(domain)
+    return d if d in sizes else min(sizes)
+
+
+# ---- drawing -------------------------------------------------------------------------------------
+def _mpl() -> Any:
+    try:
+        return importlib.import_module("matplotlib.figure")
+    except ImportError as exc:  # pragma: no cover - optional extra
+        raise BenchError("chirl.plots needs matplotlib (the optional 'plot' extra)") from exc
+
+
+def _style(method: str, order: list[str]) -> tuple[str, str]:
+    if method in METHOD_STYLE:
+        return METHOD_STYLE[method]
+    if method not in order:
+        order.append(method)
+    return method, _EXTRA_COLOURS[order.index(method) % len(_EXTRA_COLOURS)]
+
+
+def _draw(
+    ax: Axes, data: Mapping[str, Series], *, log_y: bool = False, extra: list[str] | None = None
+) -> None:
+    extra = [] if extra is None else extra
+    for m, s in data.items():
+        label, colour = _style(m, extra)
+        ax.plot(s.x, s.mean, color=colour, label=label, marker="o", markersize=3, linewidth=1.5)
+        lo, hi = s.mean - s.std, s.mean + s.std
+        if log_y:
+            lo = np.where(lo > 0, lo, s.mean * 0.5)  # a band below zero has no place on a log axis
+        ax.fill_between(s.x, lo, hi, color=colour, alpha=0.2, linewidth=0)
+    if log_y:
+        ticker = importlib.import_module("matplotlib.ticker")
+        ax.set_yscale("log")
+        ax.yaxis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _pos: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+    ax.grid(True, which="major", alpha=0.3)
+
+
+def _legend(fig: Figure, axes: Iterable[Axes]) -> None:
+    """One legend for the figure, above the panels, with every method drawn in any panel."""
+    handles: dict[str, Any] = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    fig.legend(
+        list(handles.values()), list(handles), loc="outside upper center", ncols=len(handles), fontsize=8
+    )
+
+
+def _log2_x(ax: Axes, xs: Iterable[int]) -> None:
+    ticks = sorted(set(int(v) for v in xs))
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ticks)
+    ax.set_xticklabels([str(t) for t in ticks])
+    ax.minorticks_off()
+
+
+def figure_comparison(
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    metric: str = "evd",
+    domains: Sequence[str] | None = None,
+    methods: Sequence[str] | None = ("chirl", "hirl", "deepirl", "maxent"),
+) -> Figure:
+    """Paper Figure 4: per domain, EVD and seconds per epoch against the number of trajectories.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        Typed rows (:func:`load_results`).
+    metric : str
+        The EVD column to show: ``evd`` (raw), ``evd_normalized`` or ``evd_fraction``.
+    domains : sequence of str, optional
+        Rows of panels, default every domain in the rows (GoalNav, JctNav, Taxi first).
+    methods : sequence of str, optional
+        Methods drawn (``None``: all).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    rows = _latest_epochs(rows)
+    present = list(dict.fromkeys(r["domain"] for r in rows))
+    if domains is None:
+        domains = [d for d in DOMAIN_ORDER if d in present] + [d for d in present if d not in DOMAIN_ORDER]
+    if not domains:
+        raise BenchError("no rows to plot")
+    fig = _mpl().Figure(figsize=(8.0, 2.6 * len(domains)), layout="constrained")
+    axes = fig.subplots(len(domains), 2, squeeze=False)
+    extra: list[str] = []
+    for i, d in enumerate(domains):
+        size = _panel_size(rows, d)
+        sel = _select(rows, domain=d, size=size, methods=methods)
+        if not sel:
+            raise BenchError(f"no rows for domain {d!r}")
+        ev, tm = series(sel, metric), series(sel, "seconds_per_epoch")
+        _draw(axes[i, 0], ev, extra=extra)
+        _draw(axes[i, 1], tm, log_y=True, extra=extra)
+        xs = [r["trajectories"] for r in sel]
+        epochs = sorted({r["epochs"] for r in sel})
+        reps = max((int(s.count.max()) for s in ev.values()), default=0)
+        title = DOMAIN_TITLES.get(d, d) + ("" if size == DEFAULT_SIZES.get(d) else f" {size}x{size}")
+        for j, what in enumerate((METRIC_LABELS.get(metric, metric), "training time (s / epoch)")):
+            ax = axes[i, j]
+            _log2_x(ax, xs)
+            ax.set_title(f"{title}: {what}", fontsize=10)
+            ax.set_ylabel(what)
+            if i == len(domains) - 1:
+                ax.set_xlabel("number of trajectories")
+        axes[i, 0].annotate(
+            f"{'/'.join(map(str, epochs))} epochs, up to {reps} repeats",
+            xy=(0.98, 0.95),
+            xycoords="axes fraction",
+            ha="right",
+            va="top",
+            fontsize=7,
+            color="0.35",
+        )
+    _legend(fig, axes.ravel())
+    return fig
+
+
+def figure_ablation(
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    metric: str = "evd",
+    domain: str = "taxi",
+    methods: Sequence[str] = ("chirl", "hirl", "chirl-noabs"),
+) -> Figure:
+    """Paper Figure 5a: data sharing (CHIRL vs HIRL) and state abstraction (CHIRL vs CHIRL-NoAbs).
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        Typed rows (:func:`load_results`).
+    metric : str
+        The EVD column shown.
+    domain : str
+        Default Taxi (the paper's ablation task), at its default grid side when present.
+    methods : sequence of str
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    rows = _latest_epochs(rows)
+    size = _panel_size(rows, domain)
+    sel = _select(rows, domain=domain, size=size, methods=methods)
+    if not sel:
+        raise BenchError(f"no rows of {', '.join(methods)} on {domain!r} for the ablation figure")
+    fig = _mpl().Figure(figsize=(8.0, 2.9), layout="constrained")
+    ax_e, ax_t = fig.subplots(1, 2)
+    _draw(ax_e, series(sel, metric))
+    _draw(ax_t, series(sel, "seconds_per_epoch"), log_y=True)
+    xs = [r["trajectories"] for r in sel]
+    name = DOMAIN_TITLES.get(domain, domain)
+    for ax, what in ((ax_e, METRIC_LABELS.get(metric, metric)), (ax_t, "training time (s / epoch)")):
+        _log2_x(ax, xs)
+        ax.set_xlabel("number of trajectories")
+        ax.set_ylabel(what)
+        ax.set_title(f"{name} ablation: {what}", fontsize=10)
+    _legend(fig, (ax_e, ax_t))
+    return fig
+
+
+def figure_scaling(
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    metric: str = "evd",
+    domain: str = "taxi",
+    methods: Sequence[str] | None = ("chirl", "chirl-noabs", "hirl", "deepirl"),
+    trajectories: int | None = None,
+    reference: str = "chirl",
+) -> Figure:
+    """Paper Figure 5b: seconds per epoch and EVD against the grid side (Taxi 5x5 -> 20x20).
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        Typed rows (:func:`load_results`) with at least two grid sides of ``domain``.
+    metric : str
+        The EVD column of the right-hand panel.
+    domain : str
+    methods : sequence of str, optional
+    trajectories : int, optional
+        Data size shown; default the largest one present at every grid side.
+    reference : str
+        Method whose time the others are divided by in the annotations (``DeepMaxEntIRL / CHIRL``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    rows = _latest_epochs(rows)
+    sel = _select(rows, domain=domain, methods=methods)
+    sizes = sorted({r["size"] for r in sel})
+    if len(sizes) < 2:
+        raise BenchError(
+            f"the scaling figure needs rows at two or more grid sides of {domain!r}; got {sizes}"
+        )
+    if trajectories is None:
+        common = set.intersection(*({r["trajectories"] for r in sel if r["size"] == s} for s in sizes))
+        if not common:
+            raise BenchError(f"no data size is present at every grid side {sizes} of {domain!r}")
+        trajectories = max(common)
+    sel = [r for r in sel if r["trajectories"] == trajectories]
+    fig = _mpl().Figure(figsize=(8.0, 3.0), layout="constrained")
+    ax_t, ax_e = fig.subplots(1, 2)
+    tm = series(sel, "seconds_per_epoch", x="size")
+    _draw(ax_t, tm, log_y=True)
+    _draw(ax_e, series(sel, metric, x="size"))
+    ref = tm.get(reference)
+    if ref is not None:
+        for m, s in tm.items():
+            if m == reference or s.x[-1] != ref.x[-1]:
+                continue
+            ratio = s.mean[-1] / ref.mean[-1]
+            ax_t.annotate(
+                f"{ratio:.0f}x" if ratio >= 10 else f"{ratio:.1f}x",
+                xy=(s.x[-1], s.mean[-1]),
+                xytext=(4, 0),
+                textcoords="offset points",
+                fontsize=7,
+                va="center",
+                color=_style(m, [])[1],
+            )
+    name = DOMAIN_TITLES.get(domain, domain)
+    for ax, what in ((ax_t, "training time (s / epoch)"), (ax_e, METRIC_LABELS.get(metric, metric))):
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(sizes)
+        ax.set_xticklabels([f"{s}x{s}" for s in sizes])
+        ax.set_xlim(sizes[0] / 1.15, sizes[-1] * 1.3)  # room for the ratio labels
+        ax.minorticks_off()
+        ax.set_xlabel("grid")
+        ax.set_ylabel(what)
+        ax.set_title(f"{name}, {trajectories} trajectories: {what}", fontsize=10)
+    _legend(fig, (ax_t, ax_e))
+    return fig
+
+
+# ---- files ---------------------------------------------------------------------------------------
+def _save(fig: Figure, stem: Path, formats: Sequence[str]) -> list[Path]:
+    out = []
+    for fmt in formats:
+        path = stem.with_suffix("." + fmt)
+        meta: dict[str, Any] = {"Date": None} if fmt == "svg" else {"Software": None} if fmt == "png" else {}
+        fig.savefig(path, dpi=150, metadata=meta)  # no timestamp: files change only when the data do
+        out.append(path)
+    return out
+
+
+def plot_results(
+    sources: Iterable[str | os.PathLike[str]],
+    out: str | os.PathLike[str] | None = None,
+    *,
+    metric: str = "evd",
+    formats: Sequence[str] = ("png", "svg"),
+) -> list[Path]:
+    """Write every figure the results support: ``figure4``, ``figure5a``, ``figure5b``.
+
+    Parameters
+    ----------
+    sources : iterable of path
+        Sweep directories or results files.
+    out : path, optional
+        Output directory, default ``figures/`` in the first source directory.
+    metric : str
+        EVD column shown (``evd``, ``evd_normalized``, ``evd_fraction``).
+    formats : sequence of str
+        File formats (matplotlib names).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    srcs = [Path(s) for s in sources]
+    if not srcs:
+        raise BenchError("give at least one sweep directory")
+    rows = load_results(srcs)
+    if not rows:
+        raise BenchError(f"no rows in {', '.join(map(str, srcs))}")
+    if metric not in METRIC_LABELS:
+        raise BenchError(f"unknown metric {metric!r}; metrics: {', '.join(METRIC_LABELS)}")
+    dest = Path(out) if out is not None else (srcs[0] if srcs[0].is_dir() else srcs[0].parent) / "figures"
+    dest.mkdir(parents=True, exist_ok=True)
+    written = []
+    fig = figure_comparison(rows, metric=metric, methods=None)
+    written += _save(fig, dest / "figure4", formats)
+    methods = {r["method"] for r in rows if r["domain"] == "taxi"}
+    if {"chirl", "hirl"} <= methods or {"chirl", "chirl-noabs"} <= methods:
+        written += _save(figure_ablation(rows, metric=metric), dest / "figure5a", formats)
+    if len({r["size"] for r in rows if r["domain"] == "taxi"}) >= 2:
+        written += _save(figure_scaling(rows, metric=metric), dest / "figure5b", formats)
+    for p in written:
+        logger.info("wrote %s", p)
+    return written
+
+
+def add_plot_arguments(p: argparse.ArgumentParser) -> None:
+    """Add ``chirl plot``'s arguments to a (sub-command) parser."""
+    p.add_argument("dirs", nargs="+", help="sweep directories (or results.csv files) written by chirl bench")
+    p.add_argument("--out", default=None, help="output directory (default DIR/figures)")
+    p.add_argument("--metric", default="evd", choices=sorted(METRIC_LABELS), help="EVD column (default evd)")
+    p.add_argument("--formats", default="png,svg", help="comma-separated file formats (default png,svg)")
+
+
+def run_plot(a: argparse.Namespace) -> int:
+    """Run ``chirl plot`` from parsed arguments; prints the files written."""
+    formats = [f.strip() for f in a.formats.split(",") if f.strip()]
+    for p in plot_results(a.dirs, a.out, metric=a.metric, formats=formats):
+        print(p)
+    return 0

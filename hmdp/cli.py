@@ -1,0 +1,277 @@
+"""The ``hmdp`` command line.
+
+::
+
+    hmdp solve taxi --size N --terminals k [--slip p] [--fickle] [--gamma g] [--tol t] [--json]
+    hmdp solve goalnav [--size N] [--slip p] [--gamma g] [--tol t] [--json]
+
+``solve`` builds the domain's flat model and solves it with
+:func:`hmdp.solvers.value_iteration`, then prints a table (model size, build and solve
+times, iterations, convergence, the mean value over ``mdp.initial`` and a few sample
+states) or, with ``--json``, one JSON object on stdout. A progress line runs on stderr
+while a solve takes longer than a second (``--no-progress`` turns it off); stdout stays
+clean for ``--json``.
+
+Structure: one argparse sub-command per verb (``solve``), one sub-sub-command per domain,
+registered in :data:`DOMAINS` (argument adder + builder), so new verbs (``graph``) and
+options (``--flat``) slot in. Imports are lazy: ``hmdp --help`` and the solve path load
+neither gymnasium nor matplotlib.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["DOMAINS", "DomainEntry", "build_parser", "main"]
+
+logger = logging.getLogger("hmdp.cli")
+
+
+# ---- domains ---------------------------------------------------------------------------------------
+def _taxi_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--size", type=int, default=5, help="grid side N (default 5)")
+    p.add_argument("--terminals", type=int, default=4, help="number of landmarks k (default 4)")
+    p.add_argument("--slip", type=float, default=0.0, help="probability of a perpendicular move (default 0)")
+    p.add_argument("--fickle", action="store_true", help="Fickle Taxi (Dietterich 2000)")
+
+
+def _taxi_build(a: argparse.Namespace) -> Any:
+    from hmdp.domains import taxi
+
+    return taxi.make(size=a.size, terminals=a.terminals, slip=a.slip, fickle=a.fickle, gamma=a.gamma)
+
+
+def _goalnav_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--size", type=int, default=5, help="grid side N (default 5)")
+    p.add_argument(
+        "--slip", type=float, default=0.2, help="probability of a perpendicular move (default 0.2)"
+    )
+
+
+def _goalnav_build(a: argparse.Namespace) -> Any:
+    from hmdp.domains import goalnav
+
+    return goalnav.make(gamma=a.gamma, size=a.size, slip=a.slip)
+
+
+@dataclass(frozen=True)
+class DomainEntry:
+    """A domain the command line knows: its options and how to build it from them."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    build: Callable[[argparse.Namespace], Any]  # namespace -> hmdp.domains.Domain
+
+
+DOMAINS: dict[str, DomainEntry] = {
+    "taxi": DomainEntry("Taxi (Dietterich 2000), N x N, k terminals", _taxi_args, _taxi_build),
+    "goalnav": DomainEntry("GoalNav (CHIRL paper, section 4.3.1)", _goalnav_args, _goalnav_build),
+}
+
+
+# ---- parser ----------------------------------------------------------------------------------------
+def _solver_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("solver")
+    g.add_argument("--gamma", type=float, default=0.95, help="discount (default 0.95)")
+    g.add_argument(
+        "--tol", type=float, default=1e-8, help="guaranteed sup-norm error of the values (default 1e-8)"
+    )
+    g.add_argument("--max-iter", type=int, default=10_000, help="most value iteration sweeps (default 10000)")
+    g.add_argument(
+        "--method", choices=("jacobi", "gauss-seidel"), default="jacobi", help="sweep (default jacobi)"
+    )
+    g.add_argument("--samples", type=int, default=5, help="sample start states to show (default 5)")
+    out = p.add_argument_group("output")
+    out.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    out.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the ``hmdp`` argument parser (sub-commands: ``solve <domain>``)."""
+    parser = argparse.ArgumentParser(prog="hmdp", description="Hierarchical MDP planning toolkit.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level on stderr")
+    verbs = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    solve = verbs.add_parser(
+        "solve", help="build a domain and solve it", description="Build a domain and solve it."
+    )
+    doms = solve.add_subparsers(dest="domain", metavar="DOMAIN", required=True)
+    for name, entry in DOMAINS.items():
+        p = doms.add_parser(name, help=entry.help, description=f"Solve {entry.help}.")
+        entry.add_arguments(p)
+        _solver_args(p)
+        p.set_defaults(handler=_solve)
+    return parser
+
+
+# ---- progress ---------------------------------------------------------------------------------------
+class _Progress:
+    """Elapsed time of a phase on stderr, once it has run for ``delay`` seconds.
+
+    On a terminal one line rewritten every ``every`` seconds (erased at the end);
+    otherwise (a log file, CI) a plain line every ``log_every`` seconds.
+    """
+
+    def __init__(
+        self, what: str, *, enabled: bool, delay: float = 1.0, every: float = 0.5, log_every: float = 10.0
+    ) -> None:
+        self.what, self.enabled, self.delay, self.every, self.log_every = (
+            what,
+            enabled,
+            delay,
+            every,
+            log_every,
+        )
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> _Progress:
+        if self.enabled:
+            self._t0 = time.perf_counter()
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        if self._stop.wait(self.delay):
+            return
+        stream = sys.stderr
+        if not stream.isatty():  # a log, not a terminal: a plain line now and then
+            while True:
+                stream.write(f"hmdp: {self.what}: {time.perf_counter() - self._t0:.0f} s elapsed\n")
+                stream.flush()
+                if self._stop.wait(self.log_every):
+                    return
+        width = 0
+        while True:  # a terminal: one line, rewritten in place, erased at the end
+            line = f"{self.what}: {time.perf_counter() - self._t0:.1f} s elapsed"
+            width = max(width, len(line))
+            stream.write("\r" + line.ljust(width))
+            stream.flush()
+            if self._stop.wait(self.every):
+                stream.write("\r" + " " * width + "\r")
+                stream.flush()
+                return
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+
+# ---- solve ----------------------------------------------------------------------------------------
+def _solve(a: argparse.Namespace) -> int:
+    import numpy as np
+
+    from hmdp.solvers import value_iteration
+
+    show = not a.no_progress
+    t0 = time.perf_counter()
+    with _Progress(f"building {a.domain}", enabled=show):
+        domain = DOMAINS[a.domain].build(a)
+    build_s = time.perf_counter() - t0
+    mdp = domain.mdp
+    logger.info("built %r in %.3f s", mdp, build_s)
+
+    t0 = time.perf_counter()
+    with _Progress(f"value iteration on {mdp.n_states:,} states", enabled=show):
+        sol = value_iteration(mdp, tol=a.tol, max_iter=a.max_iter, method=a.method)
+    solve_s = time.perf_counter() - t0
+
+    starts = np.flatnonzero(mdp.initial > 0)
+    picks = (
+        starts[np.linspace(0, starts.size - 1, num=min(a.samples, starts.size)).round().astype(int)]
+        if a.samples > 0 and starts.size
+        else np.zeros(0, dtype=int)
+    )
+    samples = [
+        {
+            "index": int(s),
+            "state": mdp.space.state(int(s)).as_dict(),
+            "value": float(sol.values[s]),
+            "action": mdp.actions[int(sol.policy[s])],
+        }
+        for s in picks
+    ]
+    report = {
+        "domain": domain.name,
+        "params": dict(domain.params),
+        "solver": "value_iteration",
+        "method": a.method,
+        "states": mdp.n_states,
+        "actions": mdp.n_actions,
+        "nnz": int(mdp.transitions.nnz),
+        "build_seconds": build_s,
+        "solve_seconds": solve_s,
+        "iterations": int(sol.iterations),
+        "converged": bool(sol.converged),
+        "error_bound": float(sol.error_bound),
+        "tol": a.tol,
+        "mean_initial_value": float(mdp.initial @ sol.values),
+        "samples": samples,
+    }
+    if a.json:
+        json.dump(report, sys.stdout, default=_json_default)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(_table(report))
+    return 0
+
+
+def _json_default(x: Any) -> Any:
+    if hasattr(x, "item"):
+        return x.item()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def _table(r: dict[str, Any]) -> str:
+    params = " ".join(f"{k}={v}" for k, v in r["params"].items())
+    rows = [
+        ("states", f"{r['states']:,}"),
+        ("actions", str(r["actions"])),
+        ("nnz", f"{r['nnz']:,}"),
+        ("build time", f"{r['build_seconds']:.3f} s"),
+        ("solve time", f"{r['solve_seconds']:.3f} s"),
+        ("iterations", str(r["iterations"])),
+        ("converged", f"{r['converged']} (error bound {r['error_bound']:.3g}, tol {r['tol']:g})"),
+        ("mean value over initial", f"{r['mean_initial_value']:.6f}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    lines = [f"{r['domain']} ({params}): flat value iteration, {r['method']}"]
+    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
+    if r["samples"]:
+        lines.append("  sample start states:")
+        for s in r["samples"]:
+            st = ", ".join(f"{k}={v}" for k, v in s["state"].items())
+            lines.append(f"    {s['index']:>8}  ({st})  V = {s['value']:.6f}  act {s['action']}")
+    return "\n".join(lines) + "\n"
+
+
+# ---- entry point -----------------------------------------------------------------------------------
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``hmdp`` command line; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        stream=sys.stderr,
+        format="%(name)s: %(message)s",
+    )
+    from hmdp._errors import HMDPError
+
+    try:
+        return int(args.handler(args))
+    except HMDPError as exc:
+        print(f"hmdp: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

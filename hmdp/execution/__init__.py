@@ -1,0 +1,21 @@
+"""Call-and-return execution of hierarchical policies, and its exact value.
+
+- :func:`execute`: run a :class:`~hmdp.taskgraph.HierarchicalPolicy` on a task graph by
+  subroutine call and return (MAXQ semantics), on the model or on a gymnasium environment;
+  returns an :class:`Episode` with per-step call stacks and one :class:`Call` record per
+  call frame (its :class:`Decision` s: abstract state, chosen child, where the child returned).
+- :class:`TabularPolicy`: any hierarchical policy tabulated per call path over full states
+  (vectorized lookups; what :mod:`hmdp.io` saves).
+- :func:`evaluate`: the exact expected return of that execution on the flat MDP, from the
+  reachable (state, call stack) Markov chain (:class:`ExecutedValue`), so EVD needs no
+  Monte Carlo.
+
+The semantics are in the module docstrings of ``hmdp.execution._execute`` and ``_value``.
+"""
+
+from hmdp.execution._episode import Call, Decision, Episode
+from hmdp.execution._execute import execute
+from hmdp.execution._tabular import TabularPolicy
+from hmdp.execution._value import ExecutedValue, evaluate
+
+__all__ = ["Call", "Decision", "Episode", "ExecutedValue", "TabularPolicy", "evaluate", "execute"]

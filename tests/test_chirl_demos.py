@@ -1,0 +1,233 @@
+"""Demonstrations: splitting by context, macro pairs from call stacks, statistics, npz, every error."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from chirl import DemonstrationError, Demonstrations, LeafProblem, Segment
+from hmdp import SMDP
+from tests._chirl_helpers import taxi_hierarchy
+
+G = 0.9
+
+
+def leaf_problems(h):
+    # Nav(R) leaf: 6 cells, target 3 terminal; actions north (s -> s+1) and south (s -> s-1)
+    S, A = 6, 2
+    W = np.zeros((S * A, S))
+    for s in range(S):
+        W[s * A + 0, min(s + 1, S - 1)] = G
+        W[s * A + 1, max(s - 1, 0)] = G
+    term = np.zeros(S, dtype=bool)
+    term[3] = True
+    avail = np.ones((S, A), dtype=bool)
+    avail[0, 1] = False  # no south from cell 0
+    nav = SMDP.from_arrays(sp.csr_matrix(W), np.zeros((S, A)), terminal=term, available=avail)
+    nav_map = np.array([0, 1, 2, 3, 4, 5, -1])  # flat 6 (passenger in taxi) is off Nav
+    # Get leaf: abstract 0 (far), 1 (at the passenger), 2 (passenger in taxi, terminal); pickup, Nav(R)
+    Wg = np.zeros((3 * 2, 3))
+    Wg[0 * 2 + 0, 0] = G  # pickup far away: stays
+    Wg[0 * 2 + 1, 1] = 0.7  # Nav(R): exit kernel E[g^N] onto the passenger's cell
+    Wg[1 * 2 + 0, 2] = G
+    Wg[1 * 2 + 1, 1] = G
+    get = SMDP.from_arrays(sp.csr_matrix(Wg), np.zeros((3, 2)), terminal=np.array([False, False, True]))
+    get_map = np.array([0, 0, 0, 1, 1, 1, 2])
+    feats = np.eye(6)
+    return [
+        LeafProblem(
+            h.context("Get/Nav(R)"), nav, feats, ("north", "south"), state_map=nav_map, subtask="Nav(R)"
+        ),
+        LeafProblem(h.context("Get"), get, np.eye(3), ("pickup", "Nav(R)"), state_map=get_map, subtask="Get"),
+    ]
+
+
+STACK_TRAJ = (
+    [0, 1, 3, 6],
+    ["north", "north", "pickup"],
+    [("Root", "Get", "Nav(R)"), ("Root", "Get", "Nav(R)"), ("Root", "Get")],
+)
+
+
+def test_from_stacks_builds_macro_pairs():
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    d = Demonstrations.from_stacks(h, [STACK_TRAJ], probs)
+    assert len(d) == 2 and d.n_trajectories == 1
+    get, nav = d.segments  # outer frame first
+    assert get.context.label == "Get"
+    np.testing.assert_array_equal(
+        get.states, [0, 1, 2]
+    )  # called at flat 0, Nav(R) returned at 3, pickup -> 6
+    np.testing.assert_array_equal(get.actions, [1, 0])  # Nav(R), pickup
+    np.testing.assert_array_equal(get.steps, [0, 2, 3])
+    assert nav.context.label == "Get/Nav(R)"
+    np.testing.assert_array_equal(nav.states, [0, 1, 3])
+    np.testing.assert_array_equal(nav.actions, [0, 0])
+    np.testing.assert_array_equal(nav.steps, [0, 1, 2])
+    # statistics on the leaf: mu_D counts pairs, nu_D subtracts the model's weights W(s_t, a_t, .)
+    st = d.statistics(probs[1])
+    np.testing.assert_array_equal(st.mu, [1, 1, 0])
+    np.testing.assert_allclose(st.nu, [1 - 0.0, 1 - 0.7, -G])
+    np.testing.assert_array_equal(st.counts, [[0, 1], [1, 0], [0, 0]])
+    st = d.statistics(probs[0])
+    np.testing.assert_allclose(st.nu, [1, 1 - G, -G, 0, 0, 0])
+
+
+def test_from_episodes_uses_states_actions_stacks():
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    states, actions, stacks = STACK_TRAJ
+    ep = SimpleNamespace(states=states, actions=actions, stacks=stacks)
+    a = Demonstrations.from_episodes(h, [ep], probs)
+    b = Demonstrations.from_stacks(h, [STACK_TRAJ], probs)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.states, y.states)
+        np.testing.assert_array_equal(x.actions, y.actions)
+
+
+def test_from_arrays_splits_where_the_label_changes():
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    d = Demonstrations.from_arrays(
+        h,
+        [
+            (
+                [0, 1, 2, 5, 4],
+                ["north", "north", "Nav(R)", "south"],
+                ["Get/Nav(R)", "Get/Nav(R)", "Get", "Get/Nav(R)"],
+            )
+        ],
+        probs,
+    )
+    labels = [s.context.label for s in d]
+    assert labels == ["Get/Nav(R)", "Get", "Get/Nav(R)"]
+    np.testing.assert_array_equal(d.segments[0].states, [0, 1, 2])
+    np.testing.assert_array_equal(d.segments[1].states, [0, 1])  # flat 2 -> abstract 0, flat 5 -> 1
+    np.testing.assert_array_equal(d.segments[2].states, [5, 4])
+    assert d.n_pairs() == 4 and d.n_pairs("Get") == 1
+    assert [c.label for c in d.contexts] == ["Get", "Get/Nav(R)"]
+
+
+def test_save_load_round_trip(tmp_path):
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    d = Demonstrations.from_stacks(h, [STACK_TRAJ, STACK_TRAJ], probs)
+    f = tmp_path / "demos.npz"
+    d.save(f)
+    e = Demonstrations.load(f)
+    assert e.hierarchy == h and e.n_trajectories == 2 and len(e) == len(d)
+    for x, y in zip(d, e, strict=True):
+        assert x.context == y.context and x.trajectory == y.trajectory
+        np.testing.assert_array_equal(x.states, y.states)
+        np.testing.assert_array_equal(x.actions, y.actions)
+        np.testing.assert_array_equal(x.steps, y.steps)
+    for p in probs:
+        np.testing.assert_array_equal(d.statistics(p).nu, e.statistics(p).nu)
+    sub = d.subset([1])
+    assert sub.n_trajectories == 1 and {s.trajectory for s in sub} == {0}
+    np.savez(tmp_path / "other.npz", x=np.zeros(2))
+    with pytest.raises(DemonstrationError, match="not a chirl demonstrations file"):
+        Demonstrations.load(tmp_path / "other.npz")
+
+
+def stack_error(traj):
+    h = taxi_hierarchy()
+    Demonstrations.from_stacks(h, [STACK_TRAJ, traj], leaf_problems(h))
+
+
+def arrays_error(traj):
+    h = taxi_hierarchy()
+    Demonstrations.from_arrays(h, [traj], leaf_problems(h))
+
+
+@pytest.mark.parametrize(
+    ("build", "traj", "match"),
+    [
+        (
+            arrays_error,
+            ([0, 1, 2], ["north", "north"], ["Get/Nav(R)", "Get/Nav(Q)"]),
+            r"trajectory 0, step 1: bad context label 'Get/Nav\(Q\)'",
+        ),
+        (
+            arrays_error,
+            ([0, 1, 2], ["north", "north"], ["Get/Nav(R)", "Put"]),
+            r"trajectory 0, step 1: no leaf problem for context 'Put'",
+        ),
+        (
+            arrays_error,
+            ([5, 6], ["north"], ["Get/Nav(R)"]),
+            r"trajectory 0, step 1: state 6 is outside the leaf MDP of context 'Get/Nav\(R\)' "
+            r"\(subtask Nav\(R\)\)",
+        ),
+        (
+            arrays_error,
+            ([0, 99], ["north"], ["Get/Nav(R)"]),
+            r"trajectory 0, step 1: state 99 out of range \[0, 7\)",
+        ),
+        (
+            arrays_error,
+            ([2, 3, 4], ["north", "north"], ["Get/Nav(R)", "Get/Nav(R)"]),
+            r"trajectory 0, step 1: leaf state 3 is terminal in the leaf MDP of context 'Get/Nav\(R\)'",
+        ),
+        (
+            arrays_error,
+            ([0, 1], ["fly"], ["Get/Nav(R)"]),
+            r"trajectory 0, step 0: action 'fly' is not an action of the leaf MDP .*actions: north, south",
+        ),
+        (
+            arrays_error,
+            ([0, 0], ["south"], ["Get/Nav(R)"]),
+            r"trajectory 0, step 0: action 'south' is not available at leaf state 0",
+        ),
+        (arrays_error, ([0], [], []), r"trajectory 0, step 0: empty trajectory"),
+        (arrays_error, ([0, 1, 2], ["north"], ["Get/Nav(R)"]), r"trajectory 0: 3 states for 1 actions"),
+        (arrays_error, ([0, 1], ["north"], ["Get/Nav(R)", "Get"]), r"trajectory 0: 2 labels for 1 actions"),
+        (
+            arrays_error,
+            ([0.5, 1], ["north"], ["Get/Nav(R)"]),
+            r"trajectory 0, step 0: a state must be an int",
+        ),
+        (
+            stack_error,
+            ([0, 1], ["north"], [("Root", "Nav(R)")]),
+            r"trajectory 1, step 0: call stack Root/Nav\(R\) is not a context",
+        ),
+        (stack_error, ([0, 1], ["north"], [()]), r"trajectory 1, step 0: empty call stack"),
+        (
+            stack_error,
+            ([3, 6], ["north"], [("Root", "Get", "Nav(R)")]),
+            r"trajectory 1, step 1: state 6 is outside the leaf MDP of context 'Get/Nav\(R\)'",
+        ),
+    ],
+)
+def test_every_demonstration_error(build, traj, match):
+    with pytest.raises(DemonstrationError, match=match):
+        build(traj)
+
+
+def test_segment_level_errors():
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    with pytest.raises(DemonstrationError, match=r"trajectory 0, step 0: empty segment of context 'Get'"):
+        Demonstrations.from_segments(h, [("Get", [0], [])], problems=probs)
+    with pytest.raises(DemonstrationError, match=r"trajectory 3, step 4: empty segment"):
+        Demonstrations(h, [Segment(h.context("Get"), np.array([0]), np.zeros(0, np.int64), 3, np.array([4]))])
+    with pytest.raises(DemonstrationError, match=r"trajectory 0: expected \(label, states, actions\)"):
+        Demonstrations.from_segments(h, [("Get", [0, 1])])
+    d = Demonstrations.from_segments(h, [("Get", [0, 1], [5])])  # leaf indices, unchecked without problems
+    with pytest.raises(
+        DemonstrationError, match=r"trajectory 0, step 0: leaf action 5 out of range \[0, 2\)"
+    ):
+        d.statistics(probs[1])
+    d = Demonstrations.from_segments(h, [("Get", [0, 7], [0])])
+    with pytest.raises(
+        DemonstrationError, match=r"trajectory 0, step 1: leaf state 7 is outside the leaf MDP"
+    ):
+        d.validate(probs)
+    with pytest.raises(DemonstrationError, match="bad context label"):
+        Demonstrations.from_segments(h, [("Taxi", [0, 1], [0])])
+    assert issubclass(DemonstrationError, ValueError)

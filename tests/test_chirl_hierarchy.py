@@ -1,0 +1,140 @@
+"""ContextHierarchy: contexts as root-to-leaf paths, labels, validation, task-graph construction."""
+
+from __future__ import annotations
+
+import pickle
+from types import SimpleNamespace
+
+import pytest
+
+from chirl import Context, ContextError, ContextHierarchy
+from tests._chirl_helpers import taxi_hierarchy
+
+TAXI_LABELS = [
+    "Get",
+    "Get/Nav(R)",
+    "Get/Nav(G)",
+    "Get/Nav(Y)",
+    "Get/Nav(B)",
+    "Put",
+    "Put/Nav(R)",
+    "Put/Nav(G)",
+    "Put/Nav(Y)",
+    "Put/Nav(B)",
+]
+
+
+def fake_taxi_graph():
+    def sub(name, family, parameter, children):
+        return SimpleNamespace(name=name, family=family, parameter=parameter, children=tuple(children))
+
+    moves = ["south", "north", "east", "west"]
+    navs = [sub(f"Nav({t})", "Nav", ("target", t), moves) for t in "RGYB"]
+    get = sub("Get", "Get", None, ["pickup", *(n.name for n in navs)])
+    put = sub("Put", "Put", None, ["dropoff", *(n.name for n in navs)])
+    root = sub("Root", "Root", None, ["Get", "Put"])
+    return SimpleNamespace(subtasks=(*navs, get, put, root), root=root)
+
+
+def test_taxi_contexts_are_the_ten_paths():
+    h = taxi_hierarchy()
+    assert [c.label for c in h.contexts] == TAXI_LABELS
+    assert h.n_contexts == 10 and len(h) == 10
+    c = h.context(("Get", "Nav(R)"))
+    assert c.path == ("Get", "Nav") and c.values == ("Get", "R")
+    assert h.context("Put/Nav(B)") is h.contexts[9]
+    assert h.context([("Put", "Put"), ("Nav", "B")]) == h.contexts[9]
+    assert h.context("Put/Nav=B") == h.contexts[9]
+    assert h.index("Get/Nav(Y)") == 3
+    assert h.context(4).label == "Get/Nav(B)"
+    assert h.roots == ("Get", "Put") and h.nodes[-1] == "Nav"
+    assert "Get/Nav(G)" in h and "Nav(G)" not in h
+    assert h.paths() == (("Get",), ("Get", "Nav"), ("Put",), ("Put", "Nav"))
+
+
+def test_jctnav_two_level_hierarchy_only_leaves_end_paths():
+    h = ContextHierarchy({"rule": ["RS", "LS"], "intention": ["ST", "TL", "TR"]}, [("rule", "intention")])
+    assert [c.label for c in h] == [
+        "rule(RS)/intention(ST)",
+        "rule(RS)/intention(TL)",
+        "rule(RS)/intention(TR)",
+        "rule(LS)/intention(ST)",
+        "rule(LS)/intention(TL)",
+        "rule(LS)/intention(TR)",
+    ]
+    with pytest.raises(ContextError, match=r"'rule' does not end a path"):
+        h.context("rule(RS)")
+
+
+def test_goalnav_and_integer_values():
+    h = ContextHierarchy({"destination": ["R", "G", "Y", "B"]})
+    assert [c.label for c in h] == ["destination(R)", "destination(G)", "destination(Y)", "destination(B)"]
+    h2 = ContextHierarchy([("level", 3)])
+    assert h2.context("level(2)").values == (2,)
+    assert h2.context([("level", 1)]).label == "level(1)"
+
+
+def test_from_taskgraph_matches_explicit_taxi():
+    h = ContextHierarchy.from_taskgraph(fake_taxi_graph())
+    assert h == taxi_hierarchy()
+    assert [c.label for c in h.contexts] == TAXI_LABELS
+
+
+def test_from_taskgraph_on_real_taxi_graph():
+    taxi = pytest.importorskip("hmdp.domains.taxi")
+    d = taxi.make()
+    if d.graph is None:
+        pytest.skip("taxi task graph not built yet")
+    h = ContextHierarchy.from_taskgraph(d.graph)
+    assert [c.label for c in h.contexts] == TAXI_LABELS
+
+
+def test_serialisation_round_trips():
+    h = taxi_hierarchy()
+    assert ContextHierarchy.from_dict(h.to_dict()) == h
+    h2 = pickle.loads(pickle.dumps(h))
+    assert h2 == h and [c.label for c in h2] == TAXI_LABELS
+    g = h.to_networkx()
+    assert set(g.successors("<root>")) == {"Get", "Put"}
+    assert set(g.successors("Get")) == {"Nav", "<leaf:Get>"}
+    assert isinstance(h.contexts[0], Context)
+
+
+@pytest.mark.parametrize(
+    ("variables", "edges", "match"),
+    [
+        ({"a": [0, 1], "b": [0], "c": [1]}, [("a", "b"), ("b", "c"), ("c", "a")], r"cycle: a -> b -> c -> a"),
+        ({"a": [0, 1], "b": [0]}, [("a", "z")], r"unknown variable 'z'; known: a, b"),
+        ({"a": [0, 1]}, [("a", "a")], "self loop"),
+        ({"a": []}, [], "'a' has no values"),
+        ({"a": ["x", "x"]}, [], "duplicate value 'x'"),
+        ({"a/b": [1]}, [], "variable name"),
+        ({}, [], "at least one variable"),
+    ],
+)
+def test_bad_hierarchies(variables, edges, match):
+    with pytest.raises(ContextError, match=match):
+        ContextHierarchy(variables, edges)
+
+
+@pytest.mark.parametrize(
+    ("label", "match"),
+    [
+        ("Get/Nav(Q)", r"unknown value 'Q' of variable 'Nav'; values: R, G, Y, B"),
+        ("Nav(R)", r"'Nav' is not below the root"),
+        ("Get/Put", r"no edge Get -> Put"),
+        ("Fly", r"component 'Fly' names no variable"),
+        ("Nav", r"'Nav' has 4 values"),
+        ("", "is empty"),
+        (17, "out of range"),
+        ("Zed(1)", "unknown variable 'Zed'"),
+    ],
+)
+def test_bad_labels(label, match):
+    with pytest.raises(ContextError, match=match):
+        taxi_hierarchy().context(label)
+
+
+def test_context_error_is_a_value_error():
+    with pytest.raises(ValueError):
+        taxi_hierarchy().context("nope")

@@ -1,0 +1,127 @@
+"""CHIRL on GoalNav: learning reaches an EVD bound, seeds repeat, checkpoints resume, models plug in."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from chirl import CHIRL, Context, RewardModel
+from chirl.metrics import leaf_evd
+from tests._chirl_helpers import goalnav_demos, goalnav_hierarchy, goalnav_problems
+
+
+@pytest.fixture(scope="module")
+def goalnav():
+    h = goalnav_hierarchy()
+    probs = goalnav_problems(h)
+    demos = goalnav_demos(h, probs, n_per_context=4, seed=0)
+    return h, probs, demos
+
+
+def test_goalnav_end_to_end_reaches_evd_bound(goalnav):
+    _, probs, demos = goalnav
+    learner = CHIRL(probs, demos, seed=0, eval_every=10)
+    t0 = time.perf_counter()
+    res = learner.fit(40, progress=False)
+    elapsed = time.perf_counter() - t0
+    assert res.epochs == 40 and len(res.history) == 40
+    first, last = res.history[0], res.history[-1]
+    assert last.nll < 0.2 * first.nll
+    # recorded bound: every destination's leaf EVD under 1% of the random policy's (measured: ~1e-10)
+    for c, r in learner.rewards().items():
+        e = leaf_evd(learner.problems[c], r)
+        assert e.fraction < 0.01, (c.label, e)
+        assert e.normalized < 0.002
+    assert last.evd is not None and last.evd < 0.05
+    assert res.evds[9] == pytest.approx(res.history[9].evd)
+    assert np.isnan(res.evds[0])
+    assert elapsed < 30
+
+
+def test_same_seed_same_run_and_sampled_contexts(goalnav):
+    _, probs, demos = goalnav
+    runs = []
+    for seed in (3, 3, 4):
+        learner = CHIRL(probs, demos, seed=seed, contexts_per_epoch=2, eval_every=0)
+        res = learner.fit(5, progress=False)
+        runs.append((res, learner))
+    (a, la), (b, lb), (c, _) = runs
+    assert [r.contexts for r in a.history] == [r.contexts for r in b.history]
+    assert all(len(r.contexts) == 2 for r in a.history)
+    for x, y in zip(la.model.parameters(), lb.model.parameters(), strict=True):
+        assert torch.equal(x, y)
+    assert [r.loss for r in a.history] == [r.loss for r in b.history]
+    assert [r.loss for r in a.history] != [r.loss for r in c.history]
+
+
+def test_checkpoint_and_resume_continue_exactly(goalnav, tmp_path):
+    _, probs, demos = goalnav
+    straight = CHIRL(probs, demos, seed=1, contexts_per_epoch=3, eval_every=0)
+    straight.fit(6, progress=False)
+    first = CHIRL(probs, demos, seed=1, contexts_per_epoch=3, eval_every=0)
+    first.fit(3, progress=False, checkpoint=tmp_path / "ckpt")
+    resumed = CHIRL.resume(tmp_path / "ckpt", probs, demos)
+    assert resumed.epoch == 3 and len(resumed.history) == 3
+    res = resumed.fit(6, progress=False)
+    assert res.epochs == 6
+    assert [r.contexts for r in res.history] == [r.contexts for r in straight.history]
+    assert [r.loss for r in res.history] == [r.loss for r in straight.history]
+    for x, y in zip(resumed.model.parameters(), straight.model.parameters(), strict=True):
+        assert torch.equal(x, y)
+    assert (tmp_path / "ckpt" / "state.pt").exists() and (tmp_path / "ckpt" / "meta.json").exists()
+
+
+class LinearContextReward(RewardModel):
+    """MaxEnt-style linear reward on features + context one-hot: the same learner code path."""
+
+    def __init__(self, hierarchy, d):
+        super().__init__()
+        self.hierarchy = hierarchy
+        self.w = torch.nn.Parameter(torch.zeros(d + hierarchy.n_contexts, dtype=torch.float64))
+
+    def forward(self, features, contexts):
+        ctxs = [contexts] if isinstance(contexts, Context) else list(contexts)
+        x = features if features.dim() == 3 else features.unsqueeze(0).expand(len(ctxs), -1, -1)
+        onehot = torch.zeros(len(ctxs), x.shape[1], self.hierarchy.n_contexts, dtype=x.dtype)
+        for b, c in enumerate(ctxs):
+            onehot[b, :, self.hierarchy.index(c)] = 1.0
+        return torch.cat([x, onehot], dim=2) @ self.w
+
+
+def test_custom_reward_model_on_the_same_path(goalnav):
+    h, probs, demos = goalnav
+    model = LinearContextReward(h, 25)
+    learner = CHIRL(probs, demos, model, l1=0.0, l2=0.0, lr=0.1, eval_every=0)
+    assert learner.model_dtype == torch.float64
+    res = learner.fit(30, progress=False)
+    assert res.history[-1].nll < res.history[0].nll
+    # the gradient the learner applied is exactly sum_kappa phi^T (mu_R - mu_D) (no regulariser)
+    learner.model.zero_grad()
+    g = np.zeros(25 + h.n_contexts)
+    rs = learner.rewards()
+    from chirl import maxent_step
+
+    for c in learner.trained_contexts:
+        step = maxent_step(learner.problems[c].model, rs[c], learner.stats[c], tol=1e-10)
+        g[:25] += learner.problems[c].features.T @ step.gradient
+        g[25 + h.index(c)] += step.gradient.sum()
+    w0 = learner.model.w.detach().clone()
+    learner.config["lr"] = 0.0
+    for grp in learner.optimizer.param_groups:
+        grp["lr"] = 0.0
+    learner.step()
+    np.testing.assert_allclose(learner.model.w.grad.numpy(), g, rtol=1e-6, atol=1e-6)
+    assert torch.equal(learner.model.w.detach(), w0)
+
+
+def test_learner_rejects_bad_configuration(goalnav):
+    _, probs, demos = goalnav
+    with pytest.raises(ValueError, match="lr must be"):
+        CHIRL(probs, demos, lr=-1.0)
+    with pytest.raises(ValueError, match="scale must be"):
+        CHIRL(probs, demos, scale="max")
+    with pytest.raises(TypeError, match="demonstrations must be"):
+        CHIRL(probs, [1, 2])

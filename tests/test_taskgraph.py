@@ -1,0 +1,239 @@
+"""hmdp.taskgraph: definitions, binding, validation errors, export."""
+
+from __future__ import annotations
+
+import gymnasium
+import networkx as nx
+import numpy as np
+import pytest
+
+from hmdp import FactoredSpace, TabularMDP, TaskGraphError
+from hmdp.domains import taxi
+from hmdp.domains.taxi_graph import build as build_taxi
+from hmdp.taskgraph import Columns, ParameterizedSubtask, Subtask, TaskGraph
+
+GYM_LOC = {"R": (0, 0), "G": (0, 4), "Y": (4, 0), "B": (4, 3)}
+MOVES = ["south", "north", "east", "west"]
+
+
+@pytest.fixture(scope="module")
+def taxi5():
+    return taxi.make(5, 4)
+
+
+def per_state_taxi_graph(mdp: TabularMDP) -> TaskGraph:
+    """Taxi's graph written with per-State predicates (the DESIGN.md example)."""
+    nav = ParameterizedSubtask(
+        "Nav", parameter=("target", ["R", "G", "Y", "B"]), children=MOVES,
+        terminates=lambda s, target: (s.row, s.col) == GYM_LOC[target], abstraction=["row", "col"],
+    )
+    get = Subtask("Get", children=["pickup", nav], terminates=lambda s: s.passenger == "taxi",
+                  abstraction=["row", "col", "passenger"])
+    put = Subtask("Put", children=["dropoff", nav], terminates=lambda s: s.passenger != "taxi",
+                  abstraction=["row", "col", "destination"])
+    root = Subtask("Root", children=[get, put], terminates=lambda s: False)
+    return TaskGraph(mdp, root)
+
+
+def line_mdp(n: int = 4, terminal_end: bool = True) -> TabularMDP:
+    """x in 0..n-1, y in {0, 1}; left / right move x, flip toggles y; reward -1 per step."""
+    space = FactoredSpace([("x", n), ("y", 2)])
+
+    def step(s, a):
+        if a == "right":
+            return [(1.0, (min(s.x + 1, n - 1), s.y), -1.0)]
+        if a == "left":
+            return [(1.0, (max(s.x - 1, 0), s.y), -1.0)]
+        return [(1.0, (s.x, 1 - s.y), -1.0)]
+
+    term = (lambda s: s.x == n - 1 and s.y == 1) if terminal_end else None
+    return TabularMDP.from_step(space, ["left", "right", "flip"], step, 0.9, terminal=term)
+
+
+# ---- structure -------------------------------------------------------------------------------------
+def test_taxi_graph_structure(taxi5):
+    g = taxi5.graph
+    assert g.names == ("Nav(R)", "Nav(G)", "Nav(Y)", "Nav(B)", "Get", "Put", "Root")
+    assert g.root.name == "Root" and g.subtasks[-1] is g.root
+    assert g["Get"].children == ("pickup", "Nav(R)", "Nav(G)", "Nav(Y)", "Nav(B)")
+    assert g["Put"].primitive_children == ("dropoff",)
+    assert g["Nav(G)"].family == "Nav" and g["Nav(G)"].parameter == ("target", "G")
+    assert g["Get"].abstraction == ("row", "col", "passenger")
+    assert g["Root"].abstraction == ("row", "col", "passenger", "destination")
+    assert g["Get"].primitives == ("south", "north", "east", "west", "pickup")
+    assert g.paths()[:3] == [("Root",), ("Root", "Get"), ("Root", "Put")]
+    assert len(g.paths()) == 11
+
+
+def test_masks_match_predicates_and_per_state_form(taxi5):
+    g = taxi5.graph
+    mdp = taxi5.mdp
+    cols = mdp.space.decode()
+    for t, (r, c) in GYM_LOC.items():
+        expect = ((cols[:, 0] == r) & (cols[:, 1] == c)) | mdp.terminal
+        np.testing.assert_array_equal(g[f"Nav({t})"].terminal, expect)
+    np.testing.assert_array_equal(g["Get"].terminal, (cols[:, 2] == 4) | mdp.terminal)
+    np.testing.assert_array_equal(g["Root"].terminal, mdp.terminal)
+    slow = per_state_taxi_graph(mdp)
+    for a, b in zip(g.subtasks, slow.subtasks, strict=True):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.terminal, b.terminal)
+    s = mdp.space.make(0, 0, "G", "B")
+    assert g["Nav(R)"].is_terminal(s) and g["Nav(G)"].is_active(s) and g["Get"].is_active(s.index)
+
+
+def test_gymnasium_model_binds():
+    mdp = TabularMDP.from_gymnasium(gymnasium.make("Taxi-v4"), 0.95)
+    g = build_taxi(mdp, GYM_LOC)
+    assert int(g["Put"].active.sum()) == 100 and g.reachable.sum() == 404
+
+
+def test_bind_shares_objects_and_single_binding_child(taxi5):
+    nav = ParameterizedSubtask("Nav", parameter=("target", ["R", "G"]), children=MOVES,
+                               terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t], abstraction=["row", "col"])
+    assert nav.bind("R") is nav.bind("R") and nav.bind("R").name == "Nav(R)"
+    with pytest.raises(TaskGraphError, match="unknown value 'Q' for parameter 'target'"):
+        nav.bind("Q")
+    get = Subtask("Get", children=["pickup", nav.bind("G")], terminates=lambda s: s.passenger == "taxi")
+    root = Subtask("Root", children=[get, "dropoff"], terminates=lambda s: False)
+    g = TaskGraph(taxi5.mdp, root)
+    assert g.names == ("Nav(G)", "Get", "Root")
+
+
+def test_shared_subtask_and_names_as_children(taxi5):
+    g = taxi5.graph
+    G = g.to_networkx()
+    assert isinstance(G, nx.DiGraph)
+    assert set(G.predecessors("Nav(R)")) == {"Get", "Put"}
+    assert G.nodes["pickup"]["kind"] == "primitive" and G.nodes["Get"]["kind"] == "subtask"
+    assert nx.is_directed_acyclic_graph(G) and G.number_of_edges() == 2 + 5 + 5 + 16
+    dot = g.to_dot()
+    assert dot.startswith("digraph taskgraph {") and '"Get" -> "Nav(R)";' in dot and '"Nav(B)" -> "west";' in dot
+    assert "Nav(R)  [row, col]" in g.describe()
+    # a family given by name is all its bindings
+    nav = ParameterizedSubtask("Go", parameter=("t", ["R", "B"]), children=MOVES,
+                               terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t])
+    hub = Subtask("Hub", children=[nav], terminates=lambda s: s.passenger == "taxi")
+    root = Subtask("Root", children=[hub, "pickup", "dropoff", "Go"], terminates=lambda s: False)
+    g2 = TaskGraph(taxi5.mdp, root)
+    assert g2["Root"].children == ("Hub", "pickup", "dropoff", "Go(R)", "Go(B)")
+
+
+def test_columns_values_and_codes(taxi5):
+    cols = Columns(taxi5.mdp.space)
+    assert len(cols) == 500
+    assert cols.passenger[17] == "taxi" and cols.code("passenger")[17] == 4 and cols["destination"][17] == "G"
+    assert cols.row.dtype.kind == "i"
+    with pytest.raises(AttributeError, match="unknown variable 'nope'"):
+        _ = cols.nope
+
+
+# ---- errors ----------------------------------------------------------------------------------------
+def test_cycle_is_named(taxi5):
+    a = Subtask("A", children=["north", "B"], terminates=lambda s: s.row == 0)
+    b = Subtask("B", children=[a], terminates=lambda s: s.row == 4)
+    with pytest.raises(TaskGraphError, match=r"subtask 'B' is part of a cycle: B -> A -> B"):
+        TaskGraph(taxi5.mdp, b)
+
+
+def test_unknown_child_name(taxi5):
+    t = Subtask("Root", children=["north", "fly"], terminates=lambda s: False)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Root': unknown child 'fly'; primitive actions: south"):
+        TaskGraph(taxi5.mdp, t)
+
+
+def test_empty_children_and_bad_children():
+    with pytest.raises(TaskGraphError, match=r"subtask 'X': empty children"):
+        Subtask("X", children=[], terminates=lambda s: True)
+    with pytest.raises(TaskGraphError, match=r"subtask 'X': children must be a list"):
+        Subtask("X", children="north", terminates=lambda s: True)
+    with pytest.raises(TaskGraphError, match=r"subtask 'X': a child must be an action name"):
+        Subtask("X", children=[3], terminates=lambda s: True)
+    with pytest.raises(TaskGraphError, match=r"subtask 'X': terminates must be callable"):
+        Subtask("X", children=["north"], terminates=True)
+
+
+def test_unknown_abstraction_variable(taxi5):
+    t = Subtask("Get", children=["pickup", "north"], terminates=lambda s: s.passenger == "taxi",
+                abstraction=["row", "z"])
+    root = Subtask("Root", children=[t, "dropoff"], terminates=lambda s: False)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Get': abstraction names unknown variable 'z'; known: row, col"):
+        TaskGraph(taxi5.mdp, root)
+
+
+def test_predicate_raises_or_returns_non_bool(taxi5):
+    boom = Subtask("Boom", children=["north"], terminates=lambda s: s.nope == 1)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Boom': termination predicate raised AttributeError"):
+        TaskGraph(taxi5.mdp, boom)
+    num = Subtask("Num", children=["north"], terminates=lambda s: 1)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Num': termination predicate must return a bool; got 1"):
+        TaskGraph(taxi5.mdp, num)
+    vec = Subtask("Vec", children=["north"], terminates=lambda c: c.row == 0, vectorized=True)
+    assert TaskGraph(taxi5.mdp, Subtask("Root", children=[vec, "south"], terminates=lambda s: False))
+    bad = Subtask("Vec", children=["north"], terminates=lambda c: (c.row == 0)[:10], vectorized=True)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Vec': vectorized termination predicate must return a bool "
+                                             r"array of shape \(500,\); got ndarray of dtype bool and shape \(10,\)"):
+        TaskGraph(taxi5.mdp, bad)
+    lst = Subtask("Vec", children=["north"], terminates=lambda c: list(c.row == 0), vectorized=True)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Vec': vectorized termination predicate must return"):
+        TaskGraph(taxi5.mdp, lst)
+    vboom = Subtask("Vec", children=["north"], terminates=lambda c: c.nope == 0, vectorized=True)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Vec': vectorized termination predicate raised"):
+        TaskGraph(taxi5.mdp, vboom)
+
+
+def test_pseudo_reward_errors(taxi5):
+    t = Subtask("P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: "x")
+    with pytest.raises(TaskGraphError, match=r"subtask 'P': pseudo_reward must return a number; got 'x'"):
+        TaskGraph(taxi5.mdp, t)
+    t = Subtask("P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: float("nan"))
+    with pytest.raises(TaskGraphError, match=r"subtask 'P': pseudo_reward is nan at state"):
+        TaskGraph(taxi5.mdp, t)
+    t = Subtask("P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: 1 / 0)
+    with pytest.raises(TaskGraphError, match=r"subtask 'P': pseudo_reward raised ZeroDivisionError"):
+        TaskGraph(taxi5.mdp, t)
+
+
+def test_empty_terminal_set():
+    mdp = line_mdp(terminal_end=False)
+    t = Subtask("Never", children=["left", "right"], terminates=lambda s: False)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Never': its terminal set is empty"):
+        TaskGraph(mdp, t)
+
+
+def test_unreachable_terminal_set():
+    mdp = line_mdp(terminal_end=False)
+    # only flip: x never changes, so x == 3 can never be entered from an active state
+    t = Subtask("Stuck", children=["flip"], terminates=lambda s: s.x == 3)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Stuck': its terminal set \(2 states\) cannot be entered from "
+                                             r"any active state by its primitive actions \(flip\)"):
+        TaskGraph(mdp, t)
+
+
+def test_no_callable_child():
+    mdp = line_mdp()
+    inner = Subtask("Inner", children=["right"], terminates=lambda s: s.y == 1 or s.x == 3)
+    outer = Subtask("Outer", children=[inner], terminates=lambda s: s.x == 3)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Outer': no child can be called at active state"):
+        TaskGraph(mdp, outer)
+
+
+def test_names_used_twice_and_reserved(taxi5):
+    a1 = Subtask("A", children=["north"], terminates=lambda s: s.row == 0)
+    a2 = Subtask("A", children=["south"], terminates=lambda s: s.row == 4)
+    root = Subtask("Root", children=[a1, a2], terminates=lambda s: False)
+    with pytest.raises(TaskGraphError, match=r"subtask name 'A' is used by two different subtasks"):
+        TaskGraph(taxi5.mdp, root)
+    clash = Subtask("north", children=["south"], terminates=lambda s: s.row == 4)
+    with pytest.raises(TaskGraphError, match=r"subtask 'north' has the name of a primitive action"):
+        TaskGraph(taxi5.mdp, Subtask("Root", children=[clash], terminates=lambda s: False))
+    twice = Subtask("Root", children=["north", "north"], terminates=lambda s: s.row == 0)
+    with pytest.raises(TaskGraphError, match=r"subtask 'Root': child 'north' is listed twice"):
+        TaskGraph(taxi5.mdp, twice)
+    nav = ParameterizedSubtask("Nav", parameter=("t", ["R"]), children=MOVES, terminates=lambda s, t: s.row == 0)
+    with pytest.raises(TaskGraphError, match=r"root 'Nav' is a ParameterizedSubtask; give one binding"):
+        TaskGraph(taxi5.mdp, nav)
+    with pytest.raises(TaskGraphError, match=r"subtask name must be a non-empty string"):
+        Subtask("A(1)", children=["north"], terminates=lambda s: True)
+    with pytest.raises(TaskGraphError, match=r"unknown subtask 'Nope'"):
+        taxi5.graph.subtask("Nope")
