@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     states, actions = d["demo_states"], d["demo_actions"]
     trajs = [
-        types.Trajectory(obs=states[i], acts=actions[i], infos=None, terminal=True) for i in range(states.shape[0])
+        types.Trajectory(obs=states[i], acts=actions[i], infos=None, terminal=True)
+        for i in range(states.shape[0])
     ]
     net = reward_nets.BasicRewardNet(
         env.observation_space,
@@ -110,16 +111,18 @@ def main(argv: list[str] | None = None) -> int:
 
     iterations = int(d["iterations"])
     times = np.empty(iterations)
+    cpu = np.empty(iterations)
     with th.enable_grad():
         net.train()
         for k in range(iterations):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             algo._train_step(obs_mat)
-            times[k] = time.perf_counter() - t0
+            times[k], cpu[k] = time.perf_counter() - t0, time.process_time() - c0
             if k == 0:
                 out["grad_weight"] = linear.weight.grad.detach().cpu().numpy().reshape(S).copy()
                 out["grad_bias"] = linear.bias.grad.detach().cpu().numpy().reshape(1).copy()
     out["times_iteration"] = times
+    out["cpu_iteration"] = cpu  # process CPU time (all threads): robust to other processes' load
     out["learned_reward"] = mce_irl.squeeze_r(net(obs_mat, None, None, None)).detach().cpu().numpy()
 
     t_back = np.empty(args.component_repeats)

@@ -76,7 +76,9 @@ class GridWorld:
         return len(ACTIONS)
 
 
-def make_grid(n: int, *, slip: float = 0.2, horizon: int | None = None, lava: float = 0.15, seed: int = 0) -> GridWorld:
+def make_grid(
+    n: int, *, slip: float = 0.2, horizon: int | None = None, lava: float = 0.15, seed: int = 0
+) -> GridWorld:
     """Build the n x n slippery gridworld.
 
     Parameters
@@ -117,7 +119,7 @@ def make_grid(n: int, *, slip: float = 0.2, horizon: int | None = None, lava: fl
     reward = np.zeros(S)
     goal = S - 1
     others = np.arange(1, S - 1)
-    n_lava = int(round(lava * others.size))
+    n_lava = round(lava * others.size)
     reward[rng.choice(others, size=n_lava, replace=False)] = -1.0
     reward[goal] = 1.0
     return GridWorld(
@@ -198,7 +200,9 @@ def finite_horizon_values(
     return V, greedy
 
 
-def evd_finite(T: np.ndarray, r_true: np.ndarray, r_learned: np.ndarray, horizon: int, d0: np.ndarray) -> float:
+def evd_finite(
+    T: np.ndarray, r_true: np.ndarray, r_learned: np.ndarray, horizon: int, d0: np.ndarray
+) -> float:
     """Finite-horizon EVD: d0 . (V* - V^{pi_learned}) under the true reward."""
     v_star, _ = finite_horizon_values(T, r_true, horizon)
     _, pol = finite_horizon_values(T, r_learned, horizon)
@@ -206,8 +210,10 @@ def evd_finite(T: np.ndarray, r_true: np.ndarray, r_learned: np.ndarray, horizon
     return float(d0 @ (v_star - v_pol))
 
 
-def discounted_values(T: np.ndarray, r: np.ndarray, gamma: float, policy: np.ndarray | None = None) -> np.ndarray:
-    """Exact discounted value of a stationary deterministic policy [S], or of the optimal one (VI to 1e-12)."""
+def discounted_values(
+    T: np.ndarray, r: np.ndarray, gamma: float, policy: np.ndarray | None = None
+) -> np.ndarray:
+    """Exact discounted value [S] of a stationary deterministic policy, or of the optimal one (VI)."""
     S = T.shape[0]
     if policy is not None:
         P = T[np.arange(S), policy]  # [S, S]
@@ -221,7 +227,9 @@ def discounted_values(T: np.ndarray, r: np.ndarray, gamma: float, policy: np.nda
     return V
 
 
-def evd_discounted(T: np.ndarray, r_true: np.ndarray, r_learned: np.ndarray, gamma: float, d0: np.ndarray) -> float:
+def evd_discounted(
+    T: np.ndarray, r_true: np.ndarray, r_learned: np.ndarray, gamma: float, d0: np.ndarray
+) -> float:
     """Discounted EVD: d0 . (V* - V^{pi_learned}) under the true reward, pi_learned greedy for r_learned."""
     v_star = discounted_values(T, r_true, gamma)
     v_learned = discounted_values(T, r_learned, gamma)

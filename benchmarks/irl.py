@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from gridworld import (  # noqa: E402  # the benchmark folder is not a package
+from gridworld import (  # the benchmark folder is not a package
     GridWorld,
     dense_transitions,
     evd_discounted,
@@ -107,7 +107,7 @@ def load_problem(path: Path) -> tuple[GridWorld, dict[str, np.ndarray]]:
 
 
 def thread_env(threads: int) -> dict[str, str]:
-    """The environment of a side's subprocess, pinned to ``threads`` threads."""
+    """Return the environment of a side's subprocess, pinned to ``threads`` threads."""
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         env[var] = str(threads)
@@ -116,7 +116,7 @@ def thread_env(threads: int) -> dict[str, str]:
 
 # ---- our side ------------------------------------------------------------------------------------------
 def weight_form(grid: GridWorld, gamma: float) -> Any:
-    """The grid as an :class:`hmdp.SMDP` with weights ``gamma * T`` (rows ``s * A + a``), zero rewards.
+    """Return the grid as an :class:`hmdp.SMDP`: weights ``gamma * T`` (rows ``s * A + a``), zero rewards.
 
     gamma = 1 (the finite-horizon, undiscounted setting) has no terminal states, which a
     :class:`hmdp.TabularMDP` refuses at gamma = 1; the weight form takes it as it is.
@@ -169,14 +169,14 @@ class OurLearner:
         self.last: dict[str, np.ndarray] = {}
 
     def reward(self) -> np.ndarray:
-        """The current reward (S,)."""
+        """Return the current reward, shape (S,)."""
         import torch
 
         with torch.no_grad():
             return self.forward().numpy().copy()
 
     def forward(self) -> Any:
-        """The reward tensor [S]: ``features @ weight.T + bias``."""
+        """Compute the reward tensor [S]: ``features @ weight.T + bias``."""
         import torch
 
         return torch.sparse.mm(self.features, self.net.weight.t()).squeeze(1) + self.net.bias
@@ -187,6 +187,7 @@ class OurLearner:
 
         from hmdp.solvers import occupancy, soft_value_iteration
 
+        c0 = time.process_time()
         t0 = time.perf_counter()
         r = self.forward()
         r_np = r.detach().numpy()
@@ -202,6 +203,7 @@ class OurLearner:
         r.backward(torch.as_tensor(mu - self.mu_D, dtype=r.dtype))
         self.opt.step()
         t4 = time.perf_counter()
+        c4 = time.process_time()
         if not self.last:
             self.last = {
                 "r0": r_np.copy(),
@@ -213,7 +215,14 @@ class OurLearner:
                 "demo_om": self.mu_D.copy(),
                 "sweeps": np.array(soft.iterations),
             }
-        return {"net": t1 - t0, "backward": t2 - t1, "forward": t3 - t2, "backprop": t4 - t3, "total": t4 - t0}
+        return {
+            "net": t1 - t0,
+            "backward": t2 - t1,
+            "forward": t3 - t2,
+            "backprop": t4 - t3,
+            "total": t4 - t0,
+            "cpu": c4 - c0,
+        }
 
 
 def run_ours(data_path: Path, out_path: Path, threads: int, discounted: bool) -> None:
@@ -269,11 +278,22 @@ def write_fixture(path: Path, *, n: int = 3, trajectories: int = 8, iterations: 
         run_side(cmd, 1)
         inputs = dict(np.load(data))
         result = dict(np.load(out))
-    keep_in = ("n", "slip", "horizon", "reward", "initial", "demo_states", "demo_actions", "init_weight",
-               "init_bias", "lr", "iterations")
+    keep_in = (
+        "n",
+        "slip",
+        "horizon",
+        "reward",
+        "initial",
+        "demo_states",
+        "demo_actions",
+        "init_weight",
+        "init_bias",
+        "lr",
+        "iterations",
+    )
     keep_out = ("V", "pi", "D", "Dcum", "demo_om", "grad_weight", "grad_bias", "learned_reward")
     fixture = {
-        "about": "imitation 1.0.1 MCE IRL on the tiny slippery grid; written by benchmarks/irl.py --write-fixture",
+        "about": "imitation 1.0.1 MCE IRL on a 3 x 3 slippery grid; from benchmarks/irl.py --write-fixture",
         "versions": json.loads(str(result["versions"])),
         "inputs": {k: inputs[k].tolist() for k in keep_in},
         "imitation": {k: result[k].tolist() for k in keep_out},
@@ -293,7 +313,7 @@ def cross_check(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:
 
 
 def load_load() -> str:
-    """The 1-minute load average and the number of CPUs, for the record."""
+    """Describe the load averages and the number of CPUs, for the record."""
     la = os.getloadavg()
     return f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} on {os.cpu_count()} CPUs"
 
@@ -306,14 +326,19 @@ def benchmark(args: argparse.Namespace) -> list[dict[str, Any]]:
         for n in args.sizes:
             data = Path(tmp) / f"grid{n}.npz"
             grid = write_problem(
-                data, n, trajectories=args.trajectories, iterations=args.iterations, lr=args.lr, seed=args.seed
+                data,
+                n,
+                trajectories=args.trajectories,
+                iterations=args.iterations,
+                lr=args.lr,
+                seed=args.seed,
             )
             T = dense_transitions(grid)
             S, H = grid.n_states, grid.horizon
             init_reward = np.load(data)["init_weight"]
             evd_init = evd_finite(T, grid.reward, init_reward, H, grid.initial)
             for threads in args.threads:
-                load_before = load_load()
+                load_before, load1_before = load_load(), os.getloadavg()[0]
                 res: dict[str, dict[str, np.ndarray]] = {}
                 for side in ("ours-fh", "ours-disc", "imitation"):
                     out = Path(tmp) / f"{side}-{n}-{threads}.npz"
@@ -323,7 +348,16 @@ def benchmark(args: argparse.Namespace) -> list[dict[str, Any]]:
                         cmd = [str(python_imit), str(IMITATION_SIDE), "--data", str(data), "--out", str(out)]
                         cmd += ["--threads", str(threads)]
                     else:
-                        cmd = [sys.executable, __file__, "--worker", side, "--data", str(data), "--out", str(out)]
+                        cmd = [
+                            sys.executable,
+                            __file__,
+                            "--worker",
+                            side,
+                            "--data",
+                            str(data),
+                            "--out",
+                            str(out),
+                        ]
                         cmd += ["--worker-threads", str(threads)]
                     logger.info("n=%d threads=%d: %s", n, threads, side)
                     run_side(cmd, threads)
@@ -338,9 +372,13 @@ def benchmark(args: argparse.Namespace) -> list[dict[str, Any]]:
                     "evd_init": evd_init,
                     "load_before": load_before,
                     "load_after": load_load(),
+                    "load1_before": load1_before,
+                    "load1_after": os.getloadavg()[0],
                 }
                 fh, disc = res["ours-fh"], res["ours-disc"]
                 row["ours_fh_ms"] = median_ms(fh["times_total"])
+                row["ours_fh_cpu_ms"] = median_ms(fh["times_cpu"])
+                row["ours_disc_cpu_ms"] = median_ms(disc["times_cpu"])
                 row["ours_fh_backward_ms"] = median_ms(fh["times_backward"])
                 row["ours_fh_forward_ms"] = median_ms(fh["times_forward"])
                 row["ours_fh_net_ms"] = median_ms(fh["times_net"] + fh["times_backprop"])
@@ -349,52 +387,99 @@ def benchmark(args: argparse.Namespace) -> list[dict[str, Any]]:
                 row["ours_disc_backward_ms"] = median_ms(disc["times_backward"])
                 row["ours_disc_forward_ms"] = median_ms(disc["times_forward"])
                 row["ours_disc_sweeps"] = int(disc["sweeps"])
-                row["ours_disc_evd"] = evd_discounted(T, grid.reward, disc["learned_reward"], GAMMA, grid.initial)
+                row["ours_disc_evd"] = evd_discounted(
+                    T, grid.reward, disc["learned_reward"], GAMMA, grid.initial
+                )
                 row["ours_disc_evd_init"] = evd_discounted(T, grid.reward, init_reward, GAMMA, grid.initial)
                 if "imitation" in res:
                     im = res["imitation"]
                     row["imitation_ms"] = median_ms(im["times_iteration"])
+                    row["imitation_cpu_ms"] = median_ms(im["cpu_iteration"])
+                    row["speedup_fh_cpu"] = row["imitation_cpu_ms"] / row["ours_fh_cpu_ms"]
                     row["imitation_backward_ms"] = median_ms(im["times_backward"])
                     row["imitation_forward_ms"] = median_ms(im["times_forward"])
                     row["imitation_evd"] = evd_finite(T, grid.reward, im["learned_reward"], H, grid.initial)
                     row["speedup_fh"] = row["imitation_ms"] / row["ours_fh_ms"]
                     row["speedup_disc"] = row["imitation_ms"] / row["ours_disc_ms"]
                     row["max_abs_diff_first_iteration"] = cross_check(fh, im)
-                    row["max_abs_diff_learned_reward"] = float(np.max(np.abs(fh["learned_reward"] - im["learned_reward"])))
+                    row["max_abs_diff_learned_reward"] = float(
+                        np.max(np.abs(fh["learned_reward"] - im["learned_reward"]))
+                    )
                     row["versions"] = json.loads(str(im["versions"]))
                 rows.append(row)
                 logger.info("%s", json.dumps(row))
-                print(format_row(row), flush=True)
     return rows
 
 
 HEADER = (
-    "| n | S | H | thr | imitation ms/it | ours-fh ms/it | ratio | ours-disc ms/it (sweeps) | ratio "
-    "| backward / forward ms: imitation | ours-fh | ours-disc | EVD imitation | EVD ours-fh | EVD ours-disc "
-    "| max diff |\n"
-    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---|---:|---:|---:|---:|"
+    "| n | S | H | threads | imitation ms | ours-fh ms | speed-up | ours-disc ms (sweeps) | speed-up "
+    "| CPU ms: imitation / ours-fh (speed-up) | EVD imitation | EVD ours-fh | EVD ours-disc | max diff |\n"
+    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|"
+)
+PARTS_HEADER = (
+    "| n | threads | imitation backward / forward ms | ours-fh backward / forward / net ms "
+    "| ours-disc backward / forward ms | load before / after |\n"
+    "|---:|---:|---|---|---|---|"
 )
 
 
+def _cell(r: dict[str, Any], key: str, fmt: str) -> str:
+    return format(r[key], fmt) if key in r else "-"
+
+
 def format_row(r: dict[str, Any]) -> str:
-    """One markdown table row."""
+    """One row of the main table (medians per iteration)."""
 
-    def g(key: str, fmt: str) -> str:
-        return format(r[key], fmt) if key in r else "-"
+    def c(key: str, fmt: str) -> str:
+        return _cell(r, key, fmt)
 
-    return (
-        f"| {r['n']} | {r['S']} | {r['H']} | {r['threads']} | {g('imitation_ms', '.1f')} | {r['ours_fh_ms']:.3f} "
-        f"| {g('speedup_fh', '.0f')}x | {r['ours_disc_ms']:.3f} ({r['ours_disc_sweeps']}) | {g('speedup_disc', '.0f')}x "
-        f"| {g('imitation_backward_ms', '.1f')} / {g('imitation_forward_ms', '.1f')} "
-        f"| {r['ours_fh_backward_ms']:.3f} / {r['ours_fh_forward_ms']:.3f} "
-        f"| {r['ours_disc_backward_ms']:.3f} / {r['ours_disc_forward_ms']:.3f} "
-        f"| {g('imitation_evd', '.4f')} | {r['ours_fh_evd']:.4f} | {r['ours_disc_evd']:.4f} "
-        f"| {g('max_abs_diff_first_iteration', '.1e')} |"
-    )
+    cells = [
+        str(r["n"]),
+        str(r["S"]),
+        str(r["H"]),
+        str(r["threads"]),
+        c("imitation_ms", ".1f"),
+        c("ours_fh_ms", ".2f"),
+        c("speedup_fh", ".0f") + "x",
+        f"{r['ours_disc_ms']:.2f} ({r['ours_disc_sweeps']})",
+        c("speedup_disc", ".0f") + "x",
+        f"{c('imitation_cpu_ms', '.1f')} / {c('ours_fh_cpu_ms', '.2f')} ({c('speedup_fh_cpu', '.0f')}x)",
+        c("imitation_evd", ".4f"),
+        c("ours_fh_evd", ".4f"),
+        c("ours_disc_evd", ".4f"),
+        c("max_abs_diff_first_iteration", ".1e"),
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def format_parts(r: dict[str, Any]) -> str:
+    """One row of the breakdown table."""
+
+    def c(key: str, fmt: str) -> str:
+        return _cell(r, key, fmt)
+
+    cells = [
+        str(r["n"]),
+        str(r["threads"]),
+        f"{c('imitation_backward_ms', '.1f')} / {c('imitation_forward_ms', '.1f')}",
+        " / ".join(c(k, ".2f") for k in ("ours_fh_backward_ms", "ours_fh_forward_ms", "ours_fh_net_ms")),
+        f"{c('ours_disc_backward_ms', '.2f')} / {c('ours_disc_forward_ms', '.2f')}",
+        f"{r['load1_before']:.1f} / {r['load1_after']:.1f}",
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def tables(rows: list[dict[str, Any]]) -> str:
+    """Both markdown tables."""
+    main_t = HEADER + "\n" + "\n".join(format_row(r) for r in rows)
+    parts_t = PARTS_HEADER + "\n" + "\n".join(format_parts(r) for r in rows)
+    return main_t + "\n\n" + parts_t + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="One MaxEnt IRL iteration: ours vs imitation 1.0.1's MCE IRL.")
+    parser = argparse.ArgumentParser(
+        description="One MaxEnt IRL iteration: ours vs imitation 1.0.1's MCE IRL."
+    )
     parser.add_argument("--quick", action="store_true", help="n = 5, 10 only")
     parser.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=None)
     parser.add_argument("--threads", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2])
@@ -405,7 +490,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-imitation", action="store_true", help="ours only (no .venv-imitation)")
     parser.add_argument("--json", type=Path, default=None, help="write the rows as JSON here")
     parser.add_argument("--markdown", type=Path, default=None, help="write the table as markdown here")
-    parser.add_argument("--write-fixture", type=Path, default=None, help="write the test fixture JSON and stop")
+    parser.add_argument(
+        "--write-fixture", type=Path, default=None, help="write the test fixture JSON and stop"
+    )
     parser.add_argument("--worker", choices=["ours-fh", "ours-disc"], help=argparse.SUPPRESS)
     parser.add_argument("--worker-threads", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--data", type=Path, help=argparse.SUPPRESS)
@@ -421,12 +508,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.sizes is None:
         args.sizes = [5, 10] if args.quick else [5, 10, 20, 40]
     print(f"# MaxEnt IRL iteration, {platform.processor() or platform.machine()}, {load_load()}")
-    print(HEADER, flush=True)
     rows = benchmark(args)
+    print(tables(rows), flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
     if args.markdown:
-        args.markdown.write_text(HEADER + "\n" + "\n".join(format_row(r) for r in rows) + "\n")
+        args.markdown.write_text(tables(rows))
     return 0
 
 

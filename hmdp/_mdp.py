@@ -168,7 +168,7 @@ class TabularMDP:
         return self.transitions.indices[lo:hi], self.transitions.data[lo:hi]
 
     def to_smdp(self) -> SMDP:
-        """The weight form ``W = gamma * T`` used by every solver kernel (cached)."""
+        """Return the weight form ``W = gamma * T`` used by every solver kernel (cached)."""
         if self._smdp is None:
             T = self.transitions
             self._smdp = SMDP(
@@ -183,7 +183,7 @@ class TabularMDP:
         return self._smdp
 
     def replace(self, **changes: Any) -> TabularMDP:
-        """A copy with some parts replaced (``rewards=``, ``gamma=``, ``initial=``, ...), revalidated."""
+        """Return a copy with some parts replaced (``rewards=``, ``gamma=``, ...), revalidated."""
         fields = dict(
             transitions=self.transitions,
             rewards=self.rewards,
@@ -277,7 +277,7 @@ class TabularMDP:
         return d
 
     def _check_proper(self) -> None:
-        """gamma = 1 needs every non-terminal state to reach a terminal state under some policy."""
+        """Check gamma = 1: every non-terminal state must reach a terminal state under some policy."""
         S, A = self.n_states, self.n_actions
         if not self.terminal.any():
             raise ModelError("gamma = 1 needs terminal states (proper termination); this MDP has none")
@@ -485,7 +485,8 @@ class TabularMDP:
                         p, nxt, r = item
                     except (TypeError, ValueError):
                         raise ModelTypeError(
-                            f"step({st!r}, {name!r}) must yield (probability, next_state, reward); got {item!r}"
+                            f"step({st!r}, {name!r}) must yield (probability, next_state, reward); "
+                            f"got {item!r}"
                         ) from None
                     k = nxt if isinstance(nxt, (int, np.integer)) else space.index(nxt)
                     if not 0 <= int(k) < S:

@@ -250,7 +250,7 @@ class FactoredSpace:
         return tuple(v.name for v in self.variables)
 
     def variable(self, name: str) -> Variable:
-        """The :class:`Variable` called ``name``."""
+        """Return the :class:`Variable` called ``name``."""
         pos = self._position.get(name)
         if pos is None:
             raise SpaceError(f"unknown variable {name!r}; variables: {', '.join(self.names)}")
@@ -283,7 +283,7 @@ class FactoredSpace:
 
     # ---- scalar conversions --------------------------------------------------------------
     def state(self, index: int | np.integer) -> State:
-        """The :class:`State` with mixed-radix index ``index``."""
+        """Return the :class:`State` with mixed-radix index ``index``."""
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
             raise ModelTypeError(f"state index must be an integer; got {type(index).__name__}")
         i = int(index)
@@ -359,7 +359,7 @@ class FactoredSpace:
 
     # ---- vectorized conversions ----------------------------------------------------------
     def encode(self, columns: np.ndarray) -> np.ndarray:
-        """Indices of states given by value codes.
+        """Compute the indices of states given by value codes.
 
         Parameters
         ----------
@@ -409,6 +409,6 @@ class FactoredSpace:
         return (idx[..., None] // self.radix) % shape
 
     def columns(self, indices: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Decoded codes as a dict ``name -> int64 array (n,)``; all states when ``indices`` is None."""
+        """Return decoded codes as a dict ``name -> int64 array (n,)``; all states by default."""
         codes = self.decode(indices)
         return {n: codes[..., i] for i, n in enumerate(self.names)}

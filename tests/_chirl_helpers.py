@@ -104,9 +104,14 @@ def taxi_graph(mdp, landmarks):
     return TaskGraph(mdp, root)
 
 
-def taxi_features(space, abstraction, states):
-    """One-hot (row, col, passenger, destination) with an extra IGNORE slot for abstracted variables."""
+def taxi_features(space, abstraction, states, terminal=None):
+    """One-hot (row, col, passenger, destination) with an extra IGNORE slot for abstracted variables.
+
+    Where ``terminal`` (bool per state) is set, nothing is ignored: an exit of Put differs from the
+    active state at the same cell only in the dropped passenger variable.
+    """
     cols = space.decode(np.asarray(states, dtype=np.int64))
+    keep_all = np.zeros(len(states), dtype=bool) if terminal is None else np.asarray(terminal, dtype=bool)
     blocks = []
     for k, var in enumerate(space.variables):
         if var.name in ("row", "col"):
@@ -116,6 +121,7 @@ def taxi_features(space, abstraction, states):
         if abstraction is None or var.name in abstraction:
             oh[np.arange(len(states)), cols[:, k]] = 1.0
         else:
-            oh[:, -1] = 1.0
+            oh[keep_all, cols[keep_all, k]] = 1.0
+            oh[~keep_all, -1] = 1.0
         blocks.append(oh)
     return np.concatenate(blocks, axis=1)

@@ -67,7 +67,9 @@ def test_gridworld_model() -> None:
     # every recorded transition has positive probability
     assert (T[s1[:, :-1], a1, s1[:, 1:]] > 0).all()
     # EVD of the true reward is 0; of a flipped reward it is positive
-    assert gw.evd_finite(T, grid.reward, grid.reward, grid.horizon, grid.initial) == pytest.approx(0.0, abs=1e-12)
+    assert gw.evd_finite(T, grid.reward, grid.reward, grid.horizon, grid.initial) == pytest.approx(
+        0.0, abs=1e-12
+    )
     assert gw.evd_finite(T, grid.reward, -grid.reward, grid.horizon, grid.initial) > 1.0
     assert gw.evd_discounted(T, grid.reward, grid.reward, 0.9, grid.initial) == pytest.approx(0.0, abs=1e-9)
 

@@ -160,7 +160,9 @@ def test_policy_evaluation_gamma_one(data, model):
     pol = value_iteration(model).policy
     expect = ref.policy_values(model, pol)
     np.testing.assert_allclose(policy_evaluation(model, pol), expect, atol=1e-9)
-    np.testing.assert_allclose(policy_evaluation(model, pol, method="iterative", tol=1e-10), expect, atol=1e-9)
+    np.testing.assert_allclose(
+        policy_evaluation(model, pol, method="iterative", tol=1e-10), expect, atol=1e-9
+    )
 
 
 # ---- policy iteration -------------------------------------------------------------------------
@@ -273,7 +275,9 @@ def test_occupancy_counts_terminal_arrivals_once():
     T = sp.csr_matrix(np.array([[0.0, 1.0], [0.0, 1.0]]))
     m = TabularMDP(T, np.zeros((2, 1)), 0.5, terminal=np.array([False, True]))
     np.testing.assert_allclose(occupancy(m, np.array([0, 0]), np.array([1.0, 0.0])), [1.0, 0.5])
-    np.testing.assert_allclose(occupancy(m, np.array([0, 0]), np.array([1.0, 0.0]), method="iterative"), [1.0, 0.5])
+    np.testing.assert_allclose(
+        occupancy(m, np.array([0, 0]), np.array([1.0, 0.0]), method="iterative"), [1.0, 0.5]
+    )
 
 
 def test_occupancy_gamma_one_proper():
@@ -290,7 +294,9 @@ CALLS = {
     "value_iteration": lambda m, **k: value_iteration(m, **k),
     "gauss-seidel": lambda m, **k: value_iteration(m, method="gauss-seidel", **k),
     "soft_value_iteration": lambda m, **k: soft_value_iteration(m, **k),
-    "policy_evaluation": lambda m, **k: policy_evaluation(m, np.zeros(m.n_states, int), method="iterative", **k),
+    "policy_evaluation": lambda m, **k: policy_evaluation(
+        m, np.zeros(m.n_states, int), method="iterative", **k
+    ),
     "occupancy": lambda m, **k: occupancy(m, np.zeros(m.n_states, int), m.initial, method="iterative", **k),
     "policy_iteration": lambda m, **k: policy_iteration(m, evaluation="modified", eval_sweeps=0, **k),
 }
@@ -401,7 +407,9 @@ def test_bad_occupancy_arguments(small):
         occupancy(small, np.ones((2, 3, 3)) / 3, np.ones(3))
     bad = np.full((2, 3, 2), 0.5)
     bad[0, 1] = [1.0, 0.0]
-    with pytest.raises(ModelError, match="policy at step 1: policy puts probability 0.5 on action 1 in state 1"):
+    with pytest.raises(
+        ModelError, match="policy at step 1: policy puts probability 0.5 on action 1 in state 1"
+    ):
         occupancy(small, bad, np.ones(3))
     with pytest.raises(ModelError, match="method must be one of 'exact', 'iterative'; got 'lu'"):
         occupancy(small, pol, np.ones(3), method="lu")
@@ -463,7 +471,11 @@ def test_smdp_solved_directly_equals_tabular():
     term[:3] = True
     s = model.to_smdp()
     raw = SMDP(s.indptr, s.indices, s.weights, s.rewards, term, np.arange(40.0) * term, s.available)
-    canon = SMDP.from_arrays(s.weight_matrix(), s.rewards, terminal=term, terminal_values=np.arange(40.0) * term)
+    canon = SMDP.from_arrays(
+        s.weight_matrix(), s.rewards, terminal=term, terminal_values=np.arange(40.0) * term
+    )
     np.testing.assert_allclose(value_iteration(raw).values, value_iteration(canon).values, atol=1e-12)
     pol = value_iteration(raw).policy
-    np.testing.assert_allclose(occupancy(raw, pol, np.ones(40)), occupancy(canon, pol, np.ones(40)), atol=1e-12)
+    np.testing.assert_allclose(
+        occupancy(raw, pol, np.ones(40)), occupancy(canon, pol, np.ones(40)), atol=1e-12
+    )

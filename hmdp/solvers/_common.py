@@ -83,6 +83,7 @@ class Prepared:
     terminal: np.ndarray  # [S] bool
     terminal_values: np.ndarray  # [S] float64
     available: np.ndarray  # [S, A] bool
+    rmask: np.ndarray  # [S, A] float64: rewards, -inf at unavailable and terminal pairs
     total: np.ndarray  # [S, A] row sums of W
     live: np.ndarray  # [S, A] row weight into non-terminal states
     rho_lo: float  # min live over available non-terminal pairs
@@ -102,6 +103,11 @@ class Prepared:
     def n_chunks(self) -> int:
         """Number of state chunks the parallel kernels use (independent of the thread count)."""
         return max(1, min(256, self.n_states // 1024))
+
+    @property
+    def hard_args(self) -> tuple[np.ndarray, ...]:
+        """The arrays the hard (max) kernels take first: indptr, indices, weights, rmask, terminal, tv."""
+        return (self.indptr, self.indices, self.weights, self.rmask, self.terminal, self.terminal_values)
 
     @property
     def active(self) -> np.ndarray:
@@ -197,6 +203,7 @@ def _prepare(smdp: SMDP) -> Prepared:
         terminal=term,
         terminal_values=np.where(term, tv, 0.0),
         available=avail,
+        rmask=np.where(active, R, -np.inf),
         total=total,
         live=live,
         rho_lo=rho_lo,

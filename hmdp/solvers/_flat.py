@@ -65,25 +65,12 @@ def _start_values(prep: Prepared, values0: Any) -> np.ndarray:
 
 def _q_and_policy(prep: Prepared, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = np.empty((prep.n_states, prep.n_actions))
-    chunked_map(prep, K.q_range, K.q_values, *_args(prep), v, q)
+    chunked_map(prep, K.q_range, K.q_values, *prep.hard_args, v, q)
     policy = np.argmax(q, axis=1).astype(np.int64)
     term = prep.terminal
     if term.any():
         policy[term] = np.argmax(prep.available[term], axis=1)
     return q, policy
-
-
-def _args(prep: Prepared) -> tuple[np.ndarray, ...]:
-    """Return the model arrays every Bellman kernel takes first."""
-    return (
-        prep.indptr,
-        prep.indices,
-        prep.weights,
-        prep.rewards,
-        prep.terminal,
-        prep.terminal_values,
-        prep.available,
-    )
 
 
 def _onehot(prep: Prepared, policy: np.ndarray) -> np.ndarray:
@@ -111,9 +98,9 @@ class _Sweeper:
         """``T v`` (a new buffer swapped with ``v``), and min / max of ``T v - v`` off terminals."""
         p = self.prep
         if self.record:
-            dmin, dmax = chunked(p, K.greedy_range, K.greedy_sweep, *_args(p), v, self.out, self.greedy)
+            dmin, dmax = chunked(p, K.greedy_range, K.greedy_sweep, *p.hard_args, v, self.out, self.greedy)
         else:
-            dmin, dmax = chunked(p, K.sweep_range, K.bellman_sweep, *_args(p), v, self.out)
+            dmin, dmax = chunked(p, K.sweep_range, K.bellman_sweep, *p.hard_args, v, self.out)
         new, self.out = self.out, v
         return new, dmin, dmax
 
@@ -250,9 +237,9 @@ def _vi_gauss_seidel(
     while it < max_iter:
         it += 1
         if nb == 1:
-            res = float(K.gs_range(*_args(prep), v, v, 0, prep.n_states))
+            res = float(K.gs_range(*prep.hard_args, v, v, 0, prep.n_states))
         else:
-            K.gs_sweep(*_args(prep), v, v_old, nb, dabs)
+            K.gs_sweep(*prep.hard_args, v, v_old, nb, dabs)
             res = float(dabs.max())
         if not sw.undiscounted:
             bound = rho / (1.0 - rho) * res
@@ -350,7 +337,7 @@ def _evaluate_iterative(
     v = np.zeros(S)
     v[prep.terminal] = prep.terminal_values[prep.terminal]
     out = np.empty(S)
-    head = _args(prep)[:6]
+    head = prep.hard_args
     steps = future_steps(prep, probs) if rho_hi >= UNDISCOUNTED else None
     bound = np.inf
     for it in range(1, max_iter + 1):
@@ -506,7 +493,7 @@ def _pi_modified(prep: Prepared, tol: float, max_iter: int, m: int, strict: bool
     sw = _Sweeper(prep, greedy=True)
     v = _start_values(prep, None)
     tmp = np.empty(S)
-    head = _args(prep)[:6]
+    head = prep.hard_args
     conv = False
     bound = np.inf
     sweeps = 0

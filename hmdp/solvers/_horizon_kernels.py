@@ -58,8 +58,20 @@ def _exp_nonpositive(x, mantissa, exponent_bits, n):  # pragma: no cover - jitte
 
 @njit(cache=True)
 def soft_backward_fh(
-    indptr, indices, weights, rewards, terminal, terminal_values, available, temperature, q_out, v_out, pi_out,
-    buf_x, buf_m, buf_bits,
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    temperature,
+    q_out,
+    v_out,
+    pi_out,
+    buf_x,
+    buf_m,
+    buf_bits,
 ):  # pragma: no cover - jitted
     """All ``H = v_out.shape[0]`` soft backups, from ``V_H = 0`` down to ``t = 0``.
 
@@ -73,17 +85,44 @@ def soft_backward_fh(
     for t in range(horizon - 1, -1, -1):
         v_next = v_out[t + 1] if t < horizon - 1 else v_out[t]
         if plain:
-            _gather_plain(indptr, indices, weights, rewards, temperature, t < horizon - 1, v_next,
-                          q_out[t], v_out[t], buf_x)
+            _gather_plain(
+                indptr,
+                indices,
+                weights,
+                rewards,
+                temperature,
+                t < horizon - 1,
+                v_next,
+                q_out[t],
+                v_out[t],
+                buf_x,
+            )
         else:
-            _gather(indptr, indices, weights, rewards, terminal, terminal_values, available, temperature,
-                    t < horizon - 1, v_next, q_out[t], v_out[t], buf_x)
+            _gather(
+                indptr,
+                indices,
+                weights,
+                rewards,
+                terminal,
+                terminal_values,
+                available,
+                temperature,
+                t < horizon - 1,
+                v_next,
+                q_out[t],
+                v_out[t],
+                buf_x,
+            )
         _exp_nonpositive(buf_x, buf_m, buf_bits, n_states * n_actions)
-        _normalise(terminal, available, temperature, plain, buf_m, buf_bits.view(np.float64), v_out[t], pi_out[t])
+        _normalise(
+            terminal, available, temperature, plain, buf_m, buf_bits.view(np.float64), v_out[t], pi_out[t]
+        )
 
 
 @njit(cache=True)
-def _gather_plain(indptr, indices, weights, rewards, temperature, backup, v_next, q, v, buf_x):  # pragma: no cover
+def _gather_plain(
+    indptr, indices, weights, rewards, temperature, backup, v_next, q, v, buf_x
+):  # pragma: no cover
     """Q = R (+ W v_next when ``backup``), v = max_a Q / t, buf_x = Q / t - v: every pair available."""
     n_states, n_actions = rewards.shape
     inv_t = 1.0 / temperature
@@ -104,7 +143,18 @@ def _gather_plain(indptr, indices, weights, rewards, temperature, backup, v_next
 
 @njit(cache=True)
 def _gather(
-    indptr, indices, weights, rewards, terminal, terminal_values, available, temperature, backup, v_next, q, v,
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    temperature,
+    backup,
+    v_next,
+    q,
+    v,
     buf_x,
 ):  # pragma: no cover - jitted
     """:func:`_gather_plain` with terminal states (held at their value) and unavailable actions (-inf)."""
@@ -136,7 +186,7 @@ def _gather(
 
 @njit(cache=True)
 def _normalise(terminal, available, temperature, plain, mantissa, pow2, v, pi):  # pragma: no cover - jitted
-    """v = t (shift + log sum_a e), pi = e / sum_a e with e = mantissa * pow2; terminal rows uniform."""
+    """V = t (shift + log sum_a e), pi = e / sum_a e with e = mantissa * pow2; terminal rows uniform."""
     n_states, n_actions = pi.shape
     for s in range(n_states):
         base = s * n_actions
@@ -173,7 +223,9 @@ def _normalise(terminal, available, temperature, plain, mantissa, pow2, v, pi): 
 
 
 @njit(cache=True)
-def push_forward_fh(indptr, indices, weights, terminal, available, pi, x0, sum_tol, d_out):  # pragma: no cover
+def push_forward_fh(
+    indptr, indices, weights, terminal, available, pi, x0, sum_tol, d_out
+):  # pragma: no cover
     """``d_out[0] = x0``, ``d_out[t + 1] = d_out[t] @ P_{pi[t]}`` (scatter; nothing leaves a terminal state).
 
     Checks ``pi`` on the way (every non-terminal row: finite, non-negative, no mass on an unavailable

@@ -9,7 +9,10 @@ contiguous chunks (``prange`` over chunks) and return per-chunk reductions, so
 results do not depend on the number of threads.
 
 Row ``s * A + a`` holds ``W(s, a, .)``; unavailable pairs and terminal states
-have empty rows, and kernels skip unavailable pairs explicitly.
+have empty rows in a canonical SMDP. The hard (max) kernels take ``rmask``, the
+rewards with -inf at unavailable and terminal pairs, so a stray weight in such a
+row can never be chosen and no availability test is needed in the inner loop;
+the soft kernels take the (possibly overridden) rewards and test ``available``.
 """
 
 from __future__ import annotations
@@ -56,89 +59,86 @@ def row_mass(indptr, indices, weights, terminal, total_out, live_out):  # pragma
 
 @njit(cache=True)
 def sweep_range(
-    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, lo, hi
-):  # pragma: no cover - jitted
+    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi
+):  # pragma: no cover
     """Jacobi sweep ``v_out = max_a R + W v`` on states [lo, hi); returns (min, max) of ``v_out - v``.
 
-    The min / max run over non-terminal states (+inf / -inf when there are none).
+    ``rmask`` [S, A] is the reward with -inf at unavailable pairs (so no availability test
+    is needed); the min / max run over non-terminal states (+inf / -inf when there are none).
     """
-    n_actions = rewards.shape[1]
+    n_actions = rmask.shape[1]
     dmin = np.inf
     dmax = -np.inf
+    row = lo * n_actions
+    k = indptr[row]
     for s in range(lo, hi):
-        if terminal[s]:
-            v_out[s] = terminal_values[s]
-            continue
         best = -np.inf
         for a in range(n_actions):
-            if available[s, a]:
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[np.uint32(indices[k])]
-                best = max(best, acc)
+            end = indptr[row + 1]
+            acc = rmask[s, a]
+            while k < end:
+                acc += weights[k] * v[np.uint32(indices[k])]
+                k += 1
+            best = max(best, acc)
+            row += 1
+        if terminal[s]:
+            best = terminal_values[s]
+        else:
+            d = best - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
         v_out[s] = best
-        d = best - v[s]
-        dmin = min(dmin, d)
-        dmax = max(dmax, d)
     return dmin, dmax
 
 
 @njit(cache=True, parallel=True)
 def bellman_sweep(
-    indptr,
-    indices,
-    weights,
-    rewards,
-    terminal,
-    terminal_values,
-    available,
-    v,
-    v_out,
-    n_chunks,
-    dmin_out,
-    dmax_out,
+    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, n_chunks, dmin_out, dmax_out
 ):  # pragma: no cover - jitted
     """:func:`sweep_range` over ``n_chunks`` chunks in parallel; per-chunk min / max in ``d*_out``."""
-    n_states = rewards.shape[0]
+    n_states = rmask.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        a, b = sweep_range(
-            indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, lo, hi
-        )
+        a, b = sweep_range(indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi)
         dmin_out[c] = a
         dmax_out[c] = b
 
 
 @njit(cache=True)
 def greedy_range(
-    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, policy_out, lo, hi
+    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
 ):  # pragma: no cover - jitted
-    """:func:`sweep_range` that also writes the greedy action (first maximizer) to ``policy_out``."""
-    n_actions = rewards.shape[1]
+    """:func:`sweep_range` that also writes the greedy action (first maximizer) to ``policy_out``.
+
+    At terminal states the action is 0.
+    """
+    n_actions = rmask.shape[1]
     dmin = np.inf
     dmax = -np.inf
+    row = lo * n_actions
+    k = indptr[row]
     for s in range(lo, hi):
-        if terminal[s]:
-            v_out[s] = terminal_values[s]
-            policy_out[s] = 0
-            continue
         best = -np.inf
         arg = 0
         for a in range(n_actions):
-            if available[s, a]:
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[np.uint32(indices[k])]
-                arg = a if acc > best else arg
-                best = max(best, acc)
+            end = indptr[row + 1]
+            acc = rmask[s, a]
+            while k < end:
+                acc += weights[k] * v[np.uint32(indices[k])]
+                k += 1
+            arg = a if acc > best else arg
+            best = max(best, acc)
+            row += 1
+        if terminal[s]:
+            best = terminal_values[s]
+            arg = 0
+        else:
+            d = best - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
         v_out[s] = best
         policy_out[s] = arg
-        d = best - v[s]
-        dmin = min(dmin, d)
-        dmax = max(dmax, d)
     return dmin, dmax
 
 
@@ -147,10 +147,9 @@ def greedy_sweep(
     indptr,
     indices,
     weights,
-    rewards,
+    rmask,
     terminal,
     terminal_values,
-    available,
     v,
     v_out,
     policy_out,
@@ -159,23 +158,12 @@ def greedy_sweep(
     dmax_out,
 ):  # pragma: no cover - jitted
     """:func:`greedy_range` over ``n_chunks`` chunks in parallel."""
-    n_states = rewards.shape[0]
+    n_states = rmask.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
         a, b = greedy_range(
-            indptr,
-            indices,
-            weights,
-            rewards,
-            terminal,
-            terminal_values,
-            available,
-            v,
-            v_out,
-            policy_out,
-            lo,
-            hi,
+            indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
         )
         dmin_out[c] = a
         dmax_out[c] = b
@@ -183,14 +171,14 @@ def greedy_sweep(
 
 @njit(cache=True)
 def gs_range(
-    indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_old, lo, hi
-):  # pragma: no cover - jitted
+    indptr, indices, weights, rmask, terminal, terminal_values, v, v_old, lo, hi
+):  # pragma: no cover
     """Gauss-Seidel on block [lo, hi), in place on ``v``; other blocks are read from ``v_old``.
 
     Returns max |change| over the block. With lo = 0, hi = S this is plain Gauss-Seidel
     (``v_old`` unused).
     """
-    n_actions = rewards.shape[1]
+    n_actions = rmask.shape[1]
     dabs = 0.0
     for s in range(lo, hi):
         if terminal[s]:
@@ -198,13 +186,12 @@ def gs_range(
             continue
         best = -np.inf
         for a in range(n_actions):
-            if available[s, a]:
-                row = s * n_actions + a
-                acc = rewards[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    j = np.uint32(indices[k])
-                    acc += weights[k] * (v[j] if (j >= lo and j < hi) else v_old[j])
-                best = max(best, acc)
+            row = s * n_actions + a
+            acc = rmask[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                j = np.uint32(indices[k])
+                acc += weights[k] * (v[j] if (j >= lo and j < hi) else v_old[j])
+            best = max(best, acc)
         dabs = max(dabs, abs(best - v[s]))
         v[s] = best
     return dabs
@@ -212,23 +199,13 @@ def gs_range(
 
 @njit(cache=True, parallel=True)
 def gs_sweep(
-    indptr,
-    indices,
-    weights,
-    rewards,
-    terminal,
-    terminal_values,
-    available,
-    v,
-    v_old,
-    n_blocks,
-    dabs_out,
+    indptr, indices, weights, rmask, terminal, terminal_values, v, v_old, n_blocks, dabs_out
 ):  # pragma: no cover - jitted
     """Block Gauss-Seidel: blocks run in parallel, each reads its own new values, others' old ones.
 
     ``v_old`` is overwritten with ``v`` first; ``dabs_out`` [n_blocks] gets max |change|.
     """
-    n_states = rewards.shape[0]
+    n_states = rmask.shape[0]
     for b in prange(n_blocks):
         lo = n_states * b // n_blocks
         hi = n_states * (b + 1) // n_blocks
@@ -237,31 +214,24 @@ def gs_sweep(
     for b in prange(n_blocks):
         lo = n_states * b // n_blocks
         hi = n_states * (b + 1) // n_blocks
-        dabs_out[b] = gs_range(
-            indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_old, lo, hi
-        )
+        dabs_out[b] = gs_range(indptr, indices, weights, rmask, terminal, terminal_values, v, v_old, lo, hi)
 
 
 @njit(cache=True)
-def q_range(
-    indptr, indices, weights, rewards, terminal, terminal_values, available, v, q_out, lo, hi
-):  # pragma: no cover - jitted
+def q_range(indptr, indices, weights, rmask, terminal, terminal_values, v, q_out, lo, hi):  # pragma: no cover
     """``q_out[s, a] = R(s, a) + sum_s' W(s, a, s') v(s')`` on [lo, hi); -inf where unavailable.
 
     At a terminal state every entry is its fixed value ``terminal_values[s]``.
     """
-    n_actions = rewards.shape[1]
+    n_actions = rmask.shape[1]
     for s in range(lo, hi):
         if terminal[s]:
             for a in range(n_actions):
                 q_out[s, a] = terminal_values[s]
             continue
         for a in range(n_actions):
-            if not available[s, a]:
-                q_out[s, a] = -np.inf
-                continue
             row = s * n_actions + a
-            acc = rewards[s, a]
+            acc = rmask[s, a]
             for k in range(indptr[row], indptr[row + 1]):
                 acc += weights[k] * v[np.uint32(indices[k])]
             q_out[s, a] = acc
@@ -269,23 +239,14 @@ def q_range(
 
 @njit(cache=True, parallel=True)
 def q_values(
-    indptr,
-    indices,
-    weights,
-    rewards,
-    terminal,
-    terminal_values,
-    available,
-    v,
-    q_out,
-    n_chunks,
-):  # pragma: no cover - jitted
+    indptr, indices, weights, rmask, terminal, terminal_values, v, q_out, n_chunks
+):  # pragma: no cover
     """:func:`q_range` over ``n_chunks`` chunks in parallel."""
-    n_states = rewards.shape[0]
+    n_states = rmask.shape[0]
     for c in prange(n_chunks):
         lo = n_states * c // n_chunks
         hi = n_states * (c + 1) // n_chunks
-        q_range(indptr, indices, weights, rewards, terminal, terminal_values, available, v, q_out, lo, hi)
+        q_range(indptr, indices, weights, rmask, terminal, terminal_values, v, q_out, lo, hi)
 
 
 # ---- fixed-policy sweeps -------------------------------------------------------------------
