@@ -41,7 +41,7 @@ from numba import njit, prange
 from hmdp import TabularMDP
 from hmdp.solvers import _kernels as K
 from hmdp.solvers import policy_iteration, value_iteration
-from hmdp.solvers._common import prepare
+from hmdp.solvers._common import PARALLEL_MIN_STATES, chunked, prepare
 
 GAMMA = 0.95
 A = 6
@@ -49,8 +49,8 @@ SUCC = 4
 
 
 # ---- probes ------------------------------------------------------------------------------------
-@njit(parallel=True, cache=True)
-def _par_sum(x):  # pragma: no cover - jitted
+@njit(parallel=True, fastmath=True, cache=True)
+def _par_sum(x):  # pragma: no cover - jitted (fastmath: a vectorized, bandwidth-bound reduction)
     n_chunks = 64
     part = np.zeros(n_chunks)
     n = x.shape[0]
@@ -129,29 +129,17 @@ def sweep_bytes(prep: Any) -> int:
 
 # ---- measurements ------------------------------------------------------------------------------
 def time_ours(prep: Any, repeats: int) -> dict[str, float]:
-    """Our sweep as the solvers run it: the serial kernel on 1 thread, the chunked one on 2."""
+    """Our sweep as value_iteration runs it (serial below PARALLEL_MIN_STATES or on 1 thread)."""
     S = prep.n_states
     v = np.random.default_rng(1).random(S)
     out = np.empty(S)
-    dmin = np.empty(prep.n_chunks)
-    dmax = np.empty(prep.n_chunks)
-    args = (
-        prep.indptr,
-        prep.indices,
-        prep.weights,
-        prep.rewards,
-        prep.terminal,
-        prep.terminal_values,
-        prep.available,
-        v,
-        out,
-    )
-    res = {"ours_1t": median_time(lambda: K.sweep_range(*args, 0, S), repeats)}
+    res = {}
     for nt in (1, 2):
         numba.set_num_threads(nt)
+        res[f"ours_{nt}t"] = median_time(
+            lambda: chunked(prep, K.sweep_range, K.bellman_sweep, *prep.hard_args, v, out), repeats
+        )
         res[f"gather_{nt}t"] = median_time(lambda: _gather_probe(prep.indices, prep.weights, v), repeats)
-    numba.set_num_threads(2)
-    res["ours_2t"] = median_time(lambda: K.bellman_sweep(*args, prep.n_chunks, dmin, dmax), repeats)
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     return res
 
@@ -369,6 +357,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- tables
     print(f"\n## Time per Bellman sweep (median of {repeats})\n")
+    print(
+        f"(ours 2t: below {PARALLEL_MIN_STATES:,} states the solvers run the serial kernel on any thread count)\n"
+    )
     hdr = [
         "S",
         "nnz",

@@ -5,7 +5,10 @@ a :class:`ContextHierarchy` of context variables, a :class:`ModularReward` netwo
 with one module per variable composed along each context's path, context-labelled
 :class:`Demonstrations` split onto the leaf (S)MDP of each context, and the
 :class:`CHIRL` learner (MaxEnt IRL with soft value iteration and occupancy from
-:mod:`hmdp.solvers`). Metrics live in :mod:`chirl.metrics`.
+:mod:`hmdp.solvers`) over per-context *leaf problems* (:func:`taskgraph_problems`,
+:func:`flat_problems`). :func:`plan` turns learned leaf rewards into a hierarchical
+policy executed by call and return (:func:`evaluate_policy`). Metrics live in
+:mod:`chirl.metrics`; baselines in :mod:`chirl.baselines`.
 """
 
 from chirl._demos import Demonstrations, Segment
@@ -13,7 +16,8 @@ from chirl._errors import CHIRLError, ContextError, DemonstrationError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._learner import CHIRL, EpochRecord, TrainingResult
 from chirl._maxent import DemoStatistics, MaxEntStep, demo_statistics, maxent_step
-from chirl._problems import LeafProblem, flat_problems
+from chirl._planning import ExecutionReport, LearnedPolicy, PlanResult, evaluate_policy, plan
+from chirl._problems import LeafProblem, flat_problems, taskgraph_problems
 from chirl._reward import BatchedMLP, MLPFactory, ModularReward, ModuleFactory, RewardModel
 
 __all__ = [
@@ -27,15 +31,21 @@ __all__ = [
     "DemonstrationError",
     "Demonstrations",
     "EpochRecord",
+    "ExecutionReport",
     "LeafProblem",
+    "LearnedPolicy",
     "MLPFactory",
     "MaxEntStep",
     "ModularReward",
     "ModuleFactory",
+    "PlanResult",
     "RewardModel",
     "Segment",
     "TrainingResult",
     "demo_statistics",
+    "evaluate_policy",
     "flat_problems",
     "maxent_step",
+    "plan",
+    "taskgraph_problems",
 ]

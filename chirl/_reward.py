@@ -20,6 +20,7 @@ in through a :class:`ModuleFactory`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol, cast, runtime_checkable
@@ -223,7 +224,7 @@ class ModularReward(RewardModel):
         self.hierarchy = hierarchy
         self.in_features = int(in_features)
         self.width = int(width)
-        fork = torch.random.fork_rng(devices=[]) if seed is not None else _nullcontext()
+        fork = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
         with fork:
             if seed is not None:
                 torch.manual_seed(int(seed))
@@ -248,6 +249,9 @@ class ModularReward(RewardModel):
                         f"leaf:{n}", n_values=1, in_features=self.width, out_features=1, final=True
                     )
         self.blocks = nn.ModuleDict(mods)
+        self._plans: dict[Any, list[tuple[tuple[str, ...], list[torch.Tensor]]]] = {}
+        self._plan_rows: dict[Any, list[tuple[torch.Tensor, None]]] = {}
+        self._counts: dict[Any, dict[str, torch.Tensor]] = {}
         self.to(device=torch.device(device) if device is not None else default_device(), dtype=dtype)
 
     def path_modules(self, context: Context | str | Sequence[Any]) -> list[str]:
@@ -281,38 +285,56 @@ class ModularReward(RewardModel):
                 f"features must have shape (n, {self.in_features}) or ({len(ctxs)}, n, {self.in_features}); "
                 f"got {tuple(features.shape)}"
             )
+        plan = self._forward_plan(tuple(ctxs), x.device)
+        if len(plan) == 1:  # one path: no gather / scatter
+            _, values = plan[0]
+            return self._path(plan[0][0], x, values).squeeze(-1)[0 if single else slice(None)]
         out = torch.empty(x.shape[0], x.shape[1], device=x.device, dtype=x.dtype)
+        for (path, values), (idx, _) in zip(plan, self._plan_rows[(tuple(ctxs), x.device)], strict=True):
+            out[idx] = self._path(path, x[idx], values).squeeze(-1)
+        return out[0] if single else out
+
+    def _path(self, path: tuple[str, ...], h: torch.Tensor, values: list[torch.Tensor]) -> torch.Tensor:
+        zero = values[-1]  # zeros (B,) for the root and the leaf
+        h = self.blocks["root"](h, zero)
+        for node, v in zip(path, values[:-1], strict=True):
+            h = self.blocks[node](h, v)
+        return self.blocks[f"leaf:{path[-1]}"](h, zero)
+
+    def _forward_plan(
+        self, ctxs: tuple[Context, ...], device: torch.device
+    ) -> list[tuple[tuple[str, ...], list[torch.Tensor]]]:
+        """Per distinct path: value-index tensors of its contexts (cached per context tuple)."""
+        key = (ctxs, device)
+        hit = self._plans.get(key)
+        if hit is not None:
+            return hit
         groups: dict[tuple[str, ...], list[int]] = {}
         for i, c in enumerate(ctxs):
             groups.setdefault(c.path, []).append(i)
-        zero = torch.zeros(1, dtype=torch.long, device=x.device)
+        plan, rows_out = [], []
         for path, rows in groups.items():
-            idx = torch.as_tensor(rows, device=x.device)
-            h = x[idx] if len(groups) > 1 else x
-            b = len(rows)
-            h = self.blocks["root"](h, zero.expand(b))
-            for depth, node in enumerate(path):
-                vals = [self.hierarchy.value_index(node, ctxs[r].values[depth]) for r in rows]
-                h = self.blocks[node](h, torch.as_tensor(vals, dtype=torch.long, device=x.device))
-            h = self.blocks[f"leaf:{path[-1]}"](h, zero.expand(b))
-            out[idx] = h.squeeze(-1)
-        return out[0] if single else out
+            vals = [
+                torch.as_tensor(
+                    [self.hierarchy.value_index(node, ctxs[r].values[d]) for r in rows],
+                    dtype=torch.long,
+                    device=device,
+                )
+                for d, node in enumerate(path)
+            ]
+            vals.append(torch.zeros(len(rows), dtype=torch.long, device=device))
+            plan.append((path, vals))
+            rows_out.append((torch.as_tensor(rows, device=device), None))
+        if len(self._plans) > 256:
+            self._plans.clear()
+            self._plan_rows.clear()
+        self._plans[key] = plan
+        self._plan_rows[key] = rows_out
+        return plan
 
     def penalty(self, contexts: Sequence[Context], l1: float, l2: float) -> torch.Tensor:
         """Compute ``sum_kappa l1 |theta_kappa|_1 + l2/2 |theta_kappa|^2`` (sets on kappa's path)."""
-        counts: dict[str, torch.Tensor] = {}
-        for c in contexts:
-            ctx = self.hierarchy.context(c)
-            for name, n_vals, v in (
-                ("root", 1, 0),
-                *(
-                    (node, len(self.hierarchy.values(node)), self.hierarchy.value_index(node, val))
-                    for node, val in ctx.items()
-                ),
-                (f"leaf:{ctx.path[-1]}", 1, 0),
-            ):
-                cnt = counts.setdefault(name, torch.zeros(n_vals, device=self.device, dtype=self.dtype))
-                cnt[v] += 1.0
+        counts = self._penalty_counts(tuple(self.hierarchy.context(c) for c in contexts))
         total = torch.zeros((), device=self.device, dtype=self.dtype)
         for name, cnt in counts.items():
             module = self.blocks[name]
@@ -329,13 +351,26 @@ class ModularReward(RewardModel):
                     total = total + cnt.sum() * (l1 * p.abs().sum() + 0.5 * l2 * (p * p).sum())
         return total
 
+    def _penalty_counts(self, ctxs: tuple[Context, ...]) -> dict[str, torch.Tensor]:
+        """Count the contexts using each value of each module (cached per context tuple)."""
+        key = (ctxs, self.device, self.dtype)
+        hit = self._counts.get(key)
+        if hit is not None:
+            return hit
+        counts: dict[str, torch.Tensor] = {}
+        for ctx in ctxs:
+            uses = [("root", 1, 0)]
+            uses += [
+                (n, len(self.hierarchy.values(n)), self.hierarchy.value_index(n, v)) for n, v in ctx.items()
+            ]
+            uses.append((f"leaf:{ctx.path[-1]}", 1, 0))
+            for name, n_vals, v in uses:
+                cnt = counts.setdefault(name, torch.zeros(n_vals, device=self.device, dtype=self.dtype))
+                cnt[v] += 1.0
+        if len(self._counts) > 256:
+            self._counts.clear()
+        self._counts[key] = counts
+        return counts
+
     def extra_repr(self) -> str:
         return f"{self.hierarchy!r}, in_features={self.in_features}, width={self.width}"
-
-
-class _nullcontext:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None

@@ -79,8 +79,9 @@ class _ContextInput(RewardModel):
         self.n_contexts = hierarchy.n_contexts
 
     def _contexts(self, contexts: Sequence[Context] | Context | str) -> tuple[list[Context], bool]:
+        items: Sequence[Any] = [contexts] if isinstance(contexts, (Context, str)) else contexts
         single = isinstance(contexts, (Context, str))
-        ctxs = [self.hierarchy.context(c) for c in ([contexts] if single else contexts)]  # type: ignore[list-item]
+        ctxs = [self.hierarchy.context(c) for c in items]
         if not ctxs:
             raise ValueError("the reward model needs at least one context")
         return ctxs, single

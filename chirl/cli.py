@@ -7,6 +7,7 @@
                 [--lr LR] [--l1 L1] [--l2 L2] [--episodes 200] [--eval-every K]
                 [--size N] [--slip P] [--terminals K] [--map-seed M] [--device DEV] [--no-progress]
     chirl bench DOMAIN --methods ... --trajectories ... --repeats R --out DIR   (see chirl.bench)
+    chirl plot DIR [DIR ...] [--out IMGDIR]                                     (see chirl.plots)
 
 ``train`` builds the task (:mod:`chirl.domains`), draws ``N`` expert trajectories with seed
 ``S``, turns them into context-labelled demonstrations on the leaf problems of the method
@@ -277,6 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     else:
         b = sub.add_parser("bench", help="sweep learners over data sizes and repeats (chirl.bench)")
         add_bench_arguments(b)
+        from chirl.plots import add_plot_arguments
+
+        pl = sub.add_parser("plot", help="the paper's figures from sweep results (chirl.plots)")
+        add_plot_arguments(pl)
     return p
 
 
@@ -306,13 +311,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
-    if a.command == "bench":
+    if a.command in ("bench", "plot"):
         from chirl.bench import run_bench
+        from chirl.plots import run_plot
 
         try:
-            return int(run_bench(a))
+            return int(run_bench(a) if a.command == "bench" else run_plot(a))
         except CHIRLError as exc:
-            print(f"chirl bench: error: {exc}", file=sys.stderr)
+            print(f"chirl {a.command}: error: {exc}", file=sys.stderr)
             return 2
     opts = {"size": a.size, "slip": a.slip, "terminals": a.terminals, "map_seed": a.map_seed}
     opts = {k: v for k, v in opts.items() if v is not None}

@@ -260,8 +260,8 @@ class IRLTask(abc.ABC):
     def demonstrations(self, trajectories: ExpertTrajectories, kind: str = "abstract") -> Demonstrations:
         """Turn expert trajectories into :class:`~chirl.Demonstrations` on the leaf problems of ``kind``."""
         probs = self.problems(kind)
-        items = [
-            (st, ac, lab)
+        items: list[tuple[Sequence[Any], Sequence[Any], Sequence[Any]]] = [
+            (st.tolist(), ac.tolist(), lab)
             for st, ac, lab in zip(
                 trajectories.states, trajectories.actions, trajectories.labels, strict=True
             )
@@ -409,8 +409,8 @@ class GoalNavTask(IRLTask):
                 )
             return out
         # "full" and "flat" coincide here: the flat model has primitive actions only
-        true = {}
-        ini = {}
+        true: dict[Context | str, np.ndarray] = {}
+        ini: dict[Context | str, np.ndarray] = {}
         for k, d in enumerate(self.destinations):
             true[self.context_of(d).label] = np.where(self._dest == k, self.domain.state_reward, 0.0)
             block = (self._dest == k) & ~self.mdp.terminal
@@ -702,7 +702,7 @@ def taxi_features(space: Any, keep: Sequence[str] | None, states: np.ndarray) ->
 
 def taxi_feature_names(space: Any) -> tuple[str, ...]:
     """Column names of :func:`taxi_features`."""
-    names = []
+    names: list[str] = []
     for name in space.names:
         var = space.variable(name)
         names.extend(f"{name}={v}" for v in var.values)
@@ -790,7 +790,7 @@ class TaxiTask(IRLTask):
                 true_reward=self._true_leaf_reward,
             )
         # flat: the flat model per context, ending where the context's subtask ends
-        term = {}
+        term: dict[Context | str, np.ndarray] = {}
         for ctx in self.hierarchy.contexts:
             term[ctx.label] = np.asarray(self.graph.subtask(_subtask_of(ctx)).terminal)
         return flat_problems(self.hierarchy, self.mdp, self.flat_features, terminal=term)
@@ -836,8 +836,8 @@ class TaxiTask(IRLTask):
         if trajectories.stacks is None:
             raise CHIRLError("taxi demonstrations on leaf models need the call stacks of the trajectories")
         names = self.mdp.actions
-        items = [
-            (st, [names[int(a)] for a in ac], stacks)
+        items: list[tuple[Sequence[Any], Sequence[Any], Sequence[Sequence[str]]]] = [
+            (st.tolist(), [names[int(a)] for a in ac], stacks)
             for st, ac, stacks in zip(
                 trajectories.states, trajectories.actions, trajectories.stacks, strict=True
             )
@@ -849,21 +849,28 @@ class TaxiTask(IRLTask):
         """Learned rewards of ``kind`` as rewards on the leaf problems the planner uses.
 
         ``abstract`` and ``full`` pass through; a ``flat`` reward (over all flat states) becomes, on
-        each leaf state of the abstract problem, the mean over the flat states of its abstract state.
+        each leaf state of the abstract problem, the mean over the flat states of its abstract state
+        that are active for the subtask (for an active leaf state) or terminal for it (for an exit).
         """
         table = self._rewards_by_label(rewards, kind)
         if kind != "flat":
             return table
         out = {}
+        all_states = np.arange(self.mdp.n_states)
         for p in self.problems("abstract"):
             sol = p.solution
             proj = sol.projection
-            flat_ids = np.asarray(proj.project(np.arange(self.mdp.n_states)), dtype=np.int64)
+            ids = np.asarray(proj.project(all_states), dtype=np.int64)
+            active = np.asarray(self.graph.subtask(sol.name).active, dtype=bool)
             r = table[p.context.label]
-            mean = np.bincount(flat_ids, weights=r, minlength=proj.size) / np.maximum(
-                np.bincount(flat_ids, minlength=proj.size), 1
-            )
-            out[p.context.label] = mean[_row_abstract_ids(sol)]
+
+            def mean_over(mask: np.ndarray, ids: np.ndarray = ids, r: np.ndarray = r, size: int = proj.size):
+                tot = np.bincount(ids[mask], weights=r[mask], minlength=size)
+                return tot / np.maximum(np.bincount(ids[mask], minlength=size), 1)
+
+            rows = _row_abstract_ids(sol)
+            n = np.asarray(sol.states).shape[0]
+            out[p.context.label] = np.concatenate([mean_over(active)[rows[:n]], mean_over(~active)[rows[n:]]])
         return out
 
     def plan(self, rewards: Mapping[Any, np.ndarray], kind: str = "abstract") -> Any:

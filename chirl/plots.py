@@ -117,8 +117,9 @@ def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, An
             for c in _FLOAT_COLUMNS:
                 row[c] = float(raw[c]) if raw[c] else math.nan
             row["size"] = int(raw["size"]) if raw["size"] else DEFAULT_SIZES.get(raw["domain"], 0)
-            key = (row["domain"], row["size"], row["method"], row["trajectories"], row["repeat"])
-            key += (row["epochs"], row["options"])
+            key = tuple(
+                row[c] for c in ("domain", "size", "method", "trajectories", "repeat", "epochs", "options")
+            )
             if key in seen:
                 continue
             seen.add(key)
@@ -396,7 +397,8 @@ def figure_scaling(
     domain : str
     methods : sequence of str, optional
     trajectories : int, optional
-        Data size shown; default the largest one present at every grid side.
+        Data size shown; default the largest one present at every grid side (with one epoch count
+        present at every side: the largest such).
     reference : str
         Method whose time the others are divided by in the annotations (``DeepMaxEntIRL / CHIRL``).
 
@@ -404,19 +406,22 @@ def figure_scaling(
     -------
     matplotlib.figure.Figure
     """
-    rows = _latest_epochs(rows)
     sel = _select(rows, domain=domain, methods=methods)
     sizes = sorted({r["size"] for r in sel})
     if len(sizes) < 2:
+        raise BenchError(f"the scaling figure needs rows at two or more grid sides of {domain!r}: {sizes}")
+    # one setting (data size, epochs) present at every grid side: the largest data size, then epochs
+    settings = set.intersection(
+        *({(r["trajectories"], r["epochs"]) for r in sel if r["size"] == s} for s in sizes)
+    )
+    if trajectories is not None:
+        settings = {t for t in settings if t[0] == trajectories}
+    if not settings:
         raise BenchError(
-            f"the scaling figure needs rows at two or more grid sides of {domain!r}; got {sizes}"
+            f"no (trajectories, epochs) setting is present at every grid side {sizes} of {domain!r}"
         )
-    if trajectories is None:
-        common = set.intersection(*({r["trajectories"] for r in sel if r["size"] == s} for s in sizes))
-        if not common:
-            raise BenchError(f"no data size is present at every grid side {sizes} of {domain!r}")
-        trajectories = max(common)
-    sel = [r for r in sel if r["trajectories"] == trajectories]
+    trajectories, epochs = max(settings)
+    sel = [r for r in sel if (r["trajectories"], r["epochs"]) == (trajectories, epochs)]
     fig = _mpl().Figure(figsize=(8.0, 3.0), layout="constrained")
     ax_t, ax_e = fig.subplots(1, 2)
     tm = series(sel, "seconds_per_epoch", x="size")
@@ -424,6 +429,15 @@ def figure_scaling(
     _draw(ax_e, series(sel, metric, x="size"))
     ref = tm.get(reference)
     if ref is not None:
+        ax_t.text(
+            0.03,
+            0.97,
+            f"at {sizes[-1]}x{sizes[-1]}: time / {_style(reference, [])[0]}'s",
+            transform=ax_t.transAxes,
+            fontsize=7,
+            va="top",
+            color="0.35",
+        )
         for m, s in tm.items():
             if m == reference or s.x[-1] != ref.x[-1]:
                 continue
@@ -446,7 +460,7 @@ def figure_scaling(
         ax.minorticks_off()
         ax.set_xlabel("grid")
         ax.set_ylabel(what)
-        ax.set_title(f"{name}, {trajectories} trajectories: {what}", fontsize=10)
+        ax.set_title(f"{name}, {trajectories} trajectories, {epochs} epochs: {what}", fontsize=9)
     _legend(fig, (ax_t, ax_e))
     return fig
 
@@ -457,7 +471,9 @@ def _save(fig: Figure, stem: Path, formats: Sequence[str]) -> list[Path]:
     for fmt in formats:
         path = stem.with_suffix("." + fmt)
         meta: dict[str, Any] = {"Date": None} if fmt == "svg" else {"Software": None} if fmt == "png" else {}
-        fig.savefig(path, dpi=150, metadata=meta)  # no timestamp: files change only when the data do
+        mpl = importlib.import_module("matplotlib")
+        with mpl.rc_context({"svg.hashsalt": "chirl.plots"}):  # no timestamp, fixed ids: same data, same file
+            fig.savefig(path, dpi=150, metadata=meta)
         out.append(path)
     return out
 

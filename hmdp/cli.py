@@ -2,11 +2,13 @@
 
 ::
 
-    hmdp solve taxi --size N --terminals k [--slip p] [--fickle] [--gamma g] [--tol t] [--json]
-    hmdp solve goalnav [--size N] [--slip p] [--gamma g] [--tol t] [--json]
+    hmdp solve taxi --size N --terminals k [--slip p] [--fickle] [--gamma g] [--tol t] [--flat] [--json]
+    hmdp solve goalnav [--size N] [--slip p] [--gamma g] [--tol t] [--hierarchical] [--json]
+    hmdp graph taxi [--size N] [--terminals k] [--dot]
 
-``solve`` builds the domain's flat model and solves it with
-:func:`hmdp.solvers.value_iteration`, then prints a table (model size, build and solve
+``solve`` builds the domain's flat model and solves it: Taxi hierarchically by default
+(:func:`hmdp.solvers.solve_hierarchy` on its MAXQ task graph; ``--flat`` for flat value
+iteration), GoalNav flat by default (``--hierarchical`` for its task graph); then prints a table (model size, build and solve
 times, iterations, convergence, the mean value over ``mdp.initial`` and a few sample
 states) or, with ``--json``, one JSON object on stdout. A progress line runs on stderr
 while a solve takes longer than a second (``--no-progress`` turns it off); stdout stays
@@ -89,6 +91,13 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
         "--method", choices=("jacobi", "gauss-seidel"), default="jacobi", help="sweep (default jacobi)"
     )
     g.add_argument("--samples", type=int, default=5, help="sample start states to show (default 5)")
+    h = p.add_argument_group("hierarchy")
+    mode = h.add_mutually_exclusive_group()
+    mode.add_argument("--flat", dest="hierarchical", action="store_false", default=None,
+                      help="flat value iteration (the default for domains other than taxi)")
+    mode.add_argument("--hierarchical", dest="hierarchical", action="store_true", default=None,
+                      help="solve_hierarchy on the domain's task graph (the default for taxi)")
+    h.add_argument("--no-abstraction", action="store_true", help="hierarchical solve on full states")
     out = p.add_argument_group("output")
     out.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     out.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
@@ -108,6 +117,16 @@ def build_parser() -> argparse.ArgumentParser:
         entry.add_arguments(p)
         _solver_args(p)
         p.set_defaults(handler=_solve)
+    graph = verbs.add_parser(
+        "graph", help="print a domain's task graph", description="Print a domain's MAXQ task graph."
+    )
+    gdoms = graph.add_subparsers(dest="domain", metavar="DOMAIN", required=True)
+    for name, entry in DOMAINS.items():
+        p = gdoms.add_parser(name, help=entry.help, description=f"Print the task graph of {entry.help}.")
+        entry.add_arguments(p)
+        p.add_argument("--gamma", type=float, default=0.95, help="discount (default 0.95)")
+        p.add_argument("--dot", action="store_true", help="Graphviz dot source instead of the text tree")
+        p.set_defaults(handler=_graph)
     return parser
 
 
@@ -179,6 +198,9 @@ def _solve(a: argparse.Namespace) -> int:
     build_s = time.perf_counter() - t0
     mdp = domain.mdp
     logger.info("built %r in %.3f s", mdp, build_s)
+    hierarchical = (a.domain in _HIERARCHICAL_DEFAULT) if a.hierarchical is None else a.hierarchical
+    if hierarchical:
+        return _solve_hierarchical(a, domain, build_s)
 
     t0 = time.perf_counter()
     with _Progress(f"value iteration on {mdp.n_states:,} states", enabled=show):
@@ -222,6 +244,130 @@ def _solve(a: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         sys.stdout.write(_table(report))
+    return 0
+
+
+_HIERARCHICAL_DEFAULT = frozenset({"taxi"})
+
+
+def _sample_starts(mdp: Any, n: int) -> Any:
+    import numpy as np
+
+    starts = np.flatnonzero(mdp.initial > 0)
+    if n <= 0 or not starts.size:
+        return np.zeros(0, dtype=int)
+    return starts[np.linspace(0, starts.size - 1, num=min(n, starts.size)).round().astype(int)]
+
+
+def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> int:
+    from hmdp._errors import AbstractionError
+    from hmdp.solvers import solve_hierarchy
+
+    graph = domain.graph
+    if graph is None:
+        from hmdp._errors import HMDPError
+
+        raise HMDPError(f"domain {domain.name!r} has no task graph; use --flat")
+    mdp = domain.mdp
+    abstraction = not a.no_abstraction
+    note = None
+    t0 = time.perf_counter()
+    with _Progress(f"solve_hierarchy on {mdp.n_states:,} states, {len(graph.subtasks)} subtasks",
+                   enabled=not a.no_progress):
+        try:
+            hs = solve_hierarchy(graph, abstraction=abstraction, tol=a.tol, max_iter=a.max_iter)
+        except AbstractionError as exc:
+            first = str(exc).splitlines()[1] if "\n" in str(exc) else str(exc)
+            note = f"unsafe abstraction ({first}); solved on full states instead"
+            sys.stderr.write(f"hmdp: note: {note}\n")
+            abstraction = False
+            hs = solve_hierarchy(graph, abstraction=False, tol=a.tol, max_iter=a.max_iter)
+    solve_s = time.perf_counter() - t0
+    samples = []
+    for s in _sample_starts(mdp, a.samples):
+        stack = (graph.root.name,)
+        child = hs.policy.act(stack, int(s))
+        while not graph.is_primitive(child):
+            stack = (*stack, child)
+            child = hs.policy.act(stack, int(s))
+        samples.append({
+            "index": int(s),
+            "state": mdp.space.state(int(s)).as_dict(),
+            "value": float(hs.values[s]),
+            "action": child,
+            "stack": list(stack),
+        })
+    report = {
+        "domain": domain.name,
+        "params": dict(domain.params),
+        "solver": "solve_hierarchy",
+        "method": "jacobi",
+        "abstraction": abstraction,
+        "states": mdp.n_states,
+        "actions": mdp.n_actions,
+        "nnz": int(mdp.transitions.nnz),
+        "subtasks": len(graph.subtasks),
+        "build_seconds": build_s,
+        "solve_seconds": solve_s,
+        "timings": dict(hs.timings),
+        "iterations": int(sum(s.iterations for s in {id(x): x for x in hs.solutions.values()}.values())),
+        "converged": bool(hs.converged),
+        "tol": a.tol,
+        "stored_values": int(hs.n_stored),
+        "stored_values_per_subtask": dict(hs.stored_values),
+        "flat_q_values": int(mdp.n_states * mdp.n_actions),
+        "mean_initial_value": float(mdp.initial @ hs.values),
+        "samples": samples,
+    }
+    if note:
+        report["note"] = note
+    if a.json:
+        json.dump(report, sys.stdout, default=_json_default)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(_hier_table(report))
+    return 0
+
+
+def _hier_table(r: dict[str, Any]) -> str:
+    params = " ".join(f"{k}={v}" for k, v in r["params"].items())
+    t = r["timings"]
+    rows = [
+        ("states", f"{r['states']:,}"),
+        ("actions", str(r["actions"])),
+        ("nnz", f"{r['nnz']:,}"),
+        ("subtasks", str(r["subtasks"])),
+        ("build time", f"{r['build_seconds']:.3f} s (flat model and task graph)"),
+        ("solve time", f"{r['solve_seconds']:.3f} s (check {t['check']:.3f}, abstract models {t['build']:.3f}, "
+                       f"solves {t['solve']:.3f})"),
+        ("iterations", f"{r['iterations']} (value-iteration sweeps, all subtasks)"),
+        ("converged", f"{r['converged']} (tol {r['tol']:g} per subtask)"),
+        ("stored values", f"{r['stored_values']:,} (flat Q table: {r['flat_q_values']:,})"),
+        ("mean value over initial", f"{r['mean_initial_value']:.6f}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    what = "with state abstraction" if r["abstraction"] else "on full states"
+    lines = [f"{r['domain']} ({params}): hierarchical (MAXQ) solve, {what}"]
+    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines.append("  stored values per subtask: " + ", ".join(f"{k} {v}" for k, v in
+                                                             r["stored_values_per_subtask"].items()))
+    if r["samples"]:
+        lines.append("  sample start states:")
+        for s in r["samples"]:
+            st = ", ".join(f"{k}={v}" for k, v in s["state"].items())
+            lines.append(f"    {s['index']:>8}  ({st})  V = {s['value']:.6f}  act {s['action']} "
+                         f"via {' > '.join(s['stack'])}")
+    return "\n".join(lines) + "\n"
+
+
+def _graph(a: argparse.Namespace) -> int:
+    domain = DOMAINS[a.domain].build(a)
+    graph = domain.graph
+    if graph is None:
+        from hmdp._errors import HMDPError
+
+        raise HMDPError(f"domain {domain.name!r} has no task graph")
+    sys.stdout.write(graph.to_dot() if a.dot else graph.describe() + "\n")
     return 0
 
 

@@ -590,7 +590,9 @@ def plot_episode(
         raise ModelError("plot_episode: the episode has no states")
     sp = states[0].space
     H, W = _grid_shape(sp, row, col)
-    ax = _new_axes(ax, (H, W))
+    if ax is None:  # room on the right for the legend
+        scale = min(1.0, 12.0 / max(H, W, 1))
+        ax = _new_axes(None, size=(max(3.0, W * scale + 1.5) + 2.0, max(3.0, H * scale + 0.8)))
     colour = _subtask_colours(_stack_names(stacks))
     pts = np.array([(getattr(s, col), getattr(s, row)) for s in states], dtype=np.float64)
     # small offsets so that repeated visits to a cell stay visible
@@ -630,8 +632,12 @@ def plot_episode(
             if name not in drawn:
                 ax.plot([], [], color=colour[name], lw=2, label=name)
         drawn.add(name)
-    ax.plot([pts_j[0, 0]], [pts_j[0, 1]], marker="o", ms=9, mfc="none", mec="black", color="black", label="start")
-    ax.plot([pts_j[-1, 0]], [pts_j[-1, 1]], marker="s", ms=9, mfc="none", mec="black", color="black", label="end")
+    ax.plot(
+        [pts_j[0, 0]], [pts_j[0, 1]], marker="o", ms=9, mfc="none", mec="black", color="black", label="start"
+    )
+    ax.plot(
+        [pts_j[-1, 0]], [pts_j[-1, 1]], marker="s", ms=9, mfc="none", mec="black", color="black", label="end"
+    )
     _draw_grid(ax, H, W, _resolve_walls(walls, mdp, None, row, col, None), labels)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     if title is None:

@@ -80,7 +80,7 @@ def goalnav_demos(hierarchy, problems, n_per_context=4, seed=0) -> Demonstration
 
 
 def taxi_graph(mdp, landmarks):
-    """Dietterich's Taxi task graph (DESIGN.md): Root -> Get, Put; Get -> pickup, Nav(t); Put -> dropoff, Nav(t)."""
+    """Dietterich's Taxi task graph (DESIGN.md): Root -> Get, Put; Get, Put -> pickup/dropoff, Nav(t)."""
     from hmdp.taskgraph import ParameterizedSubtask, Subtask, TaskGraph
 
     loc = dict(landmarks)
@@ -92,7 +92,10 @@ def taxi_graph(mdp, landmarks):
         abstraction=["row", "col"],
     )
     get = Subtask(
-        "Get", children=["pickup", nav], terminates=lambda s: s.passenger == "taxi", abstraction=["row", "col", "passenger"]
+        "Get",
+        children=["pickup", nav],
+        terminates=lambda s: s.passenger == "taxi",
+        abstraction=["row", "col", "passenger"],
     )
     put = Subtask(
         "Put",

@@ -134,7 +134,7 @@ def _masks(model: TabularMDP | SMDP) -> tuple[np.ndarray, np.ndarray]:
 @st.composite
 def policies(draw: Any, model: TabularMDP | SMDP, *, stochastic: bool | None = None) -> np.ndarray:
     """A valid policy for ``model``: (S,) action indices or (S, A) probabilities on available actions."""
-    term, avail = _masks(model)
+    _, avail = _masks(model)
     S, A = avail.shape
     rng = np.random.default_rng(draw(seeds))
     stoch = draw(st.booleans()) if stochastic is None else stochastic

@@ -170,7 +170,9 @@ def test_parse_int_list() -> None:
 
 
 def test_cell_result_from_mapping() -> None:
-    r = CellResult.from_mapping({"evd": 1.5, "evd_random": 3.0, "seconds_per_epoch": 0.1, "epochs": 4, "k": 2})
+    r = CellResult.from_mapping(
+        {"evd": 1.5, "evd_random": 3.0, "seconds_per_epoch": 0.1, "epochs": 4, "k": 2}
+    )
     assert (r.evd, r.evd_fraction, r.epochs, r.extra) == (1.5, 0.5, 4, {"k": 2.0})
     assert math.isnan(r.nll)
     with pytest.raises(BenchError, match="lacks seconds_per_epoch"):
@@ -244,7 +246,7 @@ def test_corrupt_results_are_refused(tmp_path: Path) -> None:
     with pytest.raises(BenchError, match="line 3: 3 fields, expected 22"):
         run_sweep(cells, tmp_path, fake_cell, progress=False)
     path.write_text("x,y\n1,2\n")
-    with pytest.raises(BenchError, match="header .* is not this harness's columns"):
+    with pytest.raises(BenchError, match=r"header .* is not this harness's columns"):
         ResultStore(tmp_path).done()
 
 
@@ -323,7 +325,14 @@ def test_dask_local_cluster_on_loopback(tmp_path: Path) -> None:
 def test_unreachable_scheduler(tmp_path: Path) -> None:
     pytest.importorskip("distributed")
     with pytest.raises(BenchError, match="cannot reach the Dask scheduler"):
-        run_sweep(_plan(repeats=1), tmp_path, FAKE, scheduler="tcp://127.0.0.1:9", progress=False)
+        run_sweep(
+            _plan(repeats=1),
+            tmp_path,
+            FAKE,
+            scheduler="tcp://127.0.0.1:9",
+            progress=False,
+            scheduler_timeout=1,
+        )
 
 
 # ---- kill -9 mid-sweep, then resume ---------------------------------------------------------------
@@ -354,6 +363,7 @@ def _bench_cmd(out: Path, log: Path, *extra: str) -> list[str]:
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jobs", ["1", "2"])
 def test_sigkill_mid_sweep_then_resume(tmp_path: Path, jobs: str) -> None:
     out, log = tmp_path / "sweep", tmp_path / "calls.log"
@@ -400,15 +410,24 @@ def test_sigkill_mid_sweep_then_resume(tmp_path: Path, jobs: str) -> None:
     # every cell that completed before the kill had been called once then
     first = [tuple(json.loads(x)) for x in calls_before]
     assert done_before <= set(first) and len(first) == len(set(first))
-    cells = plan_cells("toy", ["chirl", "hirl", "maxent"], [1, 2, 4, 8, 16], 2, 2, options={
-        "sleep": 0.05,
-        "log": str(log),
-    })
+    cells = plan_cells(
+        "toy",
+        ["chirl", "hirl", "maxent"],
+        [1, 2, 4, 8, 16],
+        2,
+        2,
+        options={
+            "sleep": 0.05,
+            "log": str(log),
+        },
+    )
     _check_values(rows, cells)
 
 
 def test_cli_quick_defaults(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    rc = bench_main(["toy", "--methods", "chirl", "--quick", "--out", str(tmp_path), "--cell", FAKE, "--json"])
+    rc = bench_main(
+        ["toy", "--methods", "chirl", "--quick", "--out", str(tmp_path), "--cell", FAKE, "--json"]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["completed"] == 3 * 3  # 3 data sizes x 3 repeats
@@ -418,3 +437,84 @@ def test_cli_quick_defaults(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     rc = bench_main(["toy", "--methods", "chirl", "--out", str(tmp_path), "--cell", "nope:x"])
     assert rc == 2
     assert "cannot import cell function 'nope:x'" in capsys.readouterr().err
+
+
+# ---- the real training code through the harness -------------------------------------------------------
+def _train_direct(cell: Cell) -> dict[str, Any]:
+    from chirl.cli import train
+
+    opts = dict(cell.options)
+    return train(
+        cell.domain,
+        method=cell.method,
+        trajectories=cell.trajectories,
+        epochs=cell.epochs,
+        seed=cell.seed,
+        episodes=int(opts.get("episodes", 200)),
+    )
+
+
+def test_real_cell_equals_chirl_train(tmp_path: Path) -> None:
+    cells = plan_cells("goalnav", ["chirl"], [2], 1, 3, options={"episodes": 10})
+    rep = run_sweep(cells, tmp_path, progress=False)  # the default cell function: chirl.bench.train_cell
+    assert (rep.completed, rep.failed) == (1, ())
+    (row,) = _rows(tmp_path)
+    ref = _train_direct(cells[0])
+    for col, key in (("evd", "evd"), ("evd_random", "evd_random"), ("evd_fraction", "evd_fraction")):
+        assert float(row[col]) == pytest.approx(ref[key], rel=1e-9, abs=1e-12), col
+    assert float(row["success_rate"]) == ref["success_rate"]
+    assert float(row["nll"]) == pytest.approx(ref["final_nll"], rel=1e-9)
+    assert int(row["epochs"]) == 3 and float(row["seconds_per_epoch"]) > 0
+    assert row["torch_version"] == __import__("torch").__version__
+    assert 0 <= float(row["evd"]) <= float(row["evd_random"])
+
+
+def test_real_cell_errors_are_reported_before_the_sweep(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from chirl.cli import main
+
+    assert main(["bench", "goalnav", "--methods", "chirl,nope", "--out", str(tmp_path), "--quick"]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
+    assert main(["bench", "goalnav", "--methods", "chirl", "--out", str(tmp_path), "--option", "zz=1"]) == 2
+    assert "unknown option(s) zz" in capsys.readouterr().err
+    assert not (tmp_path / "results.csv").exists()  # nothing ran
+
+
+@pytest.mark.slow
+def test_quick_sweep_of_the_real_code_then_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from chirl.cli import main
+
+    out = tmp_path / "goalnav"
+    argv = [
+        "bench",
+        "goalnav",
+        "--quick",
+        "--methods",
+        "chirl,maxent",
+        "--option",
+        "episodes=10",
+        "--out",
+        str(out),
+    ]
+    assert main([*argv, "--json", "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert (summary["completed"], summary["failed"]) == (2 * 3 * 3, [])
+    rows = _rows(out)
+    assert sorted({int(r["trajectories"]) for r in rows}) == [2, 8, 32]
+    assert {int(r["repeat"]) for r in rows} == {0, 1, 2} and {r["epochs"] for r in rows} == {"30"}
+    for r in rows:
+        assert int(r["seed"]) == derive_seed(int(r["repeat"]), r["method"], int(r["trajectories"]))
+        assert 0 <= float(r["evd"]) <= float(r["evd_random"])
+    # one cell recomputed on its own gives its row's numbers
+    last = rows[-1]
+    cell = plan_cells(
+        "goalnav", [last["method"]], [int(last["trajectories"])], 1, 30, options={"episodes": 10}
+    )[0]
+    cell = Cell(**{**cell.__dict__, "repeat": int(last["repeat"]), "seed": int(last["seed"])})
+    assert float(last["evd"]) == pytest.approx(_train_direct(cell)["evd"], rel=1e-9, abs=1e-12)
+    # rerun: nothing left to do
+    assert main([*argv, "--json", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["completed"] == 0
+    assert main(["plot", str(out), "--out", str(tmp_path / "fig")]) == 0
+    assert (tmp_path / "fig" / "figure4.png").stat().st_size > 10_000

@@ -9,10 +9,10 @@ import torch
 from chirl import CHIRL, ContextHierarchy, ModularReward
 from chirl._maxent import maxent_step
 from chirl.baselines import (
+    HIRL,
     METHODS,
     CHIRLNoAbs,
     DeepMaxEntIRL,
-    HIRL,
     IndependentReward,
     LinearReward,
     MaxEntIRL,

@@ -40,12 +40,12 @@ def run_json(capsys, *argv: str) -> dict:
 @pytest.mark.parametrize(
     ("argv", "build"),
     [
-        (["taxi", "--size", "5", "--terminals", "4"], lambda: taxi.make()),
+        (["taxi", "--size", "5", "--terminals", "4", "--flat"], lambda: taxi.make()),
         (
-            ["taxi", "--size", "6", "--terminals", "3", "--slip", "0.2", "--gamma", "0.9"],
+            ["taxi", "--size", "6", "--terminals", "3", "--slip", "0.2", "--gamma", "0.9", "--flat"],
             lambda: taxi.make(6, 3, 0.2, gamma=0.9),
         ),
-        (["taxi", "--fickle", "--slip", "0.2"], lambda: taxi.make(slip=0.2, fickle=True)),
+        (["taxi", "--fickle", "--slip", "0.2", "--flat"], lambda: taxi.make(slip=0.2, fickle=True)),
         (["goalnav"], lambda: goalnav.make()),
     ],
 )
@@ -87,14 +87,14 @@ def test_solve_table(capsys):
 
 
 def test_options_reach_the_solver(capsys):
-    r = run_json(capsys, "taxi", "--tol", "1e-3", "--method", "gauss-seidel", "--samples", "0")
+    r = run_json(capsys, "taxi", "--flat", "--tol", "1e-3", "--method", "gauss-seidel", "--samples", "0")
     assert r["method"] == "gauss-seidel" and r["tol"] == 1e-3 and r["samples"] == []
     assert r["error_bound"] <= 1e-3
     loose = r["iterations"]
-    r = run_json(capsys, "taxi", "--tol", "1e-10", "--method", "gauss-seidel")
+    r = run_json(capsys, "taxi", "--flat", "--tol", "1e-10", "--method", "gauss-seidel")
     assert r["iterations"] >= loose
     with pytest.warns(Warning):
-        r = run_json(capsys, "taxi", "--size", "10", "--slip", "0.2", "--max-iter", "3")
+        r = run_json(capsys, "taxi", "--flat", "--size", "10", "--slip", "0.2", "--max-iter", "3")
     assert r["converged"] is False and r["iterations"] == 3
 
 

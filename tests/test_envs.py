@@ -210,3 +210,39 @@ def test_hmdp_envs_imports_without_gymnasium() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "ImportError: hmdp.envs needs gymnasium" in out.stdout, out.stderr
+
+
+def test_our_taxi_domain_as_env_matches_gymnasium() -> None:
+    """hmdp.domains.taxi at size 5 is Taxi-v4 state for state: so is its environment."""
+    from hmdp.domains import taxi
+
+    ours = make_env(taxi.make(size=5, terminals=4).mdp, max_episode_steps=200)
+    theirs = gym.make("Taxi-v4")
+    rng = np.random.default_rng(0)
+    for episode in range(5):
+        assert ours.reset(seed=episode)[0] == theirs.reset(seed=episode)[0]
+        for _ in range(200):
+            a = int(rng.integers(6))
+            r1, r2 = ours.step(a), theirs.step(a)
+            assert r1[:4] == r2[:4]
+            if r1[2] or r1[3]:
+                break
+
+
+def test_large_domain_env_steps_in_constant_time() -> None:
+    import time
+
+    from hmdp.domains import taxi
+
+    mdp = taxi.make(size=20, terminals=8, slip=0.2).mdp  # 20 x 20 x 9 x 8 = 28,800 states
+    env = make_env(mdp, max_episode_steps=1000)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    t0 = time.perf_counter()
+    n = 0
+    while n < 2000:
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        n += 1
+        if term or trunc:
+            env.reset()
+    assert (time.perf_counter() - t0) / n < 2e-3  # per step, far below a pass over the states

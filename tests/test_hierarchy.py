@@ -107,6 +107,18 @@ def test_taxi_hierarchical_equals_flat_without_abstraction(taxi5):
     assert not hs.abstraction
 
 
+@pytest.mark.parametrize(("size", "k", "slip"), [(10, 6, 0.2), (12, 4, 0.0)])
+def test_larger_taxi_equals_flat(size, k, slip):
+    # larger grids: long drives, where Put's pseudo-reward matters, and the solver's successor split
+    d = taxi.make(size, k, slip=slip)
+    hs = solve_hierarchy(d.graph)
+    flat = value_iteration(d.mdp, tol=1e-11)
+    live = ~d.mdp.terminal & d.graph.reachable
+    np.testing.assert_allclose(hs.values[live], flat.values[live], atol=1e-6)
+    starts = np.flatnonzero(d.mdp.initial > 0)[::37]
+    np.testing.assert_allclose(executed_values(d.graph, hs.policy, starts), hs.values[starts], atol=1e-8)
+
+
 def test_taxi_unreachable_states_are_where_abstraction_is_inexact():
     # gymnasium's Taxi keeps non-terminal states with the passenger already at its destination and the
     # taxi elsewhere; no episode reaches them, and there the MDP's terminal set depends on the destination
@@ -355,8 +367,8 @@ def test_interrupted_child_is_solved_in_context():
     # P's objective is the optimum of the flat model truncated at P's terminal set (P can call every primitive
     # that C can, so C never beats it, and C's modelled effect must stop where the executor stops it)
     truncated = optimal_values(mdp.replace(terminal=g["P"].terminal))
-    rows = inner.index(starts)  # placeholder to exercise index on full states
-    assert (rows >= 0).all()
+    cut = mdp.space.index((3, 1))
+    assert inner.index([cut])[0] == -1 and outer.index([cut])[0] >= 0  # the context's extra terminal state
     psol = hs.solution(("Root", "P"))
     live = np.flatnonzero(g["P"].active)
     np.testing.assert_allclose(psol.objective[psol.index(live)], truncated[live], atol=1e-7)
@@ -403,3 +415,36 @@ def test_random_graphs_hierarchical_equals_flat(g):
     np.testing.assert_allclose(sol.objective[sol.index(act)], truncated[act], atol=1e-6 * scale)
     starts = np.flatnonzero(live)
     np.testing.assert_allclose(executed_values(g, hs.policy, starts), hs.values[starts], atol=1e-6 * scale)
+
+
+# ---- command line ------------------------------------------------------------------------------------
+def test_cli_solves_taxi_hierarchically(capsys):
+    import json
+
+    from hmdp.cli import main
+
+    assert main(["solve", "taxi", "--size", "6", "--terminals", "3", "--slip", "0.2", "--json", "--no-progress"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    d = taxi.make(6, 3, slip=0.2)
+    flat = value_iteration(d.mdp, tol=1e-11)
+    assert r["solver"] == "solve_hierarchy" and r["abstraction"] is True and r["converged"] is True
+    assert r["mean_initial_value"] == pytest.approx(float(d.mdp.initial @ flat.values), abs=1e-6)
+    assert r["stored_values"] == sum(r["stored_values_per_subtask"].values()) < r["flat_q_values"]
+    for s in r["samples"]:
+        assert s["value"] == pytest.approx(flat.values[s["index"]], abs=1e-6) and s["stack"][0] == "Root"
+    assert main(["solve", "taxi", "--fickle", "--json", "--no-progress", "--samples", "0"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["abstraction"] is False and "unsafe abstraction" in err
+    assert main(["solve", "goalnav", "--hierarchical", "--no-progress"]) == 0
+    assert "hierarchical (MAXQ) solve" in capsys.readouterr().out
+
+
+def test_cli_graph(capsys):
+    from hmdp.cli import main
+
+    assert main(["graph", "taxi"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("Root  [row, col, passenger, destination]") and "Nav(B)  [row, col]" in out
+    assert main(["graph", "taxi", "--terminals", "5", "--dot"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("digraph taskgraph {") and '"Put" -> "Nav(A)";' in out

@@ -193,3 +193,97 @@ def test_plotting_imports_without_matplotlib() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "[[0.0, 1.0], [2.0, 3.0]]" in out.stdout
     assert "ImportError: hmdp.plotting needs matplotlib" in out.stdout, out.stderr
+
+
+# ---- hierarchical solutions and episodes ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def solved():
+    from hmdp.domains import taxi
+    from hmdp.solvers import solve_hierarchy
+    from tests._execution_helpers import taxi_graph
+
+    d = taxi.make(size=5, terminals=4)
+    g = taxi_graph(d.mdp, dict(d.landmarks))
+    return d, g, solve_hierarchy(g)
+
+
+def test_solution_panels_and_picture(solved, tmp_path) -> None:
+    d, _, hs = solved
+    panels = plotting.solution_panels(hs, ["Nav(R)", "Get"])
+    space, vals = panels["Nav(R)"]
+    assert space.names == ("row", "col") and vals.shape == (25,)
+    sol = hs.solution("Nav(R)")
+    np.testing.assert_array_equal(vals[sol.states], sol.values)
+    assert np.isnan(vals[0]) and np.isfinite(np.delete(vals, 0)).all()  # Nav(R) is terminal at R = (0, 0)
+    fig = plotting.plot_solution(
+        hs,
+        subtasks=["Nav(R)", "Get"],
+        fixed={"Get": {"passenger": "Y"}},
+        walls=d.mdp,
+        labels=d.landmarks,
+        path=tmp_path / "sol.png",
+    )
+    _png_size(tmp_path / "sol.png")
+    shown = [np.asarray(ax.images[0].get_array()) for ax in fig.axes if ax.images]
+    np.testing.assert_array_equal(shown[0], vals.reshape(5, 5))
+    gs, gv = panels["Get"]
+    np.testing.assert_array_equal(shown[1], plotting.value_grid(gs, gv, fixed={"passenger": "Y"}))
+    # the same picture from a saved solution
+    from hmdp.io import load_solution, save_solution
+
+    save_solution(hs, tmp_path / "s.npz")
+    back = plotting.solution_panels(load_solution(tmp_path / "s.npz"), ["Nav(R)"])
+    np.testing.assert_array_equal(back["Nav(R)"][1], vals)
+    with pytest.raises(ModelError, match="no subtask solution for 'Nav'"):
+        plotting.solution_panels(hs, ["Nav"])
+
+
+def test_subtask_policy_arrows(solved, tmp_path) -> None:
+    d, _, hs = solved
+    fig = plotting.plot_subtask_policy(
+        hs, "Nav(B)", walls=d.mdp, labels=d.landmarks, path=tmp_path / "nav.png"
+    )
+    _png_size(tmp_path / "nav.png")
+    sol = hs.solution("Nav(B)")
+    q = fig.axes[0].collections[-1]
+    dirs = {"south": (1, 0), "north": (-1, 0), "east": (0, 1), "west": (0, -1)}
+    got = {(int(y), int(x)): (int(v), int(u)) for (x, y), u, v in zip(q.get_offsets(), q.U, q.V, strict=True)}
+    space = sol.projection.space
+    want = {}
+    for i, a in zip(sol.states, sol.policy, strict=True):
+        st = space.state(int(i))
+        want[(st.row, st.col)] = dirs[sol.children[a]]
+    assert got == want and len(got) == 24
+
+
+def test_episode_path_and_call_stack(solved, tmp_path) -> None:
+    from hmdp.execution import execute
+
+    d, g, hs = solved
+    ep = execute(g, hs.policy, start_state=(0, 0, "Y", "B"))
+    fig = plotting.plot_episode(ep, mdp=d.mdp, labels=d.landmarks, path=tmp_path / "ep.png")
+    _png_size(tmp_path / "ep.png")
+    ax = fig.axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend[:4] == ["Nav(Y)", "Get", "Nav(B)", "Put"] and legend[-2:] == ["start", "end"]
+    moves = sum(1 for a in ep.actions if a in ("north", "south", "east", "west"))
+    arrows = [t for t in ax.texts if not t.get_text() and getattr(t, "arrow_patch", None) is not None]
+    assert len(arrows) == moves  # one arrow per move, a star per pickup / dropoff
+    assert {t.get_text() for t in ax.texts} >= {"pickup", "dropoff"}
+    fig = plotting.plot_call_stack(ep, path=tmp_path / "stack.png")
+    _png_size(tmp_path / "stack.png")
+    bars = fig.axes[0].collections
+    boxes = [b.get_paths()[0].get_extents() for b in bars]
+    spans = sorted((round((e.y0 + e.y1) / 2, 9), e.x0, e.x1 - e.x0) for e in boxes)
+    want = sorted((float(c.depth), float(c.start), float(c.end - c.start)) for c in ep.calls)
+    np.testing.assert_allclose(spans, want, atol=1e-9)
+
+
+def test_task_graph_picture(solved, tmp_path) -> None:
+    _, g, _ = solved
+    fig = plotting.plot_task_graph(g, path=tmp_path / "g.png")
+    _png_size(tmp_path / "g.png")
+    names = {t.get_text() for t in fig.axes[0].texts if t.get_text()}
+    assert names == set(g.names) | {"north", "south", "east", "west", "pickup", "dropoff"}

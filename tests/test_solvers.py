@@ -16,13 +16,13 @@ from hmdp.solvers import (
     PolicyIterationResult,
     SoftValueIterationResult,
     ValueIterationResult,
+    _flat,
     occupancy,
     policy_evaluation,
     policy_iteration,
     soft_value_iteration,
     value_iteration,
 )
-from hmdp.solvers import _flat
 from tests import reference as ref
 from tests.strategies import mdps, policies, proper_mdps, smdps, start_vectors
 
@@ -408,7 +408,7 @@ def test_bad_occupancy_arguments(small):
     bad = np.full((2, 3, 2), 0.5)
     bad[0, 1] = [1.0, 0.0]
     with pytest.raises(
-        ModelError, match="policy at step 1: policy puts probability 0.5 on action 1 in state 1"
+        ModelError, match=r"policy at step 1: policy puts probability 0\.5 on action 1 in state 1"
     ):
         occupancy(small, bad, np.ones(3))
     with pytest.raises(ModelError, match="method must be one of 'exact', 'iterative'; got 'lu'"):

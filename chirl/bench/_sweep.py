@@ -63,6 +63,7 @@ def run_sweep(
     scheduler: Any = None,
     progress: bool = True,
     threads_per_cell: int | None = -1,
+    scheduler_timeout: float = 30.0,
     command: Sequence[str] | None = None,
 ) -> SweepReport:
     """Run the cells of a sweep that have no row yet, appending each row as its cell completes.
@@ -86,6 +87,8 @@ def run_sweep(
     threads_per_cell : int or None
         torch/numba threads inside each cell; ``-1`` (default): ``cores // jobs`` when
         ``jobs > 1`` locally, else untouched; ``None``: untouched.
+    scheduler_timeout : float
+        Seconds to wait for the Dask scheduler to answer.
     command : sequence of str, optional
         The command line, recorded in ``runs.jsonl``.
 
@@ -116,7 +119,7 @@ def run_sweep(
                 "%s: %d of %d cells already done; running %d", store.path, skipped, len(cells), len(pending)
             )
         with ExitStack() as stack:
-            n_jobs, backend = _backend(stack, jobs, scheduler)
+            n_jobs, backend = _backend(stack, jobs, scheduler, scheduler_timeout)
             threads = threads_per_cell
             if threads == -1:
                 threads = (
@@ -162,7 +165,7 @@ def run_sweep(
     )
 
 
-def _backend(stack: ExitStack, jobs: int, scheduler: Any) -> tuple[int, str]:
+def _backend(stack: ExitStack, jobs: int, scheduler: Any, timeout: float) -> tuple[int, str]:
     """Enter the joblib backend: ``(n_jobs, backend name)``."""
     import joblib
 
@@ -178,7 +181,7 @@ def _backend(stack: ExitStack, jobs: int, scheduler: Any) -> tuple[int, str]:
         raise BenchError("--scheduler needs dask.distributed: pip install 'hmdp-chirl[dist]'") from exc
     if isinstance(scheduler, str):
         try:
-            client = stack.enter_context(Client(scheduler, timeout="20s"))
+            client = stack.enter_context(Client(scheduler, timeout=f"{float(timeout)}s"))
         except OSError as exc:
             raise BenchError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from exc
     elif isinstance(scheduler, Client):

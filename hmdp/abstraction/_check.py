@@ -124,6 +124,7 @@ class Analyzer:
         S = self.mdp.n_states
         self.scope: np.ndarray = graph.reachable if abstraction else np.ones(S, dtype=bool)
         self._phi: dict[tuple[str, ...], np.ndarray] = {}
+        self._canon: dict[tuple[str, ...], np.ndarray] = {}
         self._boundary: dict[NodeKey, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._changed: dict[int, dict[str, np.ndarray]] = {}
         self._bad: dict[tuple[int, tuple[str, ...]], np.ndarray] = {}
@@ -148,6 +149,19 @@ class Analyzer:
         if hit is None:
             hit = proj.project()
             self._phi[proj.kept] = hit
+        return hit
+
+    def canonical(self, proj: Projection) -> np.ndarray:
+        """First non-terminal state of each fiber, in scope where the fiber has one; -1 if none (cached)."""
+        hit = self._canon.get(proj.kept)
+        if hit is None:
+            phi = self.phi(proj)
+            hit = np.full(proj.size, -1, dtype=np.int64)
+            idx = np.flatnonzero(~self.mdp.terminal)[::-1]
+            hit[phi[idx]] = idx
+            idx = idx[self.scope[idx]]
+            hit[phi[idx]] = idx
+            self._canon[proj.kept] = hit
         return hit
 
     def actions(self, task: BoundSubtask) -> list[int]:
@@ -214,11 +228,20 @@ class Analyzer:
             node.states, node.reps, node.lookup = states, states, lookup
             return node
         phi = self.phi(proj)
-        rep_of = np.full(proj.size, -1, dtype=np.int64)
-        idx_all = np.flatnonzero(active)[::-1]
-        rep_of[phi[idx_all]] = idx_all
-        idx_scope = np.flatnonzero(active & self.scope)[::-1]
-        rep_of[phi[idx_scope]] = idx_scope  # prefer representatives in scope
+        # start from each fiber's canonical representative (shared by all subtasks with this
+        # projection); only fibers whose canonical state is terminal here need a search
+        rep_of = self.canonical(proj).copy()
+        E = node.terminal
+        has = rep_of >= 0
+        stale = np.zeros(proj.size, dtype=bool)
+        stale[has] = E[rep_of[has]]
+        if stale.any():
+            rep_of[stale] = -1
+            idx = np.flatnonzero(stale[phi] & active)[::-1]
+            if idx.size:
+                rep_of[phi[idx]] = idx
+                idx_scope = idx[self.scope[idx]]
+                rep_of[phi[idx_scope]] = idx_scope  # prefer representatives in scope
         states = np.flatnonzero(rep_of >= 0).astype(np.int64)
         lookup = np.full(proj.size, -1, dtype=np.int64)
         lookup[states] = np.arange(states.size)
@@ -247,13 +270,15 @@ class Analyzer:
         return np.repeat(states, lens), T.indices[pos].astype(np.int64), T.data[pos]
 
     def _changed_at(self, states: np.ndarray, acts: list[int], names: tuple[str, ...]) -> dict[str, bool]:
-        out = dict.fromkeys(names, False)
+        T = self.mdp.transitions
+        bits = np.zeros(states.size, dtype=np.int64)
+        found = 0
         for a in acts:
-            src, succ, _ = self._entries(states, a)
-            for v in names:
-                if not out[v] and (self.code(v, src) != self.code(v, succ)).any():
-                    out[v] = True
-        return out
+            _k.changed_variables(T.indptr, T.indices, self.mdp.n_actions, int(a),
+                                 np.ascontiguousarray(states, dtype=np.int64), self.space.radix.astype(np.int64),
+                                 np.asarray(self.space.shape, dtype=np.int64), bits)
+            found |= int(np.bitwise_or.reduce(bits)) if bits.size else 0
+        return {v: bool((found >> self.space.position(v)) & 1) for v in names}
 
     def changed(self, a: int) -> dict[str, np.ndarray]:
         """Per variable, the in-scope non-terminal states where action ``a`` can change it (cached)."""

@@ -8,7 +8,15 @@
     Nav(t) -> south, north, east, west                keeps row, col; ends at landmark t
 
 Get ends when the passenger is in the taxi, Put when it is not; the Root ends at the
-MDP's terminal states (the delivery). Every subtask also ends there. Predicates are
+MDP's terminal states (the delivery). Every subtask also ends there.
+
+Put has a pseudo-reward, :data:`WRONG_DROPOFF` (-100), at the exits where the passenger
+got out somewhere other than its destination. gymnasium's Taxi lets a ``dropoff`` at any
+landmark end the ride there for -1; without the pseudo-reward a recursively optimal Put
+(which counts only the reward until it ends) prefers that cheap exit to a long drive on
+larger grids, and the Root then loops Get / Put forever. The pseudo-reward shapes Put's
+own policy only (MAXQ: it is not passed up), and with it the hierarchical solution equals
+the flat optimum on every reachable state. Predicates are
 vectorized (numpy over the decoded state columns), so a 50 x 50 grid with 16 landmarks
 (680,000 states) binds in well under a second.
 
@@ -30,9 +38,11 @@ from hmdp._errors import ModelError
 from hmdp._mdp import TabularMDP
 from hmdp.taskgraph import Columns, ParameterizedSubtask, Subtask, TaskGraph
 
-__all__ = ["MOVES", "build"]
+__all__ = ["MOVES", "WRONG_DROPOFF", "build"]
 
 MOVES: tuple[str, ...] = ("south", "north", "east", "west")
+#: Put's pseudo-reward for letting the passenger out anywhere but at the destination
+WRONG_DROPOFF = -100.0
 _VARIABLES = ("row", "col", "passenger", "destination")
 
 
@@ -74,6 +84,10 @@ def build(mdp: TabularMDP, landmarks: Mapping[str, tuple[int, int]]) -> TaskGrap
     def never(cols: Columns) -> np.ndarray:
         return np.zeros(len(cols), dtype=bool)
 
+    def wrong_landmark(cols: Columns) -> np.ndarray:
+        # Put's exits: the delivery (passenger code == destination code) or a dropoff elsewhere
+        return np.where(cols.code("passenger") == cols.code("destination"), 0.0, WRONG_DROPOFF)
+
     nav = ParameterizedSubtask(
         "Nav", parameter=("target", list(loc)), children=list(MOVES), terminates=at_target,
         abstraction=["row", "col"], vectorized=True,
@@ -83,6 +97,7 @@ def build(mdp: TabularMDP, landmarks: Mapping[str, tuple[int, int]]) -> TaskGrap
         vectorized=True,
     )
     put_keep = ["row", "col", "destination", "fickle"] if fickle else ["row", "col", "destination"]
-    put = Subtask("Put", children=["dropoff", nav], terminates=not_aboard, abstraction=put_keep, vectorized=True)
+    put = Subtask("Put", children=["dropoff", nav], terminates=not_aboard, abstraction=put_keep,
+                  pseudo_reward=wrong_landmark, vectorized=True)
     root = Subtask("Root", children=[get, put], terminates=never, vectorized=True)
     return TaskGraph(mdp, root)

@@ -91,6 +91,8 @@ logger = logging.getLogger("hmdp.solvers")
 
 #: dense right-hand-side blocks of the exit-kernel solve hold at most this many entries
 _BLOCK = 4_000_000
+#: subtask SMDPs with fewer states are swept on one thread
+_PARALLEL_STATES = 200_000
 #: kernel entries below this are dropped (weights are at most 1)
 _KERNEL_EPS = 1e-15
 
@@ -467,7 +469,7 @@ def _build_node(
             sol = kids[k]
             child = graph.subtask(k)
             xs = np.flatnonzero(~child.terminal[reps])
-            gi = sol.index(reps[xs])
+            gi = sol.lookup[an.phi(sol.projection)[reps[xs]]] if not sol.projection.is_identity else sol.lookup[reps[xs]]
             if (gi < 0).any():  # pragma: no cover - a callable child is active for its solution
                 s = int(reps[xs][np.flatnonzero(gi < 0)[0]])
                 raise HMDPError(f"internal: child {k!r} of {task.name!r} has no row for state {s}")
@@ -506,9 +508,13 @@ def _build_node(
     else:
         tv = np.where(task.terminal[exit_full], task.pseudo_rewards[exit_full], 0.0)
     N = n + ne
-    W = sp.csr_matrix((ew, (ex * C + ej, target)), shape=(N * C, N))
-    W.sum_duplicates()
-    W.sort_indices()
+    # CSR by a stable sort of the row ids: the parts are increasing runs (one per child), which timsort
+    # merges in O(nnz log C); no (row, column) pair repeats, so nothing needs summing
+    row_id = ex * C + ej
+    order = np.argsort(row_id, kind="stable")
+    indptr = np.zeros(N * C + 1, dtype=np.int64)
+    np.cumsum(np.bincount(row_id, minlength=N * C), out=indptr[1:])
+    W = sp.csr_matrix((ew[order], target[order].astype(np.int32), indptr), shape=(N * C, N))
     term = np.zeros(N, dtype=bool)
     term[n:] = True
     tvals = np.zeros(N)
@@ -636,6 +642,18 @@ def _optimal_batch(
     return out, [it] * len(smdps), [conv] * len(smdps)
 
 
+def _members(idx: np.ndarray, size: int) -> np.ndarray:
+    """Sorted distinct values of ``idx`` (all in [0, size)), by a mask: O(size + len(idx))."""
+    m = np.zeros(size, dtype=bool)
+    m[idx] = True
+    return np.flatnonzero(m)
+
+
+def _threads(n_states: int) -> int | None:
+    """One numba thread for small SMDPs (thread start-up and contention outweigh the work), else all."""
+    return 1 if n_states < _PARALLEL_STATES else None
+
+
 def _split_self(W: sp.csr_matrix, C: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-entry mask of self-loops (row's state == column) and per-row self weight."""
     rows = np.repeat(np.arange(W.shape[0], dtype=np.int64), np.diff(W.indptr))
@@ -655,11 +673,11 @@ def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bo
     active = ~smdp.terminal
     is_self, wself = _split_self(W, C)
     others = W.indices[~is_self]
-    Z = np.unique(others[active[others]])
+    Z = _members(others[active[others]], N)
     n_active = int(active.sum())
     use_split = n_active > 256 and Z.size < 0.5 * n_active and (wself < 1.0 - 1e-12).all()
     if not use_split:
-        res = value_iteration(smdp, tol=tol, max_iter=max_iter)
+        res = value_iteration(smdp, tol=tol, max_iter=max_iter, n_threads=_threads(N))
         return np.where(active, res.policy, 0).astype(np.int64), res.iterations, res.converged
     keep = np.zeros(N, dtype=bool)
     keep[Z] = True
@@ -680,7 +698,7 @@ def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bo
         terminal_values=smdp.terminal_values[ids],
         available=smdp.available[ids],
     )
-    res = value_iteration(sub_smdp, tol=tol, max_iter=max_iter)
+    res = value_iteration(sub_smdp, tol=tol, max_iter=max_iter, n_threads=_threads(ids.size))
     v = np.zeros(N)
     v[ids] = res.values
     Wns = sp.csr_matrix((np.where(is_self, 0.0, W.data), W.indices, W.indptr), shape=W.shape)
@@ -700,18 +718,20 @@ def _evaluate(
     r = smdp.rewards[np.arange(n), policy]
     tv = smdp.terminal_values[n:]
     rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr))
-    is_self = P.indices == rows
+    cols = P.indices
+    is_self = cols == rows
     pself = np.bincount(rows[is_self], weights=P.data[is_self], minlength=n)
-    inner = (P.indices < n) & ~is_self
-    Pin = sp.csr_matrix((P.data[inner], (rows[inner], P.indices[inner])), shape=(n, n))
-    exits = P.indices >= n
-    Pex = sp.csr_matrix((P.data[exits], (rows[exits], P.indices[exits] - n)), shape=(n, ne))
-    Z = np.unique(Pin.indices)
+    inner = (cols < n) & ~is_self
+    exits = cols >= n
+    # same CSR structure, other entries zeroed: no re-sorting
+    Pin = sp.csr_matrix((np.where(inner, P.data, 0.0), np.where(inner, cols, 0), P.indptr), shape=(n, n))
+    Pex = sp.csr_matrix((np.where(exits, P.data, 0.0), np.where(exits, cols - n, 0), P.indptr), shape=(n, ne))
+    Z = _members(cols[inner], n)
     if Z.size >= 0.5 * n:
         Z = np.arange(n, dtype=np.int64)
     outside = np.ones(n, dtype=bool)
     outside[Z] = False
-    if (pself[outside] >= 1.0 - 1e-12).any() or (Z.size and (pself[Z] >= 1.0 - 1e-12).any()):
+    if (pself >= 1.0 - 1e-12).any():
         s = int(np.flatnonzero(pself >= 1.0 - 1e-12)[0])
         raise ModelError(
             f"subtask {name!r}: its policy stays forever in abstract state row {s} (undiscounted self-loop); "
@@ -745,9 +765,8 @@ def _evaluate(
     out_idx = np.flatnonzero(outside)
     if out_idx.size:
         d = 1.0 - pself[out_idx]
-        Po = Pin[out_idx]
-        real[out_idx] = (r[out_idx] + Po @ real) / d
-        extra[out_idx] = (ex_tv[out_idx] + Po @ extra) / d
+        real[out_idx] = (r[out_idx] + (Pin @ real)[out_idx]) / d
+        extra[out_idx] = (ex_tv[out_idx] + (Pin @ extra)[out_idx]) / d
     kernel: sp.csr_matrix | None = None
     if need_kernel:
         stacked = []
@@ -756,7 +775,7 @@ def _evaluate(
         if out_idx.size:
             Ko = Pex[out_idx]
             if Z.size and KZ is not None:
-                Ko = Ko + Pin[out_idx][:, Z] @ KZ
+                Ko = Ko + (Pin[out_idx][:, Z] @ KZ)
             stacked.append(sp.diags(1.0 / (1.0 - pself[out_idx])) @ Ko)
         perm = np.concatenate([Z, out_idx])
         kernel = sp.csr_matrix(sp.vstack(stacked, format="csr")[np.argsort(perm)])
