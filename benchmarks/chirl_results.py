@@ -42,7 +42,9 @@ from chirl.domains import GoalNavTask, IRLTask, TaxiTask
 ALL_METHODS = ("chirl", "chirl-noabs", "hirl", "deepirl", "maxent")
 
 
-def run_method(task: IRLTask, method: str, trajectories: int, epochs: int, seed: int, device: str | None) -> Any:
+def run_method(
+    task: IRLTask, method: str, trajectories: int, epochs: int, seed: int, device: str | None
+) -> Any:
     """Train one learner exactly as ``chirl train`` does; return (row dict, learner)."""
     kind = METHODS[method][1]
     hp = task.hyperparameters
@@ -129,70 +131,77 @@ def _grid(values: np.ndarray, cells: np.ndarray, n: int) -> np.ndarray:
     return g
 
 
-def goalnav_picture(task: GoalNavTask, learner: Any, path: Path) -> None:
-    """True and learned (min-max normalised) reward on the cells, one column per destination."""
+def _maps(p: Any, learned: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """Return the true and learned rewards and the optimal values under each, on one leaf."""
+    from chirl._maxent import state_reward_model
+    from hmdp.solvers import value_iteration
+
+    def values(r: np.ndarray) -> np.ndarray:
+        return np.asarray(value_iteration(state_reward_model(p.model, r), tol=1e-10, n_threads=1).values)
+
+    true = np.asarray(p.true_reward, dtype=np.float64)
+    return [
+        ("true reward", true),
+        ("learned reward", learned),
+        ("V* (true reward)", values(true)),
+        ("V (learned reward)", values(learned)),
+    ]
+
+
+def reward_picture(
+    columns: list[tuple[str, np.ndarray, Any, np.ndarray]], n: int, title: str, path: Path
+) -> None:
+    """One column per context ``(label, cells (S, 2), leaf problem, learned reward)``, four rows of maps."""
     from matplotlib.figure import Figure
 
-    n = int(task.domain.params["size"])
-    learned = learner.rewards()
-    fig = Figure(figsize=(2.2 * len(task.destinations), 4.4), layout="constrained")
-    axes = fig.subplots(2, len(task.destinations))
-    for j, p in enumerate(task.problems("abstract")):
-        cells = np.stack(np.divmod(np.arange(p.n_states), n), axis=1)
-        for i, (name, r) in enumerate((("true", p.true_reward), ("learned", learned[p.context]))):
+    fig = Figure(figsize=(1.9 * len(columns), 8.0), layout="constrained")
+    axes = fig.subplots(4, len(columns), squeeze=False)
+    for j, (label, cells, prob, learned) in enumerate(columns):
+        for i, (name, vals) in enumerate(_maps(prob, learned)):
             ax = axes[i, j]
-            ax.imshow(_norm(_grid(np.asarray(r), cells, n)), cmap="viridis", vmin=0, vmax=1)
-            ax.set_title(f"{p.context.label}\n{name}", fontsize=8)
+            ax.imshow(_norm(_grid(vals, cells, n)), cmap="viridis", vmin=0, vmax=1)
+            ax.set_title(f"{label}\n{name}", fontsize=7)
             ax.set_xticks([])
             ax.set_yticks([])
-    fig.suptitle("GoalNav: true vs learned CHIRL reward (each map min-max normalised)", fontsize=9)
-    fig.savefig(os.fspath(path), format="png", dpi=110)
+    fig.suptitle(title, fontsize=9)
+    fig.savefig(os.fspath(path), format="png", dpi=100)
+
+
+def goalnav_picture(task: GoalNavTask, learner: Any, path: Path) -> None:
+    """Draw true and learned rewards (and the values they induce) on the cells, one column per destination."""
+    n = int(task.domain.params["size"])
+    learned = learner.rewards()
+    cols = []
+    for p in task.problems("abstract"):
+        cells = np.stack(np.divmod(np.arange(p.n_states), n), axis=1)
+        cols.append((p.context.label, cells, p, learned[p.context]))
+    reward_picture(
+        cols,
+        n,
+        "GoalNav: true vs learned CHIRL reward, and the optimal values they induce "
+        "(each map min-max normalised)",
+        path,
+    )
 
 
 def taxi_picture(task: TaxiTask, learner: Any, path: Path) -> None:
-    """Nav(t) under Get, Get per passenger location, Put per destination: true beside learned."""
-    from matplotlib.figure import Figure
-
+    """Draw each Nav(t) context (under Get and under Put): true beside learned, rewards and values."""
     n = int(task.domain.params["size"])
-    space = task.space
     probs = {p.context.label: p for p in task.problems("abstract")}
     learned = {c.label: r for c, r in learner.rewards().items()}
-    landmarks = list(task.domain.landmarks)
-    panels: list[tuple[str, np.ndarray, np.ndarray]] = []  # (title, true grid, learned grid)
-    for t in landmarks:
-        p = probs[f"Get/Nav({t})"]
-        cols = space.decode(p.representatives)
-        cells = cols[:, :2]
-        panels.append((f"Get/Nav({t})", _grid(p.true_reward, cells, n), _grid(learned[p.context.label], cells, n)))
-    for label, var in (("Get", "passenger"), ("Put", "destination")):
-        p = probs[label]
-        cols = space.decode(p.representatives)
-        active = ~p.model.terminal
-        j = space.position(var)
-        for k, t in enumerate(landmarks):
-            sel = active & (cols[:, j] == k)
-            cells = cols[sel, :2]
-            panels.append(
-                (f"{label}, {var} {t}", _grid(p.true_reward[sel], cells, n), _grid(learned[label][sel], cells, n))
-            )
-    cols_n = 4
-    rows = (len(panels) + cols_n - 1) // cols_n
-    fig = Figure(figsize=(2.1 * cols_n * 2, 2.3 * rows), layout="constrained")
-    axes = fig.subplots(rows, 2 * cols_n)
-    for k, (title, true, lrn) in enumerate(panels):
-        r, c = divmod(k, cols_n)
-        for off, (name, g) in enumerate((("true", true), ("learned", lrn))):
-            ax = axes[r, 2 * c + off]
-            ax.imshow(_norm(g), cmap="viridis", vmin=0, vmax=1)
-            ax.set_title(f"{title}\n{name}", fontsize=7)
-            ax.set_xticks([])
-            ax.set_yticks([])
-    fig.suptitle(
-        "Taxi 5x5: true vs learned CHIRL leaf rewards on the active states (each map min-max normalised; "
-        "blank: the passenger's / destination's cell is an exit there, or no state)",
-        fontsize=8,
+    cols = []
+    for parent in ("Get", "Put"):
+        for t in task.domain.landmarks:
+            p = probs[f"{parent}/Nav({t})"]
+            cells = task.space.decode(p.representatives)[:, :2]
+            cols.append((p.context.label, cells, p, learned[p.context.label]))
+    reward_picture(
+        cols,
+        n,
+        "Taxi: true vs learned CHIRL reward of the Nav(t) contexts, and the optimal "
+        "values they induce (each map min-max normalised)",
+        path,
     )
-    fig.savefig(os.fspath(path), format="png", dpi=110)
 
 
 # ---- report ---------------------------------------------------------------------------------------
@@ -237,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--img", default="docs/img", help="where the PNG pictures go ('' to skip)")
     p.add_argument("--device", default=None)
-    p.add_argument("--quick", action="store_true", help="100 epochs, CHIRL and DeepMaxEntIRL, Taxi 5x5 timing")
+    p.add_argument("--quick", action="store_true", help="100 epochs, CHIRL and DeepMaxEntIRL, 5x5 timing")
     a = p.parse_args(argv)
     if a.quick:
         a.epochs, a.methods, a.sizes, a.timing_epochs = 100, "chirl,deepirl", "5", 15
@@ -252,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
         f"{load[0]:.2f} at start, python {platform.python_version()}"
     )
-    results: dict[str, Any] = {"machine": machine, "command": " ".join(sys.argv), "accuracy": [], "timing": []}
+    results: dict[str, Any] = {"machine": machine, "command": " ".join(sys.argv)}
+    results.update(accuracy=[], timing=[])
     tasks: dict[str, IRLTask] = {}
     for dom in a.domains.split(","):
         tasks[dom] = TaxiTask() if dom == "taxi" else GoalNavTask()

@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     # ---- tables
     print(f"\n## Time per Bellman sweep (median of {repeats})\n")
     print(
-        f"(ours 2t: below {PARALLEL_MIN_STATES:,} states the solvers run the serial kernel on any thread count)\n"
+        f"(ours 2t: below {PARALLEL_MIN_STATES:,} states the solvers run the serial kernel whatever the thread count)"
     )
     hdr = [
         "S",

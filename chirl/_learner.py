@@ -124,6 +124,9 @@ class CHIRL:
         torch intra-op threads during an epoch (restored afterwards); ``-1`` (default): 1 when every
         leaf has fewer than 10,000 states (thread start-up dominates such small networks), else
         torch's own setting; ``None``: leave torch alone.
+    warm_start : bool
+        Start each context's soft value iteration from its previous epoch's values (when
+        :func:`hmdp.solvers.soft_value_iteration` takes ``values0``); same fixed point to ``tol``.
     """
 
     def __init__(
@@ -145,6 +148,7 @@ class CHIRL:
         model_options: Mapping[str, Any] | None = None,
         device: str | torch.device | None = None,
         torch_threads: int | None = -1,
+        warm_start: bool = True,
     ) -> None:
         if not isinstance(demonstrations, Demonstrations):
             raise TypeError(f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}")
@@ -155,6 +159,12 @@ class CHIRL:
         self.demonstrations = demonstrations
         if scale not in ("sum", "mean"):
             raise ValueError(f"scale must be 'sum' or 'mean'; got {scale!r}")
+        if contexts_per_epoch is not None and (
+            not isinstance(contexts_per_epoch, int)
+            or isinstance(contexts_per_epoch, bool)
+            or contexts_per_epoch < 1
+        ):
+            raise ValueError(f"contexts_per_epoch must be None or an int >= 1; got {contexts_per_epoch!r}")
         for name, val in (("lr", lr), ("l1", l1), ("l2", l2)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0; got {val!r}")
@@ -168,6 +178,7 @@ class CHIRL:
             solver_options=dict(solver_options or {}),
             eval_every=int(eval_every),
             model_options=dict(model_options or {}),
+            warm_start=bool(warm_start),
         )
         dims = {p.features.shape[1] for p in self.problems.values()}
         if len(dims) != 1:
@@ -217,6 +228,7 @@ class CHIRL:
         self.history: list[EpochRecord] = []
         self.epoch = 0
         self.last_steps: dict[Context, MaxEntStep] = {}
+        self._warm: dict[Context, np.ndarray] = {}  # last soft values per context (warm starts)
 
     # ---- the reward network's view ---------------------------------------------------------
     def _feature_tensor(self, group: Sequence[Context]) -> torch.Tensor:
@@ -295,7 +307,9 @@ class CHIRL:
             r_np = r.detach().cpu().numpy().astype(np.float64)
             grads = np.empty_like(r_np)
             for b, c in enumerate(group):
-                res = maxent_step(self.problems[c].model, r_np[b], self.stats[c], **opts)
+                warm = self._warm.get(c) if self.config["warm_start"] else None
+                res = maxent_step(self.problems[c].model, r_np[b], self.stats[c], values0=warm, **opts)
+                self._warm[c] = res.values
                 self.last_steps[c] = res
                 grads[b] = res.gradient
                 nll += res.nll
@@ -403,8 +417,10 @@ class CHIRL:
         """Write a checkpoint directory: ``state.pt`` (state dicts) and ``meta.json``."""
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
+        warm = {c.label: torch.from_numpy(np.ascontiguousarray(v)) for c, v in self._warm.items()}
         torch.save(
-            {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()}, d / "state.pt.tmp"
+            {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "warm": warm},
+            d / "state.pt.tmp",
         )
         os.replace(d / "state.pt.tmp", d / "state.pt")
         meta = {
@@ -464,10 +480,14 @@ class CHIRL:
             eval_every=cfg["eval_every"],
             model_options=cfg["model_options"],
             device=device,
+            warm_start=cfg.get("warm_start", True),
         )
         state = torch.load(d / "state.pt", map_location=learner.model_device, weights_only=True)
         learner.model.load_state_dict(state["model"])
         learner.optimizer.load_state_dict(state["optimizer"])
+        learner._warm = {
+            hierarchy.context(k): v.numpy().astype(np.float64) for k, v in state.get("warm", {}).items()
+        }
         learner._rng.bit_generator.state = meta["rng"]
         learner.epoch = int(meta["epoch"])
         learner.history = [

@@ -22,6 +22,7 @@ its exact gradient is
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -31,6 +32,7 @@ import numpy as np
 from hmdp import SMDP, TabularMDP
 
 _SMALL = 50_000  # state-action pairs below which soft VI runs on one thread
+_VALUES0: bool | None = None  # whether soft_value_iteration takes a warm start (checked once)
 
 __all__ = ["DemoStatistics", "MaxEntStep", "demo_statistics", "maxent_step", "state_reward_model"]
 
@@ -124,6 +126,18 @@ def state_reward_model(model: SMDP | TabularMDP, rewards: np.ndarray) -> SMDP:
     )
 
 
+def _soft_accepts_values0() -> bool:
+    global _VALUES0
+    if _VALUES0 is None:
+        from hmdp.solvers import soft_value_iteration
+
+        try:
+            _VALUES0 = "values0" in inspect.signature(soft_value_iteration).parameters
+        except (TypeError, ValueError):
+            _VALUES0 = False
+    return _VALUES0
+
+
 def maxent_step(
     model: SMDP | TabularMDP,
     rewards: np.ndarray,
@@ -131,6 +145,7 @@ def maxent_step(
     *,
     tol: float = 1e-8,
     max_iter: int = 100_000,
+    values0: np.ndarray | None = None,
     **solver_options: Any,
 ) -> MaxEntStep:
     """One MaxEnt IRL evaluation: soft VI, occupancy from ``nu_D``, NLL and its gradient.
@@ -145,6 +160,9 @@ def maxent_step(
         From :func:`demo_statistics` on the same model.
     tol, max_iter
         Passed to :func:`hmdp.solvers.soft_value_iteration`.
+    values0 : float array, shape (S,), optional
+        Warm start of soft value iteration (the previous epoch's values), used when the solver
+        takes one; the result is the same fixed point to ``tol``.
     **solver_options
         Further keyword arguments of :func:`hmdp.solvers.soft_value_iteration`; ``n_threads``
         defaults to 1 on models with fewer than 50,000 state-action pairs.
@@ -164,6 +182,8 @@ def maxent_step(
         raise ValueError(f"reward of leaf state {s} is {r[s]!r}")
     if "n_threads" not in solver_options and m.n_states * m.n_actions < _SMALL:
         solver_options = {**solver_options, "n_threads": 1}  # thread start-up dominates small sweeps
+    if values0 is not None and _soft_accepts_values0():
+        solver_options = {**solver_options, "values0": values0}
     soft = soft_value_iteration(m, rewards=r, tol=tol, max_iter=max_iter, **solver_options)
     policy = np.asarray(soft.policy, dtype=np.float64)
     q = np.asarray(soft.q, dtype=np.float64)

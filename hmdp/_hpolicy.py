@@ -11,6 +11,7 @@ CHIRL may depend on the whole context path (``Nav(R)`` under ``Get`` or under ``
 from __future__ import annotations
 
 import abc
+import itertools
 from collections.abc import Hashable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -49,18 +50,22 @@ class HierarchicalPolicy(abc.ABC):
         if not st:
             raise ExecutionError("the call stack is empty: it must hold at least the root subtask")
         if st[0] != self.graph.root.name:
-            raise ExecutionError(f"the call stack must start at the root {self.graph.root.name!r}; got {st!r}")
-        for parent, child in zip(st, st[1:], strict=False):
+            raise ExecutionError(
+                f"the call stack must start at the root {self.graph.root.name!r}; got {st!r}"
+            )
+        for parent, child in itertools.pairwise(st):
             if child not in self.graph.subtask(parent).subtask_children:
                 raise ExecutionError(f"call stack {st!r}: {child!r} is not a child subtask of {parent!r}")
         return st
 
     @abc.abstractmethod
     def act(self, stack: Sequence[str], state: State | Sequence[Hashable] | int) -> str:
-        """The child (primitive action or subtask name) that the caller ``stack[-1]`` picks at ``state``."""
+        """Return the child (primitive action or subtask name) the caller ``stack[-1]`` picks at ``state``."""
 
-    def probabilities(self, stack: Sequence[str], state: State | Sequence[Hashable] | int) -> Mapping[str, float]:
-        """The caller's distribution over its children at ``state`` (deterministic: one child, 1.0)."""
+    def probabilities(
+        self, stack: Sequence[str], state: State | Sequence[Hashable] | int
+    ) -> Mapping[str, float]:
+        """Return the caller's distribution over its children at ``state`` (deterministic: one child)."""
         return {self.act(stack, state): 1.0}
 
     def choices(self, stack: Sequence[str], states: np.ndarray) -> np.ndarray:

@@ -8,7 +8,8 @@
 
 ``solve`` builds the domain's flat model and solves it: Taxi hierarchically by default
 (:func:`hmdp.solvers.solve_hierarchy` on its MAXQ task graph; ``--flat`` for flat value
-iteration), GoalNav flat by default (``--hierarchical`` for its task graph); then prints a table (model size, build and solve
+iteration), GoalNav flat by default (``--hierarchical`` for its task graph); then prints a
+table (model size, build and solve
 times, iterations, convergence, the mean value over ``mdp.initial`` and a few sample
 states) or, with ``--json``, one JSON object on stdout. A progress line runs on stderr
 while a solve takes longer than a second (``--no-progress`` turns it off); stdout stays
@@ -93,10 +94,20 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--samples", type=int, default=5, help="sample start states to show (default 5)")
     h = p.add_argument_group("hierarchy")
     mode = h.add_mutually_exclusive_group()
-    mode.add_argument("--flat", dest="hierarchical", action="store_false", default=None,
-                      help="flat value iteration (the default for domains other than taxi)")
-    mode.add_argument("--hierarchical", dest="hierarchical", action="store_true", default=None,
-                      help="solve_hierarchy on the domain's task graph (the default for taxi)")
+    mode.add_argument(
+        "--flat",
+        dest="hierarchical",
+        action="store_false",
+        default=None,
+        help="flat value iteration (the default for domains other than taxi)",
+    )
+    mode.add_argument(
+        "--hierarchical",
+        dest="hierarchical",
+        action="store_true",
+        default=None,
+        help="solve_hierarchy on the domain's task graph (the default for taxi)",
+    )
     h.add_argument("--no-abstraction", action="store_true", help="hierarchical solve on full states")
     out = p.add_argument_group("output")
     out.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -272,8 +283,10 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
     abstraction = not a.no_abstraction
     note = None
     t0 = time.perf_counter()
-    with _Progress(f"solve_hierarchy on {mdp.n_states:,} states, {len(graph.subtasks)} subtasks",
-                   enabled=not a.no_progress):
+    with _Progress(
+        f"solve_hierarchy on {mdp.n_states:,} states, {len(graph.subtasks)} subtasks",
+        enabled=not a.no_progress,
+    ):
         try:
             hs = solve_hierarchy(graph, abstraction=abstraction, tol=a.tol, max_iter=a.max_iter)
         except AbstractionError as exc:
@@ -285,18 +298,20 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
     solve_s = time.perf_counter() - t0
     samples = []
     for s in _sample_starts(mdp, a.samples):
-        stack = (graph.root.name,)
+        stack: tuple[str, ...] = (graph.root.name,)
         child = hs.policy.act(stack, int(s))
         while not graph.is_primitive(child):
             stack = (*stack, child)
             child = hs.policy.act(stack, int(s))
-        samples.append({
-            "index": int(s),
-            "state": mdp.space.state(int(s)).as_dict(),
-            "value": float(hs.values[s]),
-            "action": child,
-            "stack": list(stack),
-        })
+        samples.append(
+            {
+                "index": int(s),
+                "state": mdp.space.state(int(s)).as_dict(),
+                "value": float(hs.values[s]),
+                "action": child,
+                "stack": list(stack),
+            }
+        )
     report = {
         "domain": domain.name,
         "params": dict(domain.params),
@@ -338,8 +353,11 @@ def _hier_table(r: dict[str, Any]) -> str:
         ("nnz", f"{r['nnz']:,}"),
         ("subtasks", str(r["subtasks"])),
         ("build time", f"{r['build_seconds']:.3f} s (flat model and task graph)"),
-        ("solve time", f"{r['solve_seconds']:.3f} s (check {t['check']:.3f}, abstract models {t['build']:.3f}, "
-                       f"solves {t['solve']:.3f})"),
+        (
+            "solve time",
+            f"{r['solve_seconds']:.3f} s (check {t['check']:.3f}, abstract models {t['build']:.3f}, "
+            f"solves {t['solve']:.3f})",
+        ),
         ("iterations", f"{r['iterations']} (value-iteration sweeps, all subtasks)"),
         ("converged", f"{r['converged']} (tol {r['tol']:g} per subtask)"),
         ("stored values", f"{r['stored_values']:,} (flat Q table: {r['flat_q_values']:,})"),
@@ -349,14 +367,18 @@ def _hier_table(r: dict[str, Any]) -> str:
     what = "with state abstraction" if r["abstraction"] else "on full states"
     lines = [f"{r['domain']} ({params}): hierarchical (MAXQ) solve, {what}"]
     lines += [f"  {k:<{width}}  {v}" for k, v in rows]
-    lines.append("  stored values per subtask: " + ", ".join(f"{k} {v}" for k, v in
-                                                             r["stored_values_per_subtask"].items()))
+    lines.append(
+        "  stored values per subtask: "
+        + ", ".join(f"{k} {v}" for k, v in r["stored_values_per_subtask"].items())
+    )
     if r["samples"]:
         lines.append("  sample start states:")
         for s in r["samples"]:
             st = ", ".join(f"{k}={v}" for k, v in s["state"].items())
-            lines.append(f"    {s['index']:>8}  ({st})  V = {s['value']:.6f}  act {s['action']} "
-                         f"via {' > '.join(s['stack'])}")
+            lines.append(
+                f"    {s['index']:>8}  ({st})  V = {s['value']:.6f}  act {s['action']} "
+                f"via {' > '.join(s['stack'])}"
+            )
     return "\n".join(lines) + "\n"
 
 

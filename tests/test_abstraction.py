@@ -13,8 +13,14 @@ from hmdp.taskgraph import Subtask, TaskGraph
 
 
 def test_projection_indices_and_states():
-    space = FactoredSpace([("row", 5), ("col", 5), ("passenger", ["R", "G", "Y", "B", "taxi"]),
-                           ("destination", ["R", "G", "Y", "B"])])
+    space = FactoredSpace(
+        [
+            ("row", 5),
+            ("col", 5),
+            ("passenger", ["R", "G", "Y", "B", "taxi"]),
+            ("destination", ["R", "G", "Y", "B"]),
+        ]
+    )
     p = Projection(space, ["destination", "row"])  # order follows the space
     assert p.kept == ("row", "destination") and p.dropped == ("col", "passenger") and p.size == 20
     codes = space.decode()
@@ -94,30 +100,56 @@ def test_transition_violation():
 
 
 def test_unchanged_or_constant_violation():
-    g = TaskGraph(toy(), Subtask("S", children=["right", "flip"], terminates=lambda s: s.x == 3, abstraction=["x"]))
+    g = TaskGraph(
+        toy(), Subtask("S", children=["right", "flip"], terminates=lambda s: s.x == 3, abstraction=["x"])
+    )
     v = one(g)
-    assert (v.variable, v.condition) == ("y", "unchanged-or-constant") and "action 'flip' changes it" in v.message
+    assert (v.variable, v.condition) == (
+        "y",
+        "unchanged-or-constant",
+    ) and "action 'flip' changes it" in v.message
     # constant on the active states is fine: S runs only where y == 0 and flip ends it
-    ok = TaskGraph(toy(), Subtask("S", children=["right", "flip"], terminates=lambda s: s.x == 3 or s.y == 1,
-                                  abstraction=["x", "z"]))
+    ok = TaskGraph(
+        toy(),
+        Subtask(
+            "S", children=["right", "flip"], terminates=lambda s: s.x == 3 or s.y == 1, abstraction=["x", "z"]
+        ),
+    )
     assert ok.check_abstractions() == []
 
 
 def test_termination_violation():
-    g = TaskGraph(toy(), Subtask("S", children=["right"], terminates=lambda s: s.x == 3 or (s.x == 2 and s.y == 1),
-                                 abstraction=["x"]))
+    g = TaskGraph(
+        toy(),
+        Subtask(
+            "S",
+            children=["right"],
+            terminates=lambda s: s.x == 3 or (s.x == 2 and s.y == 1),
+            abstraction=["x"],
+        ),
+    )
     v = one(g)
     assert (v.variable, v.condition) == ("y", "termination")
     # the MDP's terminal states count too
-    g2 = TaskGraph(toy(terminal=lambda s: s.x == 2 and s.z == 1),
-                   Subtask("S", children=["right"], terminates=lambda s: s.x == 3, abstraction=["x", "y"]))
+    g2 = TaskGraph(
+        toy(terminal=lambda s: s.x == 2 and s.z == 1),
+        Subtask("S", children=["right"], terminates=lambda s: s.x == 3, abstraction=["x", "y"]),
+    )
     v2 = one(g2)
     assert (v2.variable, v2.condition) == ("z", "termination")
 
 
 def test_pseudo_reward_violation():
-    g = TaskGraph(toy(), Subtask("S", children=["right"], terminates=lambda s: s.x == 3, abstraction=["x"],
-                                 pseudo_reward=lambda s: float(s.y)))
+    g = TaskGraph(
+        toy(),
+        Subtask(
+            "S",
+            children=["right"],
+            terminates=lambda s: s.x == 3,
+            abstraction=["x"],
+            pseudo_reward=lambda s: float(s.y),
+        ),
+    )
     v = one(g)
     assert (v.variable, v.condition) == ("y", "pseudo-reward")
 
@@ -154,3 +186,17 @@ def test_caller_termination_must_be_expressible():
         solve_hierarchy(g)
     hs = solve_hierarchy(g, abstraction=False)
     assert hs.solution(("P", "C")).interrupted
+
+
+def test_projection_matches_codes_for_every_subset():
+    import itertools
+
+    space = FactoredSpace([("a", 3), ("b", 4), ("c", 5), ("d", 2), ("e", 3)])
+    codes = space.decode()
+    for r in range(6):
+        for keep in itertools.combinations(space.names, r):
+            ref = np.zeros(space.size, dtype=np.int64)
+            for name in keep:
+                q = space.names.index(name)
+                ref = ref * space.shape[q] + codes[:, q]
+            np.testing.assert_array_equal(Projection(space, list(keep)).project(), ref)

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from chirl import Context, ContextError, ContextHierarchy
-from tests._chirl_helpers import taxi_hierarchy
+from tests._chirl_helpers import taxi_graph, taxi_hierarchy
 
 TAXI_LABELS = [
     "Get",
@@ -83,10 +83,12 @@ def test_from_taskgraph_matches_explicit_taxi():
 def test_from_taskgraph_on_real_taxi_graph():
     taxi = pytest.importorskip("hmdp.domains.taxi")
     d = taxi.make()
-    if d.graph is None:
-        pytest.skip("taxi task graph not built yet")
-    h = ContextHierarchy.from_taskgraph(d.graph)
+    g = d.graph if d.graph is not None else taxi_graph(d.mdp, d.landmarks)
+    h = ContextHierarchy.from_taskgraph(g)
     assert [c.label for c in h.contexts] == TAXI_LABELS
+    assert h.values("Nav") == ("R", "G", "Y", "B") and h.edges == (("Get", "Nav"), ("Put", "Nav"))
+    with_root = ContextHierarchy.from_taskgraph(g, include_root=True)
+    assert with_root.roots == ("Root",) and with_root.n_contexts == 11
 
 
 def test_serialisation_round_trips():

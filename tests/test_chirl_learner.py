@@ -123,5 +123,34 @@ def test_learner_rejects_bad_configuration(goalnav):
         CHIRL(probs, demos, lr=-1.0)
     with pytest.raises(ValueError, match="scale must be"):
         CHIRL(probs, demos, scale="max")
+    with pytest.raises(ValueError, match="contexts_per_epoch must be"):
+        CHIRL(probs, demos, contexts_per_epoch=0)
     with pytest.raises(TypeError, match="demonstrations must be"):
         CHIRL(probs, [1, 2])
+
+
+def test_warm_start_passes_previous_values(goalnav, monkeypatch, tmp_path):
+    import chirl._maxent as mx
+    import hmdp.solvers
+
+    _, probs, demos = goalnav
+    real = hmdp.solvers.soft_value_iteration
+    seen = []
+
+    def soft_with_values0(model, *, values0=None, **kw):
+        seen.append(None if values0 is None else np.array(values0))
+        return real(model, **kw)
+
+    monkeypatch.setattr(hmdp.solvers, "soft_value_iteration", soft_with_values0)
+    monkeypatch.setattr(mx, "_VALUES0", True)
+    learner = CHIRL(probs, demos, seed=0, eval_every=0)
+    learner.fit(2, progress=False)
+    n = len(learner.trained_contexts)
+    assert all(v is None for v in seen[:n]) and all(v is not None for v in seen[n:])
+    last = {c: learner.last_steps[c].values for c in learner.trained_contexts}
+    learner.save(tmp_path / "c")
+    seen.clear()
+    resumed = CHIRL.resume(tmp_path / "c", probs, demos)
+    resumed.fit(3, progress=False)
+    for c, v in zip(resumed.trained_contexts, seen[:n], strict=True):
+        np.testing.assert_allclose(v, last[c])

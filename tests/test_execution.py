@@ -135,6 +135,19 @@ def test_execution_errors() -> None:
         execute(g, object(), 0)
 
 
+def test_undiscounted_policy_that_never_ends_is_refused() -> None:
+    mdp, _ = corridor()
+    mdp1 = mdp.replace(gamma=1.0)
+    leaf = Subtask("Leaf", children=["right", "left"], terminates=lambda s: s.x == 5)
+    g = TaskGraph(mdp1, Subtask("Root", children=[leaf], terminates=lambda s: False))
+    good = TablePolicy(g, {"Root": lambda s: "Leaf", "Leaf": lambda s: "right"})
+    assert evaluate(g, good, start=0).value == pytest.approx(-5.0, abs=1e-12)
+    loop = TablePolicy(g, {"Root": lambda s: "Leaf", "Leaf": lambda s: "left" if s.x < 2 else "right"})
+    assert evaluate(g, loop, start=3).value == pytest.approx(-2.0, abs=1e-12)  # never visits the loop
+    with pytest.raises(ExecutionError, match=r"never ends from state State\(x=0\) under stack Root \(2 such"):
+        evaluate(g, loop, start=0)
+
+
 def test_episode_starting_in_a_root_terminal_state_is_empty() -> None:
     _, g = corridor()
     ep = execute(g, corridor_policy(g), 5)
@@ -347,3 +360,70 @@ def test_call_records_are_calls(det) -> None:
     assert len(ep.calls_of("Nav(Y)")) == 1
     pairs = list(ep.decisions())
     assert sum(1 for c, dd in pairs if not dd.is_macro) == ep.length
+
+
+def test_domain_task_graph_executes_like_ours(det) -> None:
+    """taxi.make()'s own graph (hmdp.domains) gives the same executed values as the graph written here."""
+    d, g, hs, _ = det
+    ours = evaluate(g, hs.policy, start="all")
+    theirs = evaluate(d.graph, solve_hierarchy(d.graph).policy, start="all")
+    np.testing.assert_allclose(theirs.values, ours.values, atol=1e-9)
+    ep = execute(d.graph, solve_hierarchy(d.graph).policy, start_state=(0, 0, "Y", "B"))
+    assert [c.subtask for c in ep.calls] == ["Root", "Get", "Nav(Y)", "Put", "Nav(B)"]
+
+
+def _interrupted_case(seed: int) -> tuple[TabularMDP, TaskGraph]:
+    """A slippery 4 x 4 grid; Root -> [Mid, Leaf, east], Mid -> [Leaf, north], random terminal cells.
+
+    Mid's terminal cells interrupt Leaf under Mid (but not under Root); Leaf has random
+    pseudo-rewards. Different contexts, interruption, shaping: what the solver must model.
+    """
+    rng = np.random.default_rng(seed)
+    n = 4
+    space = FactoredSpace([("row", n), ("col", n)])
+    moves = {"north": (-1, 0), "south": (1, 0), "east": (0, 1), "west": (0, -1)}
+    cost = rng.uniform(-2, -0.5, size=(n, n))
+
+    def step(s, a):
+        out = []
+        for b, p in [(a, 0.8)] + [(o, 0.2 / 3) for o in moves if o != a]:
+            dr, dc = moves[b]
+            r, c = min(max(s.row + dr, 0), n - 1), min(max(s.col + dc, 0), n - 1)
+            out.append((p, (r, c), float(cost[s.row, s.col])))
+        return out
+
+    goal = (n - 1, n - 1)
+    mdp = TabularMDP.from_step(space, list(moves), step, 0.9, terminal=lambda s: (s.row, s.col) == goal)
+    mid_cells = {tuple(int(v) for v in x) for x in rng.integers(0, n, size=(3, 2))}
+    leaf_cells = {tuple(int(v) for v in x) for x in rng.integers(0, n, size=(2, 2))} | {goal}
+    bonus = {c: float(rng.normal()) for c in leaf_cells}
+    leaf = Subtask(
+        "Leaf",
+        children=list(moves),
+        terminates=lambda s: (s.row, s.col) in leaf_cells,
+        pseudo_reward=lambda s: bonus.get((s.row, s.col), 0.0),
+    )
+    mid = Subtask("Mid", children=[leaf, "north"], terminates=lambda s: (s.row, s.col) in mid_cells)
+    return mdp, TaskGraph(mdp, Subtask("Root", children=[mid, leaf, "east"], terminates=lambda s: False))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_executed_value_equals_solver_with_interruptions(seed) -> None:
+    mdp, g = _interrupted_case(seed)
+    hs = solve_hierarchy(g)
+    ev = evaluate(g, hs.policy, start="all")
+    live = ~mdp.terminal
+    np.testing.assert_allclose(ev.values[live], hs.values[live], atol=1e-9, rtol=0)
+    # Leaf is solved in two contexts (alone, and interrupted by Mid's terminal cells)
+    assert ("Root", "Mid", "Leaf") in hs.solutions and ("Root", "Leaf") in hs.solutions
+
+
+def test_larger_slippery_taxi_executed_value_is_the_flat_optimum() -> None:
+    d = taxi.make(size=10, terminals=4, slip=0.2)
+    hs = solve_hierarchy(d.graph)
+    flat = value_iteration(d.mdp, tol=1e-11).values
+    ev = evaluate(d.graph, hs.policy)
+    start = d.mdp.initial > 0
+    np.testing.assert_allclose(ev.values[start], flat[start], atol=1e-8)
+    np.testing.assert_allclose(ev.values[start], hs.values[start], atol=1e-10)
+    assert ev.value == pytest.approx(float(d.mdp.initial @ flat), abs=1e-8)

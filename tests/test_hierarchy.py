@@ -154,8 +154,15 @@ def test_stored_values_beside_dietterich():
     # Dietterich (2000): 3,000 flat Q values (500 states x 6 actions), 632 for MAXQ with his five
     # abstraction conditions. Ours keep C(i, s, a) for every active abstract state and callable child.
     assert d.mdp.n_states * d.mdp.n_actions == 3000
-    assert dict(hs.stored_values) == {"Nav(R)": 96, "Nav(G)": 96, "Nav(Y)": 96, "Nav(B)": 96, "Get": 484,
-                                      "Put": 484, "Root": 496}
+    assert dict(hs.stored_values) == {
+        "Nav(R)": 96,
+        "Nav(G)": 96,
+        "Nav(Y)": 96,
+        "Nav(B)": 96,
+        "Get": 484,
+        "Put": 484,
+        "Root": 496,
+    }
     assert hs.n_stored == 1848
     full = solve_hierarchy(d.graph, abstraction=False)
     assert full.n_stored == 4 * 1908 + 1920 + 484 + 496
@@ -221,7 +228,9 @@ def test_reward_override_by_name_and_by_path():
     same = solve_hierarchy(d.graph, rewards={f"Nav({t})": -np.ones(25) for t in "RGYB"})
     np.testing.assert_allclose(same.values, base.values, atol=1e-9)
     double = solve_hierarchy(d.graph, rewards={"Nav(R)": -2 * np.ones(25)})
-    np.testing.assert_allclose(double.solution("Nav(R)").values, 2 * base.solution("Nav(R)").values, atol=1e-8)
+    np.testing.assert_allclose(
+        double.solution("Nav(R)").values, 2 * base.solution("Nav(R)").values, atol=1e-8
+    )
     one_ctx = solve_hierarchy(d.graph, rewards={("Root", "Get", "Nav(R)"): -2 * np.ones(25)})
     under_get = one_ctx.solution(("Root", "Get", "Nav(R)"))
     under_put = one_ctx.solution(("Root", "Put", "Nav(R)"))
@@ -235,7 +244,9 @@ def test_reward_override_by_name_and_by_path():
     hs = solve_hierarchy(d.graph, rewards={"Nav(R)": r}, terminal_rewards={"Nav(R)": rt})
     nav = hs.solution("Nav(R)")
     np.testing.assert_allclose(nav.values, 0.0, atol=1e-12)
-    np.testing.assert_allclose(nav.objective, 5.0 * np.asarray(nav.exit_kernel.sum(axis=1)).ravel(), atol=1e-9)
+    np.testing.assert_allclose(
+        nav.objective, 5.0 * np.asarray(nav.exit_kernel.sum(axis=1)).ravel(), atol=1e-9
+    )
 
 
 # ---- a three-level graph of our own: collect two coins in order, then return home -------------------
@@ -245,8 +256,12 @@ COINS = {"A": (0, 3), "B": (3, 1), "H": (0, 0)}
 def coin_mdp(slip: float = 0.0, n: int = 4) -> TabularMDP:
     space = FactoredSpace([("row", n), ("col", n), ("a", ["floor", "bag"]), ("b", ["floor", "bag"])])
     delta = {"south": (1, 0), "north": (-1, 0), "east": (0, 1), "west": (0, -1)}
-    side = {"south": ("east", "west"), "north": ("east", "west"), "east": ("south", "north"),
-            "west": ("south", "north")}
+    side = {
+        "south": ("east", "west"),
+        "north": ("east", "west"),
+        "east": ("south", "north"),
+        "west": ("south", "north"),
+    }
 
     def move(s, m):
         r, c = s.row + delta[m][0], s.col + delta[m][1]
@@ -281,14 +296,31 @@ def go_ends(s, t) -> bool:
 
 
 def coin_graph(mdp: TabularMDP) -> TaskGraph:
-    go = ParameterizedSubtask("Go", parameter=("to", ["A", "B", "H"]), children=MOVES,
-                              terminates=go_ends, abstraction=["row", "col"])
-    get_a = Subtask("CollectA", children=["pick_a", go.bind("A")], terminates=lambda s: s.a == "bag",
-                    abstraction=["row", "col", "a"])
-    get_b = Subtask("CollectB", children=["pick_b", go.bind("B")],
-                    terminates=lambda s: s.b == "bag" or s.a == "floor", abstraction=["row", "col", "b"])
-    home = Subtask("Return", children=[go.bind("H")], terminates=lambda s: (s.row, s.col) == COINS["H"],
-                   abstraction=["row", "col"])
+    go = ParameterizedSubtask(
+        "Go",
+        parameter=("to", ["A", "B", "H"]),
+        children=MOVES,
+        terminates=go_ends,
+        abstraction=["row", "col"],
+    )
+    get_a = Subtask(
+        "CollectA",
+        children=["pick_a", go.bind("A")],
+        terminates=lambda s: s.a == "bag",
+        abstraction=["row", "col", "a"],
+    )
+    get_b = Subtask(
+        "CollectB",
+        children=["pick_b", go.bind("B")],
+        terminates=lambda s: s.b == "bag" or s.a == "floor",
+        abstraction=["row", "col", "b"],
+    )
+    home = Subtask(
+        "Return",
+        children=[go.bind("H")],
+        terminates=lambda s: (s.row, s.col) == COINS["H"],
+        abstraction=["row", "col"],
+    )
     root = Subtask("Root", children=[get_a, get_b, home], terminates=lambda s: False)
     return TaskGraph(mdp, root)
 
@@ -312,17 +344,35 @@ def test_pseudo_reward_shapes_only_its_own_subtask():
     mdp = coin_mdp(0.2)
     g = coin_graph(mdp)
     base = solve_hierarchy(g)
-    go = ParameterizedSubtask("Go", parameter=("to", ["A", "B", "H"]), children=MOVES,
-                              terminates=go_ends, abstraction=["row", "col"],
-                              pseudo_reward=lambda s, t: 100.0 if (s.row, s.col) == COINS[t] else 0.0)
-    get_a = Subtask("CollectA", children=["pick_a", go.bind("A")], terminates=lambda s: s.a == "bag",
-                    abstraction=["row", "col", "a"])
-    get_b = Subtask("CollectB", children=["pick_b", go.bind("B")],
-                    terminates=lambda s: s.b == "bag" or s.a == "floor", abstraction=["row", "col", "b"])
-    home = Subtask("Return", children=[go.bind("H")], terminates=lambda s: (s.row, s.col) == COINS["H"],
-                   abstraction=["row", "col"])
-    shaped = solve_hierarchy(TaskGraph(mdp, Subtask("Root", children=[get_a, get_b, home],
-                                                    terminates=lambda s: False)))
+    go = ParameterizedSubtask(
+        "Go",
+        parameter=("to", ["A", "B", "H"]),
+        children=MOVES,
+        terminates=go_ends,
+        abstraction=["row", "col"],
+        pseudo_reward=lambda s, t: 100.0 if (s.row, s.col) == COINS[t] else 0.0,
+    )
+    get_a = Subtask(
+        "CollectA",
+        children=["pick_a", go.bind("A")],
+        terminates=lambda s: s.a == "bag",
+        abstraction=["row", "col", "a"],
+    )
+    get_b = Subtask(
+        "CollectB",
+        children=["pick_b", go.bind("B")],
+        terminates=lambda s: s.b == "bag" or s.a == "floor",
+        abstraction=["row", "col", "b"],
+    )
+    home = Subtask(
+        "Return",
+        children=[go.bind("H")],
+        terminates=lambda s: (s.row, s.col) == COINS["H"],
+        abstraction=["row", "col"],
+    )
+    shaped = solve_hierarchy(
+        TaskGraph(mdp, Subtask("Root", children=[get_a, get_b, home], terminates=lambda s: False))
+    )
     np.testing.assert_allclose(shaped.values, base.values, atol=1e-8)  # not passed up
     sol = shaped.solution("Go(A)")
     reach = np.asarray(sol.exit_kernel.sum(axis=1)).ravel()
@@ -389,10 +439,17 @@ def graphs(draw):
     tb = np.array(draw(st.lists(st.booleans(), min_size=S, max_size=S)))
     kids = draw(st.lists(st.sampled_from(acts), min_size=1, max_size=len(acts), unique=True))
     pr = draw(st.lists(st.floats(-3, 3), min_size=S, max_size=S))
-    b = Subtask("B", children=kids, terminates=lambda c: tb[c.index], vectorized=True,
-                pseudo_reward=lambda c: np.asarray(pr)[c.index])
+    b = Subtask(
+        "B",
+        children=kids,
+        terminates=lambda c: tb[c.index],
+        vectorized=True,
+        pseudo_reward=lambda c: np.asarray(pr)[c.index],
+    )
     a = Subtask("A", children=[*acts, b], terminates=lambda c: ta[c.index], vectorized=True)
-    root = Subtask("Root", children=[*acts, a], terminates=lambda c: np.zeros(len(c), dtype=bool), vectorized=True)
+    root = Subtask(
+        "Root", children=[*acts, a], terminates=lambda c: np.zeros(len(c), dtype=bool), vectorized=True
+    )
     try:
         g = TaskGraph(mdp, root)
     except TaskGraphError:
@@ -423,7 +480,10 @@ def test_cli_solves_taxi_hierarchically(capsys):
 
     from hmdp.cli import main
 
-    assert main(["solve", "taxi", "--size", "6", "--terminals", "3", "--slip", "0.2", "--json", "--no-progress"]) == 0
+    assert (
+        main(["solve", "taxi", "--size", "6", "--terminals", "3", "--slip", "0.2", "--json", "--no-progress"])
+        == 0
+    )
     r = json.loads(capsys.readouterr().out)
     d = taxi.make(6, 3, slip=0.2)
     flat = value_iteration(d.mdp, tol=1e-11)
@@ -448,3 +508,19 @@ def test_cli_graph(capsys):
     assert main(["graph", "taxi", "--terminals", "5", "--dot"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("digraph taskgraph {") and '"Put" -> "Nav(A)";' in out
+
+
+def test_learned_rewards_whose_leaves_never_exit():
+    # a learned leaf reward of +1 a step (the CHIRL loop can produce such): every Nav policy wanders forever,
+    # its exit kernel is empty, and the callers' macro rows have no successors at all
+    d = taxi.make(5, 4)
+    g = 0.95
+    hs = solve_hierarchy(d.graph, rewards={f"Nav({t})": np.ones(25) for t in "RGYB"})
+    nav = hs.solution("Nav(R)")
+    np.testing.assert_allclose(nav.values, 1 / (1 - g), atol=1e-9)
+    assert nav.exit_kernel.nnz == 0
+    s = d.mdp.space.make(2, 2, "Y", "G")  # Get runs here and calls a Nav: 20, forever
+    assert hs.value(s) == pytest.approx(1 / (1 - g), abs=1e-9)
+    assert hs.policy.act(("Root", "Get"), s).startswith("Nav(")
+    s2 = d.mdp.space.make(2, 2, "taxi", "G")  # Put likewise
+    assert hs.value(s2) == pytest.approx(1 / (1 - g), abs=1e-9)

@@ -24,13 +24,24 @@ def taxi5():
 def per_state_taxi_graph(mdp: TabularMDP) -> TaskGraph:
     """Taxi's graph written with per-State predicates (the DESIGN.md example)."""
     nav = ParameterizedSubtask(
-        "Nav", parameter=("target", ["R", "G", "Y", "B"]), children=MOVES,
-        terminates=lambda s, target: (s.row, s.col) == GYM_LOC[target], abstraction=["row", "col"],
+        "Nav",
+        parameter=("target", ["R", "G", "Y", "B"]),
+        children=MOVES,
+        terminates=lambda s, target: (s.row, s.col) == GYM_LOC[target],
+        abstraction=["row", "col"],
     )
-    get = Subtask("Get", children=["pickup", nav], terminates=lambda s: s.passenger == "taxi",
-                  abstraction=["row", "col", "passenger"])
-    put = Subtask("Put", children=["dropoff", nav], terminates=lambda s: s.passenger != "taxi",
-                  abstraction=["row", "col", "destination"])
+    get = Subtask(
+        "Get",
+        children=["pickup", nav],
+        terminates=lambda s: s.passenger == "taxi",
+        abstraction=["row", "col", "passenger"],
+    )
+    put = Subtask(
+        "Put",
+        children=["dropoff", nav],
+        terminates=lambda s: s.passenger != "taxi",
+        abstraction=["row", "col", "destination"],
+    )
     root = Subtask("Root", children=[get, put], terminates=lambda s: False)
     return TaskGraph(mdp, root)
 
@@ -89,8 +100,13 @@ def test_gymnasium_model_binds():
 
 
 def test_bind_shares_objects_and_single_binding_child(taxi5):
-    nav = ParameterizedSubtask("Nav", parameter=("target", ["R", "G"]), children=MOVES,
-                               terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t], abstraction=["row", "col"])
+    nav = ParameterizedSubtask(
+        "Nav",
+        parameter=("target", ["R", "G"]),
+        children=MOVES,
+        terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t],
+        abstraction=["row", "col"],
+    )
     assert nav.bind("R") is nav.bind("R") and nav.bind("R").name == "Nav(R)"
     with pytest.raises(TaskGraphError, match="unknown value 'Q' for parameter 'target'"):
         nav.bind("Q")
@@ -108,11 +124,17 @@ def test_shared_subtask_and_names_as_children(taxi5):
     assert G.nodes["pickup"]["kind"] == "primitive" and G.nodes["Get"]["kind"] == "subtask"
     assert nx.is_directed_acyclic_graph(G) and G.number_of_edges() == 2 + 5 + 5 + 16
     dot = g.to_dot()
-    assert dot.startswith("digraph taskgraph {") and '"Get" -> "Nav(R)";' in dot and '"Nav(B)" -> "west";' in dot
+    assert (
+        dot.startswith("digraph taskgraph {") and '"Get" -> "Nav(R)";' in dot and '"Nav(B)" -> "west";' in dot
+    )
     assert "Nav(R)  [row, col]" in g.describe()
     # a family given by name is all its bindings
-    nav = ParameterizedSubtask("Go", parameter=("t", ["R", "B"]), children=MOVES,
-                               terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t])
+    nav = ParameterizedSubtask(
+        "Go",
+        parameter=("t", ["R", "B"]),
+        children=MOVES,
+        terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t],
+    )
     hub = Subtask("Hub", children=[nav], terminates=lambda s: s.passenger == "taxi")
     root = Subtask("Root", children=[hub, "pickup", "dropoff", "Go"], terminates=lambda s: False)
     g2 = TaskGraph(taxi5.mdp, root)
@@ -138,7 +160,9 @@ def test_cycle_is_named(taxi5):
 
 def test_unknown_child_name(taxi5):
     t = Subtask("Root", children=["north", "fly"], terminates=lambda s: False)
-    with pytest.raises(TaskGraphError, match=r"subtask 'Root': unknown child 'fly'; primitive actions: south"):
+    with pytest.raises(
+        TaskGraphError, match=r"subtask 'Root': unknown child 'fly'; primitive actions: south"
+    ):
         TaskGraph(taxi5.mdp, t)
 
 
@@ -154,10 +178,16 @@ def test_empty_children_and_bad_children():
 
 
 def test_unknown_abstraction_variable(taxi5):
-    t = Subtask("Get", children=["pickup", "north"], terminates=lambda s: s.passenger == "taxi",
-                abstraction=["row", "z"])
+    t = Subtask(
+        "Get",
+        children=["pickup", "north"],
+        terminates=lambda s: s.passenger == "taxi",
+        abstraction=["row", "z"],
+    )
     root = Subtask("Root", children=[t, "dropoff"], terminates=lambda s: False)
-    with pytest.raises(TaskGraphError, match=r"subtask 'Get': abstraction names unknown variable 'z'; known: row, col"):
+    with pytest.raises(
+        TaskGraphError, match=r"subtask 'Get': abstraction names unknown variable 'z'; known: row, col"
+    ):
         TaskGraph(taxi5.mdp, root)
 
 
@@ -166,13 +196,18 @@ def test_predicate_raises_or_returns_non_bool(taxi5):
     with pytest.raises(TaskGraphError, match=r"subtask 'Boom': termination predicate raised AttributeError"):
         TaskGraph(taxi5.mdp, boom)
     num = Subtask("Num", children=["north"], terminates=lambda s: 1)
-    with pytest.raises(TaskGraphError, match=r"subtask 'Num': termination predicate must return a bool; got 1"):
+    with pytest.raises(
+        TaskGraphError, match=r"subtask 'Num': termination predicate must return a bool; got 1"
+    ):
         TaskGraph(taxi5.mdp, num)
     vec = Subtask("Vec", children=["north"], terminates=lambda c: c.row == 0, vectorized=True)
     assert TaskGraph(taxi5.mdp, Subtask("Root", children=[vec, "south"], terminates=lambda s: False))
     bad = Subtask("Vec", children=["north"], terminates=lambda c: (c.row == 0)[:10], vectorized=True)
-    with pytest.raises(TaskGraphError, match=r"subtask 'Vec': vectorized termination predicate must return a bool "
-                                             r"array of shape \(500,\); got ndarray of dtype bool and shape \(10,\)"):
+    with pytest.raises(
+        TaskGraphError,
+        match=r"subtask 'Vec': vectorized termination predicate must return a bool "
+        r"array of shape \(500,\); got ndarray of dtype bool and shape \(10,\)",
+    ):
         TaskGraph(taxi5.mdp, bad)
     lst = Subtask("Vec", children=["north"], terminates=lambda c: list(c.row == 0), vectorized=True)
     with pytest.raises(TaskGraphError, match=r"subtask 'Vec': vectorized termination predicate must return"):
@@ -186,7 +221,9 @@ def test_pseudo_reward_errors(taxi5):
     t = Subtask("P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: "x")
     with pytest.raises(TaskGraphError, match=r"subtask 'P': pseudo_reward must return a number; got 'x'"):
         TaskGraph(taxi5.mdp, t)
-    t = Subtask("P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: float("nan"))
+    t = Subtask(
+        "P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: float("nan")
+    )
     with pytest.raises(TaskGraphError, match=r"subtask 'P': pseudo_reward is nan at state"):
         TaskGraph(taxi5.mdp, t)
     t = Subtask("P", children=["north"], terminates=lambda s: s.row == 0, pseudo_reward=lambda s: 1 / 0)
@@ -205,8 +242,11 @@ def test_unreachable_terminal_set():
     mdp = line_mdp(terminal_end=False)
     # only flip: x never changes, so x == 3 can never be entered from an active state
     t = Subtask("Stuck", children=["flip"], terminates=lambda s: s.x == 3)
-    with pytest.raises(TaskGraphError, match=r"subtask 'Stuck': its terminal set \(2 states\) cannot be entered from "
-                                             r"any active state by its primitive actions \(flip\)"):
+    with pytest.raises(
+        TaskGraphError,
+        match=r"subtask 'Stuck': its terminal set \(2 states\) cannot be entered from "
+        r"any active state by its primitive actions \(flip\)",
+    ):
         TaskGraph(mdp, t)
 
 
@@ -230,7 +270,9 @@ def test_names_used_twice_and_reserved(taxi5):
     twice = Subtask("Root", children=["north", "north"], terminates=lambda s: s.row == 0)
     with pytest.raises(TaskGraphError, match=r"subtask 'Root': child 'north' is listed twice"):
         TaskGraph(taxi5.mdp, twice)
-    nav = ParameterizedSubtask("Nav", parameter=("t", ["R"]), children=MOVES, terminates=lambda s, t: s.row == 0)
+    nav = ParameterizedSubtask(
+        "Nav", parameter=("t", ["R"]), children=MOVES, terminates=lambda s, t: s.row == 0
+    )
     with pytest.raises(TaskGraphError, match=r"root 'Nav' is a ParameterizedSubtask; give one binding"):
         TaskGraph(taxi5.mdp, nav)
     with pytest.raises(TaskGraphError, match=r"subtask name must be a non-empty string"):

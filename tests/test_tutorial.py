@@ -1,4 +1,4 @@
-"""docs/tutorial.md: every python code block runs, in order, in one namespace."""
+"""docs/tutorial.md and docs/pictures.md: every python code block runs, in order, in one namespace."""
 
 from __future__ import annotations
 
@@ -7,12 +7,23 @@ from pathlib import Path
 
 import pytest
 
-TUTORIAL = Path(__file__).resolve().parent.parent / "docs" / "tutorial.md"
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+TUTORIAL = DOCS / "tutorial.md"
 FENCE = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 
 
-def code_blocks() -> list[str]:
-    return FENCE.findall(TUTORIAL.read_text())
+def code_blocks(page: Path = TUTORIAL) -> list[str]:
+    return FENCE.findall(page.read_text())
+
+
+def run_blocks(page: Path) -> dict[str, object]:
+    namespace: dict[str, object] = {"__name__": page.stem}
+    for i, block in enumerate(code_blocks(page)):
+        try:
+            exec(compile(block, f"{page.name}[block {i}]", "exec"), namespace)
+        except Exception as exc:  # name the block that failed
+            raise AssertionError(f"{page.name}: code block {i} failed: {exc!r}\n{block}") from exc
+    return namespace
 
 
 def test_tutorial_has_code() -> None:
@@ -25,12 +36,7 @@ def test_tutorial_code_blocks_run(tmp_path, monkeypatch, capsys) -> None:
     pytest.importorskip("gymnasium")
     pytest.importorskip("matplotlib")
     monkeypatch.chdir(tmp_path)  # the tutorial writes its files into the working directory
-    namespace: dict[str, object] = {"__name__": "tutorial"}
-    for i, block in enumerate(code_blocks()):
-        try:
-            exec(compile(block, f"{TUTORIAL.name}[block {i}]", "exec"), namespace)
-        except Exception as exc:  # name the block that failed
-            raise AssertionError(f"tutorial code block {i} failed: {exc!r}\n{block}") from exc
+    namespace = run_blocks(TUTORIAL)
     out = capsys.readouterr().out
     assert "hierarchical" in out and "refused:" in out
     for name in (
@@ -50,3 +56,20 @@ def test_tutorial_code_blocks_run(tmp_path, monkeypatch, capsys) -> None:
     assert np.abs(hs.values - flat.values)[live].max() < 1e-8  # type: ignore[attr-defined]
     assert abs(ev.value - float(mdp.initial @ hs.values)) < 1e-10  # type: ignore[attr-defined]
     assert namespace["again"].actions == namespace["ep"].actions  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
+def test_pictures_page_code_blocks_run(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("matplotlib")
+    monkeypatch.chdir(tmp_path)
+    run_blocks(DOCS / "pictures.md")
+    for name in (
+        "taxi_values.png",
+        "taxi_policy.png",
+        "taxi_subtasks.png",
+        "taxi_nav_b.png",
+        "taxi_episode.png",
+        "taxi_stack.png",
+        "taxi_graph.png",
+    ):
+        assert (tmp_path / name).stat().st_size > 0, name

@@ -107,6 +107,7 @@ def run_sweep(
     store = ResultStore(directory)
     t0 = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    load_start = machine_description()["loadavg"]
     completed = 0
     failed: list[tuple[str, str]] = []
     with store.locked():
@@ -146,6 +147,7 @@ def run_sweep(
                 _log_run(
                     store.directory,
                     started=started,
+                    loadavg_start=load_start,
                     seconds=time.perf_counter() - t0,
                     planned=len(cells),
                     skipped=skipped,

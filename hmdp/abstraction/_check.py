@@ -125,6 +125,8 @@ class Analyzer:
         self.scope: np.ndarray = graph.reachable if abstraction else np.ones(S, dtype=bool)
         self._phi: dict[tuple[str, ...], np.ndarray] = {}
         self._canon: dict[tuple[str, ...], np.ndarray] = {}
+        self._codes: np.ndarray | None = None
+        self._U: np.ndarray | None = None
         self._boundary: dict[NodeKey, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._changed: dict[int, dict[str, np.ndarray]] = {}
         self._bad: dict[tuple[int, tuple[str, ...]], np.ndarray] = {}
@@ -140,7 +142,7 @@ class Analyzer:
         return (idx // self.space.radix[p]) % self.space.shape[p]
 
     def projection(self, task: BoundSubtask) -> Projection:
-        """The projection used for ``task`` (the identity without abstraction)."""
+        """Return the projection used for ``task`` (the identity without abstraction)."""
         return task.projection if self.abstraction else Projection(self.space, None)
 
     def phi(self, proj: Projection) -> np.ndarray:
@@ -150,6 +152,13 @@ class Analyzer:
             hit = proj.project()
             self._phi[proj.kept] = hit
         return hit
+
+    @property
+    def codes(self) -> np.ndarray:
+        """Value codes of every state, int32 (S, k) (cached)."""
+        if self._codes is None:
+            self._codes = np.ascontiguousarray(self.space.decode(), dtype=np.int32)
+        return self._codes
 
     def canonical(self, proj: Projection) -> np.ndarray:
         """First non-terminal state of each fiber, in scope where the fiber has one; -1 if none (cached)."""
@@ -165,7 +174,7 @@ class Analyzer:
         return hit
 
     def actions(self, task: BoundSubtask) -> list[int]:
-        """Indices of the primitive actions of ``task``'s subtree."""
+        """Return the indices of the primitive actions of ``task``'s subtree."""
         return [self.graph.primitive_index(a) for a in task.primitives]
 
     def boundary(self, node: Node) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -181,8 +190,9 @@ class Analyzer:
     def _walk(self) -> None:
         g = self.graph
 
-        def visit(task: BoundSubtask, terminal: np.ndarray, key: NodeKey, interrupted: bool,
-                  path: tuple[str, ...]) -> None:
+        def visit(
+            task: BoundSubtask, terminal: np.ndarray, key: NodeKey, interrupted: bool, path: tuple[str, ...]
+        ) -> None:
             self.path_key[path] = key
             node = self.nodes.get(key)
             first = node is None
@@ -274,9 +284,16 @@ class Analyzer:
         bits = np.zeros(states.size, dtype=np.int64)
         found = 0
         for a in acts:
-            _k.changed_variables(T.indptr, T.indices, self.mdp.n_actions, int(a),
-                                 np.ascontiguousarray(states, dtype=np.int64), self.space.radix.astype(np.int64),
-                                 np.asarray(self.space.shape, dtype=np.int64), bits)
+            _k.changed_variables_div(
+                T.indptr,
+                T.indices,
+                self.mdp.n_actions,
+                int(a),
+                np.ascontiguousarray(states, dtype=np.int64),
+                self.space.radix.astype(np.int64),
+                np.asarray(self.space.shape, dtype=np.int64),
+                bits,
+            )
             found |= int(np.bitwise_or.reduce(bits)) if bits.size else 0
         return {v: bool((found >> self.space.position(v)) & 1) for v in names}
 
@@ -287,8 +304,15 @@ class Analyzer:
             U = np.flatnonzero(self.scope & ~self.mdp.terminal).astype(np.int64)
             T = self.mdp.transitions
             bits = np.zeros(U.size, dtype=np.int64)
-            _k.changed_variables(T.indptr, T.indices, self.mdp.n_actions, int(a), U,
-                                 self.space.radix.astype(np.int64), np.asarray(self.space.shape, dtype=np.int64), bits)
+            _k.changed_variables(
+                T.indptr,
+                T.indices,
+                self.mdp.n_actions,
+                int(a),
+                U,
+                self.codes,
+                bits,
+            )
             hit = {}
             for p, v in enumerate(self.space.names):
                 m = np.zeros(self.mdp.n_states, dtype=bool)
@@ -298,30 +322,49 @@ class Analyzer:
         return hit
 
     def mismatch(self, states: np.ndarray, reps: np.ndarray, a: int, proj: Projection) -> np.ndarray:
-        """Bool (n,): rows (s, a) that differ from (rep, a) in reward, availability or translated successors."""
+        """Bool (n,): rows (s, a) that differ from (rep, a) in reward, availability or successors."""
         mdp = self.mdp
         T = mdp.transitions
         kept = np.asarray([n in proj.kept for n in self.space.names], dtype=np.bool_)
         out = np.zeros(states.size, dtype=np.bool_)
         _k.row_mismatch(
-            T.indptr, T.indices, T.data, mdp.rewards, mdp.available, mdp.n_actions, int(a),
-            np.ascontiguousarray(states, dtype=np.int64), np.ascontiguousarray(reps, dtype=np.int64),
-            self.space.radix.astype(np.int64), np.asarray(self.space.shape, dtype=np.int64), kept, _R_TOL, _P_TOL,
+            T.indptr,
+            T.indices,
+            T.data,
+            mdp.rewards,
+            mdp.available,
+            mdp.n_actions,
+            int(a),
+            np.ascontiguousarray(states, dtype=np.int64),
+            np.ascontiguousarray(reps, dtype=np.int64),
+            self.codes,
+            kept,
+            _R_TOL,
+            _P_TOL,
             out,
         )
         return out
 
     def bad_in_scope(self, a: int, proj: Projection) -> np.ndarray:
-        """In-scope non-terminal states whose row under ``a`` differs from their fiber's (cached)."""
+        """In-scope non-terminal states whose row under ``a`` differs from their fiber's (cached).
+
+        Rows that agree on the fibers of a kept set agree on the (finer) fibers of any larger
+        kept set, so a clean result for a subset of ``proj.kept`` answers without a scan.
+        """
         key = (a, proj.kept)
         hit = self._bad.get(key)
         if hit is None:
-            U = np.flatnonzero(self.scope & ~self.mdp.terminal)
-            phi = self.phi(proj)
-            rep_of = np.full(proj.size, -1, dtype=np.int64)
-            rep_of[phi[U[::-1]]] = U[::-1]
+            kept = set(proj.kept)
+            for (a2, k2), m in self._bad.items():
+                if a2 == a and set(k2) <= kept and not m.any():
+                    self._bad[key] = m
+                    return m
+            if self._U is None:
+                self._U = np.flatnonzero(self.scope & ~self.mdp.terminal)
+            U = self._U
+            rep = self.canonical(proj)[self.phi(proj)[U]]
             hit = np.zeros(self.mdp.n_states, dtype=bool)
-            hit[U[self.mismatch(U, rep_of[phi[U]], a, proj)]] = True
+            hit[U[self.mismatch(U, rep, a, proj)]] = True
             self._bad[key] = hit
         return hit
 
@@ -345,8 +388,11 @@ class Analyzer:
                 return
             seen.add((variable, condition))
             st = space.state(int(s))
-            out.append(AbstractionViolation(task.name, variable, st, condition,
-                                            f"subtask {task.name!r}: {message} (at {st!r})"))
+            out.append(
+                AbstractionViolation(
+                    task.name, variable, st, condition, f"subtask {task.name!r}: {message} (at {st!r})"
+                )
+            )
 
         def differing(s: int, r: int) -> str:
             for v in proj.dropped:
@@ -365,12 +411,18 @@ class Analyzer:
                     if m.any():
                         changer, example = self.mdp.actions[a], int(np.flatnonzero(m)[0])
                         break
-                add(v, example, "unchanged-or-constant",
-                    f"drops variable {v!r}, which is neither left unchanged by its transitions (action {changer!r} "
-                    f"changes it here) nor constant on its active states")
+                add(
+                    v,
+                    example,
+                    "unchanged-or-constant",
+                    f"drops variable {v!r}, which is neither left unchanged by its transitions "
+                    f"(action {changer!r} "
+                    f"changes it here) nor constant on its active states",
+                )
         # 1. rewards and transitions
         for a in self.actions(task):
-            if not (self.bad_in_scope(a, proj)[where]).any():
+            bad_states = self.bad_in_scope(a, proj)
+            if not bad_states.any() or not (bad_states & live).any():
                 continue
             bad = self.mismatch(where, rep, a, proj)
             for k in np.flatnonzero(bad)[:1]:
@@ -378,11 +430,22 @@ class Analyzer:
                 v = differing(s, r)
                 name = self.mdp.actions[a]
                 if abs(self.mdp.rewards[s, a] - self.mdp.rewards[r, a]) > _R_TOL:
-                    add(v, s, "reward", f"the reward of {name!r} depends on dropped variable {v!r} "
-                        f"({self.mdp.rewards[s, a]:g} here, {self.mdp.rewards[r, a]:g} at {space.state(r)!r})")
+                    add(
+                        v,
+                        s,
+                        "reward",
+                        f"the reward of {name!r} depends on dropped variable {v!r} "
+                        f"({self.mdp.rewards[s, a]:g} here, "
+                        f"{self.mdp.rewards[r, a]:g} at {space.state(r)!r})",
+                    )
                 else:
-                    add(v, s, "transition", f"the transitions of {name!r} depend on dropped variable {v!r} "
-                        f"(they differ from those at {space.state(r)!r})")
+                    add(
+                        v,
+                        s,
+                        "transition",
+                        f"the transitions of {name!r} depend on dropped variable {v!r} "
+                        f"(they differ from those at {space.state(r)!r})",
+                    )
         # 4. children
         for cname in task.subtask_children:
             child = self.graph.subtask(cname)
@@ -390,15 +453,24 @@ class Analyzer:
             if diff.any():
                 k = int(np.flatnonzero(diff)[0])
                 s, r = int(where[k]), int(rep[k])
-                add(differing(s, r), s, "children",
+                add(
+                    differing(s, r),
+                    s,
+                    "children",
                     f"whether child {cname!r} can be called depends on dropped variable {differing(s, r)!r} "
-                    f"(not the same at {space.state(r)!r})")
+                    f"(not the same at {space.state(r)!r})",
+                )
             ckept = set(self.projection(child).kept)
             for v in node.invariant:
                 if v in ckept and where.size:
-                    add(v, int(where[0]), "child-abstraction",
-                        f"drops variable {v!r}, but its child {cname!r} keeps it (the child's choices may depend "
-                        f"on it)")
+                    add(
+                        v,
+                        int(where[0]),
+                        "child-abstraction",
+                        f"drops variable {v!r}, but its child {cname!r} keeps it "
+                        f"(the child's choices may depend "
+                        f"on it)",
+                    )
         # 3. termination: successors that end the call must do so at every full state of the abstract state
         E = node.terminal
         inv = list(node.invariant)
@@ -421,10 +493,15 @@ class Analyzer:
                 if mask.any():
                     k = int(np.flatnonzero(mask)[0])
                     v = differing(int(bs[k]), int(r[k])) if inv else proj.dropped[0]
-                    add(v, int(bs[k]), cond,
-                        f"{self.mdp.actions[int(ba[k])]!r} leads to {space.state(int(bn[k]))!r}, where the call "
-                        f"{what} differently than at the matching successor of {space.state(int(r[k]))!r}; the "
-                        f"termination depends on dropped variable {v!r}")
+                    add(
+                        v,
+                        int(bs[k]),
+                        cond,
+                        f"{self.mdp.actions[int(ba[k])]!r} leads to {space.state(int(bn[k]))!r}, "
+                        f"where the call {what} differently than at the matching successor of "
+                        f"{space.state(int(r[k]))!r}; the "
+                        f"termination depends on dropped variable {v!r}",
+                    )
         # the mirror: representatives' exits must be exits from every full state of their abstract state
         reps_scope = np.zeros(self.mdp.n_states, dtype=bool)
         reps_scope[node.reps] = True
@@ -447,10 +524,15 @@ class Analyzer:
                 k = int(np.flatnonzero(diff)[0])
                 s, r = int(m[k]), int(rs[pos][k])
                 v = differing(s, r)
-                add(v, s, "termination",
-                    f"{self.mdp.actions[int(ra[pos][k])]!r} ends the call from {space.state(r)!r} but not from "
+                add(
+                    v,
+                    s,
+                    "termination",
+                    f"{self.mdp.actions[int(ra[pos][k])]!r} ends the call from {space.state(r)!r} "
+                    f"but not from "
                     f"here (it reaches {space.state(int(twin[k]))!r}); the termination depends on dropped "
-                    f"variable {v!r}")
+                    f"variable {v!r}",
+                )
         return out
 
 
@@ -478,7 +560,7 @@ def check_abstractions(graph: TaskGraph) -> list[AbstractionViolation]:
 
 
 def describe_violations(violations: list[AbstractionViolation], limit: int = 5) -> str:
-    """The first ``limit`` violations as one line each (for error messages)."""
+    """Format the first ``limit`` violations, one line each (for error messages)."""
     lines = [str(v) for v in violations[:limit]]
     if len(violations) > limit:
         lines.append(f"... and {len(violations) - limit} more")

@@ -37,9 +37,12 @@ def reachable(indptr, indices, n_actions, start, out):  # pragma: no cover - jit
 
 
 @njit(cache=True)
-def changed_variables(indptr, indices, n_actions, a, states, radix, shape, out):  # pragma: no cover
-    """``out[i]`` (int64 bit mask): the variables that action ``a`` can change from ``states[i]``."""
-    nv = radix.shape[0]
+def changed_variables(indptr, indices, n_actions, a, states, codes, out):  # pragma: no cover - jitted
+    """``out[i]`` (int64 bit mask): the variables that action ``a`` can change from ``states[i]``.
+
+    ``codes`` (int32 [S, k]) holds every state's value codes.
+    """
+    nv = codes.shape[1]
     for i in range(states.shape[0]):
         s = states[i]
         row = s * n_actions + a
@@ -47,22 +50,23 @@ def changed_variables(indptr, indices, n_actions, a, states, radix, shape, out):
         for k in range(indptr[row], indptr[row + 1]):
             j = indices[k]
             for v in range(nv):
-                if (s // radix[v]) % shape[v] != (j // radix[v]) % shape[v]:
+                if codes[s, v] != codes[j, v]:
                     mask |= 1 << v
         out[i] = mask
 
 
 @njit(cache=True)
 def row_mismatch(
-    indptr, indices, data, rewards, available, n_actions, a, states, reps, radix, shape, kept, r_tol, p_tol, out
+    indptr, indices, data, rewards, available, n_actions, a, states, reps, codes, kept, r_tol, p_tol, out
 ):  # pragma: no cover - jitted
     """``out[i]``: row ``(states[i], a)`` differs from ``(reps[i], a)``.
 
     Rows agree when availability and reward agree (to ``r_tol``) and their successors
     pair up (both rows are sorted by successor) with equal probabilities (to ``p_tol``),
     equal codes of the kept variables (``kept[v]``) and equal changes of the others.
+    ``codes`` (int32 [S, k]) holds every state's value codes.
     """
-    nv = radix.shape[0]
+    nv = codes.shape[1]
     for i in range(states.shape[0]):
         s = states[i]
         r = reps[i]
@@ -82,16 +86,27 @@ def row_mismatch(
                 s2 = indices[ks]
                 r2 = indices[kr]
                 for v in range(nv):
-                    cs2 = (s2 // radix[v]) % shape[v]
-                    cr2 = (r2 // radix[v]) % shape[v]
                     if kept[v]:
-                        if cs2 != cr2:
+                        if codes[s2, v] != codes[r2, v]:
                             bad = True
-                    else:
-                        cs = (s // radix[v]) % shape[v]
-                        cr = (r // radix[v]) % shape[v]
-                        if cs2 - cs != cr2 - cr:
-                            bad = True
+                    elif codes[s2, v] - codes[s, v] != codes[r2, v] - codes[r, v]:
+                        bad = True
                 if bad:
                     break
         out[i] = bad
+
+
+@njit(cache=True)
+def changed_variables_div(indptr, indices, n_actions, a, states, radix, shape, out):  # pragma: no cover
+    """As :func:`changed_variables`, computing codes from the mixed radix (no code table)."""
+    nv = radix.shape[0]
+    for i in range(states.shape[0]):
+        s = states[i]
+        row = s * n_actions + a
+        mask = 0
+        for k in range(indptr[row], indptr[row + 1]):
+            j = indices[k]
+            for v in range(nv):
+                if (s // radix[v]) % shape[v] != (j // radix[v]) % shape[v]:
+                    mask |= 1 << v
+        out[i] = mask

@@ -59,12 +59,23 @@ class Projection:
         self.dropped: tuple[str, ...] = tuple(n for n in space.names if n not in kept)
         self.positions: tuple[int, ...] = tuple(space.position(n) for n in self.kept)
         if self.kept:
-            self.space: FactoredSpace = FactoredSpace([space.variable(n) for n in self.kept])
+            self.space: FactoredSpace = FactoredSpace([(n, space.variable(n).values) for n in self.kept])
             self.radix: np.ndarray = self.space.radix  # [k] abstract radix of each kept variable
         else:  # nothing kept: a single abstract state
             self.space = FactoredSpace([("any", 1)])
             self.radix = np.zeros(0, dtype=np.int64)
         self.size: int = int(np.prod([space.shape[p] for p in self.positions], dtype=np.int64))
+        # runs of consecutive kept positions: (first, last, abstract radix of the last)
+        runs: list[tuple[int, int, int]] = []
+        for i, p in enumerate(self.positions):
+            if runs and runs[-1][1] == p - 1:
+                runs[-1] = (runs[-1][0], p, int(self.radix[i]))
+            else:
+                runs.append((p, p, int(self.radix[i])))
+        self._runs: tuple[tuple[int, int, int], ...] = tuple(runs)
+
+    def _run_size(self, first: int, last: int) -> int:
+        return int(np.prod(self.full.shape[first : last + 1], dtype=np.int64))
 
     @property
     def is_identity(self) -> bool:
@@ -88,19 +99,25 @@ class Projection:
                 return np.arange(self.full.size, dtype=np.int64)
             return np.asarray(indices, dtype=np.int64)
         idx = np.arange(self.full.size, dtype=np.int64) if indices is None else np.asarray(indices, np.int64)
-        out = np.zeros(idx.shape, dtype=np.int64)
-        for p, r in zip(self.positions, self.radix, strict=True):
-            out += ((idx // self.full.radix[p]) % self.full.shape[p]) * r
-        return out
+        out: np.ndarray | None = None
+        for first, last, r in self._runs:
+            # a run of consecutive kept variables is one mixed-radix digit block: one division
+            part = idx // self.full.radix[last]
+            if first > 0:
+                part = part % self._run_size(first, last)
+            if r != 1:
+                part = part * r
+            out = part if out is None else out + part
+        return np.zeros(idx.shape, dtype=np.int64) if out is None else out
 
     def project_state(self, state: State | Sequence[Hashable] | int) -> State:
-        """The abstract :class:`~hmdp.State` of one full state (State, tuple of values or index)."""
+        """Return the abstract :class:`~hmdp.State` of one full state (State, tuple of values or index)."""
         if isinstance(state, (int, np.integer)) and not isinstance(state, bool):
             full = self.full.state(int(state))
         elif isinstance(state, State):
             full = state
         else:
-            full = self.full.state(self.full.index(state))
+            full = self.full.state(self.full.index(state))  # type: ignore[arg-type]  # tuple of values
         if not self.kept:
             return self.space.state(0)
         return self.space.make(*(full[p] for p in self.positions))

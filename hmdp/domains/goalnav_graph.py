@@ -45,8 +45,12 @@ def build(mdp: TabularMDP) -> TaskGraph:
         return np.zeros(len(cols), dtype=bool)
 
     nav = ParameterizedSubtask(
-        "Nav", parameter=("target", targets), children=list(MOVES), terminates=other_destination,
-        abstraction=["row", "col"], vectorized=True,
+        "Nav",
+        parameter=("target", targets),
+        children=list(MOVES),
+        terminates=other_destination,
+        abstraction=["row", "col"],
+        vectorized=True,
     )
     root = Subtask("Root", children=[nav], terminates=never, vectorized=True)
     return TaskGraph(mdp, root)

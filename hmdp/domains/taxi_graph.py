@@ -89,15 +89,28 @@ def build(mdp: TabularMDP, landmarks: Mapping[str, tuple[int, int]]) -> TaskGrap
         return np.where(cols.code("passenger") == cols.code("destination"), 0.0, WRONG_DROPOFF)
 
     nav = ParameterizedSubtask(
-        "Nav", parameter=("target", list(loc)), children=list(MOVES), terminates=at_target,
-        abstraction=["row", "col"], vectorized=True,
+        "Nav",
+        parameter=("target", list(loc)),
+        children=list(MOVES),
+        terminates=at_target,
+        abstraction=["row", "col"],
+        vectorized=True,
     )
     get = Subtask(
-        "Get", children=["pickup", nav], terminates=aboard, abstraction=["row", "col", "passenger"],
+        "Get",
+        children=["pickup", nav],
+        terminates=aboard,
+        abstraction=["row", "col", "passenger"],
         vectorized=True,
     )
     put_keep = ["row", "col", "destination", "fickle"] if fickle else ["row", "col", "destination"]
-    put = Subtask("Put", children=["dropoff", nav], terminates=not_aboard, abstraction=put_keep,
-                  pseudo_reward=wrong_landmark, vectorized=True)
+    put = Subtask(
+        "Put",
+        children=["dropoff", nav],
+        terminates=not_aboard,
+        abstraction=put_keep,
+        pseudo_reward=wrong_landmark,
+        vectorized=True,
+    )
     root = Subtask("Root", children=[get, put], terminates=never, vectorized=True)
     return TaskGraph(mdp, root)

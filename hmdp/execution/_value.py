@@ -16,9 +16,13 @@ choice probabilities) and ``r`` the expected reward per node,
 which is solved exactly (a sparse direct solve, :func:`hmdp.solvers.policy_evaluation`
 on a one-action SMDP) over the nodes reachable from the start states. The value of a
 start state ``s`` is ``v(s, (root,))`` (0 where the root is terminal). This is the
-quantity EVD needs (DESIGN.md, "EVD"): no Monte Carlo, and for the MAXQ solution it
-equals the solver's root value (Dietterich 2000, Theorem 3's recursive optimality
-evaluates the same call model).
+quantity EVD needs (DESIGN.md, "EVD"): no Monte Carlo. For the policy of
+:func:`hmdp.solvers.solve_hierarchy` it equals the solver's root value, because the
+solver models a call exactly as the executor runs it (Dietterich 2000, section 4: the
+MAXQ value of a hierarchical policy is its expected return under call and return).
+
+With ``gamma = 1`` a policy that never ends from some reachable node has no value; that
+is refused with an :class:`~hmdp.ExecutionError` naming the (state, stack).
 
 The chain is built breadth-first one call stack at a time, with vectorized choices
 (``policy.choices(stack, states)``) for deterministic policies and
@@ -36,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from hmdp._errors import ExecutionError, ModelError, ModelTypeError
-from hmdp._mdp import TabularMDP
+from hmdp._mdp import TabularMDP, _reachable
 from hmdp._smdp import SMDP
 from hmdp._space import State
 from hmdp.execution._execute import _check_graph, _check_policy
@@ -86,7 +90,7 @@ class _Chain:
         self.deterministic = bool(getattr(policy, "deterministic", False))
         self.stack_ids: dict[tuple[str, ...], int] = {}
         self.stacks: list[tuple[str, ...]] = []
-        self.ids: list[np.ndarray] = []  # per stack: node id of each state, -1 if none  [S] int64
+        self.ids: list[np.ndarray] = []  # per stack: node id of each state, -1 if none  [S] int32
         self.node_state: list[np.ndarray] = []
         self.node_stack: list[np.ndarray] = []
         self.n = 0
@@ -104,7 +108,7 @@ class _Chain:
             k = len(self.stacks)
             self.stack_ids[stack] = k
             self.stacks.append(stack)
-            self.ids.append(np.full(self.S, -1, dtype=np.int64))
+            self.ids.append(np.full(self.S, -1, dtype=np.int32))
         table = self.ids[k]
         uniq = np.unique(states)
         new = uniq[table[uniq] < 0]
@@ -114,7 +118,7 @@ class _Chain:
             self.node_state.append(new.astype(np.int64))
             self.node_stack.append(np.full(new.size, k, dtype=np.int32))
             self.pending.append((stack, new.astype(np.int64), table[new].copy()))
-        return table[states]
+        return table[states].astype(np.int64)
 
     def run(self) -> None:
         while self.pending:
@@ -230,6 +234,24 @@ class _Chain:
             self.wts.append(mdp.gamma * w[src[sel]] * p[sel])
 
 
+def _check_ends(W: sp.csr_matrix, chain: _Chain, mdp: TabularMDP) -> None:
+    """Refuse (gamma = 1) a chain with nodes from which execution never ends."""
+    n = W.shape[0]
+    leak = np.asarray(W.sum(axis=1)).ravel() < 1.0 - 1e-12  # some mass leaves: the root returns from here
+    coo = W.tocoo()
+    reached = _reachable(n, coo.col.astype(np.int64), coo.row.astype(np.int64), np.flatnonzero(leak))
+    if not reached.all():
+        k = int(np.flatnonzero(~reached)[0])
+        node_state = np.concatenate(chain.node_state)
+        node_stack = np.concatenate(chain.node_stack)
+        st = mdp.space.state(int(node_state[k]))
+        stack = " > ".join(chain.stacks[int(node_stack[k])])
+        raise ExecutionError(
+            f"with gamma = 1 the executed policy never ends from state {st!r} under stack {stack} "
+            f"({int((~reached).sum())} such (state, stack) nodes): its value is undefined"
+        )
+
+
 def _cat(xs: list[np.ndarray], dtype: Any) -> np.ndarray:
     return np.concatenate(xs).astype(dtype) if xs else np.zeros(0, dtype=dtype)
 
@@ -320,6 +342,8 @@ def evaluate(
         r = np.bincount(
             _cat(chain.rew_nodes, np.int64), weights=_cat(chain.rew_vals, np.float64), minlength=n
         )
+        if mdp.gamma >= 1.0:
+            _check_ends(W, chain, mdp)
         model = SMDP.from_arrays(W, r[:, None])
         node_values = policy_evaluation(model, np.zeros(n, dtype=np.int64), method=method, tol=tol)
         values[live_starts] = node_values[start_ids]

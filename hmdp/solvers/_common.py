@@ -49,7 +49,7 @@ import logging
 import warnings
 import weakref
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numba
@@ -88,6 +88,7 @@ class Prepared:
     live: np.ndarray  # [S, A] row weight into non-terminal states
     rho_lo: float  # min live over available non-terminal pairs
     rho_hi: float  # max live over available non-terminal pairs
+    lazy: dict[str, Any] = field(default_factory=dict)  # derived data computed on demand (gs_order)
 
     @property
     def n_states(self) -> int:
@@ -113,6 +114,36 @@ class Prepared:
     def active(self) -> np.ndarray:
         """Available non-terminal pairs, [S, A] bool."""
         return self.available & ~self.terminal[:, None]
+
+    def gs_order(self) -> np.ndarray:
+        """States by breadth-first distance to the terminal states (reverse transitions), [S] int64.
+
+        Terminal states first, then the states one step away, and so on (index order within
+        a level); states that cannot reach a terminal state come last. Gauss-Seidel in this
+        order carries the terminal values back along shortest paths within one sweep.
+        """
+        hit = self.lazy.get("gs_order")
+        if hit is not None:
+            return hit
+        S, A = self.n_states, self.n_actions
+        W = self.weight_matrix().tocoo()
+        keep = self.active.reshape(-1)[W.row] & (W.data > 0)
+        # reversed state graph: an edge s' -> s for every weight W(s, a, s') > 0
+        G = sp.csr_matrix(
+            (np.ones(int(keep.sum())), (W.col[keep], W.row[keep] // A)), shape=(S, S), dtype=np.float64
+        )
+        seeds = np.flatnonzero(self.terminal).astype(np.int64)
+        dist = K.bfs_levels(G.indptr.astype(np.int64), G.indices.astype(np.int64), seeds, S)
+        out = np.ascontiguousarray(np.argsort(dist, kind="stable").astype(np.int64))
+        self.lazy["gs_order"] = out
+        return out
+
+    def lower_bound(self) -> float:
+        """A value every state's V* is at least: ``min(0, r_min) / (1 - rho_hi) + min(0, tv_min)``."""
+        act = self.active
+        r_min = min(0.0, float(self.rmask[act].min())) if act.any() else 0.0
+        tv_min = min(0.0, float(self.terminal_values.min()))
+        return r_min / (1.0 - self.rho_hi) + tv_min
 
     def weight_matrix(self) -> sp.csr_matrix:
         """W as CSR, shape (S*A, S)."""

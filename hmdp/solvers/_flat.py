@@ -150,12 +150,18 @@ def value_iteration(
         ``V_0 = 0``; the stopping rule is the two-sided MacQueen bound and the returned
         values are the last iterate shifted by its midpoint (a constant over the
         non-terminal states), which converges with the span of ``T V - V``.
-        ``"gauss-seidel"``: in-place sweeps in state order (in blocks of states run in
-        parallel for S >= 65536: each block reads the new values of its own states and
-        the sweep's old values of the others, so results do not depend on the thread
-        count), stopped by the sup-norm contraction bound.
+        ``"gauss-seidel"``: in-place sweeps stopped by the sup-norm contraction bound,
+        started (without ``values0``) from a lower bound of V* (``min(0, r_min) / (1 - gamma)``
+        off terminal states), so the iterates rise monotonically. With terminal states,
+        states are visited by breadth-first distance to them (reverse transitions;
+        serial): from a lower bound this carries the terminal values back along shortest
+        paths in one sweep (deterministic Taxi converges in two or three sweeps).
+        Without terminal states, in index order, in blocks run in parallel for
+        S >= 65536 (each block reads the new values of its own states and the sweep's
+        old values of the others, so results do not depend on the thread count).
     values0 : array, shape (S,), optional
         Start values instead of 0 (terminal entries are replaced by their fixed values).
+        (``"gauss-seidel"`` otherwise starts from a lower bound, see above.)
     strict : bool
         Raise :class:`~hmdp.ConvergenceError` instead of warning
         (:class:`~hmdp.ConvergenceWarning`) when ``max_iter`` is reached first.
@@ -178,6 +184,8 @@ def value_iteration(
     tol, max_iter = check_tol(tol, max_iter)
     method = check_choice("method", method, ("jacobi", "gauss-seidel"))
     v = _start_values(prep, values0)
+    if method == "gauss-seidel" and values0 is None and prep.rho_hi < UNDISCOUNTED:
+        v[~prep.terminal] = prep.lower_bound()
     with threads(n_threads):
         if method == "jacobi":
             v, it, res, bound, conv = _vi_jacobi(prep, v, tol, max_iter)
@@ -227,6 +235,7 @@ def _vi_gauss_seidel(
     prep: Prepared, v: np.ndarray, tol: float, max_iter: int
 ) -> tuple[np.ndarray, int, float, float, bool]:
     nb = 1 if prep.n_states < _GS_BLOCK_THRESHOLD else _GS_BLOCKS
+    order = prep.gs_order() if prep.terminal.any() else None
     v_old = np.empty_like(v)
     dabs = np.empty(nb)
     rho = prep.rho_hi
@@ -236,7 +245,9 @@ def _vi_gauss_seidel(
     it = 0
     while it < max_iter:
         it += 1
-        if nb == 1:
+        if order is not None:
+            res = float(K.gs_ordered(*prep.hard_args, order, v))
+        elif nb == 1:
             res = float(K.gs_range(*prep.hard_args, v, v, 0, prep.n_states))
         else:
             K.gs_sweep(*prep.hard_args, v, v_old, nb, dabs)

@@ -89,8 +89,6 @@ __all__ = ["HierarchySolution", "SolvedPolicy", "SubtaskSolution", "solve_hierar
 
 logger = logging.getLogger("hmdp.solvers")
 
-#: dense right-hand-side blocks of the exit-kernel solve hold at most this many entries
-_BLOCK = 4_000_000
 #: subtask SMDPs with fewer states are swept on one thread
 _PARALLEL_STATES = 200_000
 #: kernel entries below this are dropped (weights are at most 1)
@@ -179,7 +177,7 @@ class SolvedPolicy(HierarchicalPolicy):
         return hit
 
     def act(self, stack: Sequence[str], state: State | Sequence[Hashable] | int) -> str:
-        """The child that ``stack[-1]`` calls at ``state``; raises ExecutionError where it is terminal."""
+        """Return the child ``stack[-1]`` calls at ``state``; raise ExecutionError where it is terminal."""
         sol = self._solution(stack)
         s = self._state_index(state)
         row = int(sol.index(s)[0])
@@ -220,7 +218,7 @@ class HierarchySolution:
         return float(self.values[self.graph.mdp.state_index(state)])
 
     def solution(self, key: str | Sequence[str]) -> SubtaskSolution:
-        """The solution for a call path (tuple, root first) or a subtask name (its first path)."""
+        """Return the solution for a call path (tuple, root first) or a subtask name (its first path)."""
         if isinstance(key, str):
             for path, sol in self.solutions.items():
                 if path[-1] == key:
@@ -401,7 +399,8 @@ def _check_overrides(
         arr = np.array(r, dtype=np.float64)
         if arr.shape != (size,):
             raise ModelError(
-                f"{what}[{key!r}] must have shape ({size},) (the abstract space of {task.name!r}); got {arr.shape}"
+                f"{what}[{key!r}] must have shape ({size},) (the abstract space of {task.name!r}); "
+                f"got {arr.shape}"
             )
         if not np.isfinite(arr).all():
             raise ModelError(f"{what}[{key!r}] has non-finite entries")
@@ -432,7 +431,7 @@ def _build_node(
     reward: np.ndarray | None,
     terminal_reward: np.ndarray | None,
 ) -> _Built:
-    """The abstract SMDP of one subtask: active abstract states, then its exits."""
+    """Build the abstract SMDP of one subtask: active abstract states, then its exits."""
     task = node.task
     mdp = graph.mdp
     proj, reps, lookup, states = node.projection, node.reps, node.lookup, node.states
@@ -452,6 +451,9 @@ def _build_node(
     parts_s: list[np.ndarray] = []
     parts_w: list[np.ndarray] = []
     local = np.arange(n, dtype=np.int64)
+    # per-representative quantities shared by sibling children (16 Nav bindings under Get)
+    rep_phi: dict[tuple[str, ...], np.ndarray] = {}
+    rep_shift: dict[tuple[str, ...], np.ndarray] = {}
     for j, k in enumerate(task.children):
         if graph.is_primitive(k):
             a = graph.primitive_index(k)
@@ -469,7 +471,10 @@ def _build_node(
             sol = kids[k]
             child = graph.subtask(k)
             xs = np.flatnonzero(~child.terminal[reps])
-            gi = sol.lookup[an.phi(sol.projection)[reps[xs]]] if not sol.projection.is_identity else sol.lookup[reps[xs]]
+            kp = sol.projection.kept
+            if kp not in rep_phi:
+                rep_phi[kp] = reps if sol.projection.is_identity else an.phi(sol.projection)[reps]
+            gi = sol.lookup[rep_phi[kp][xs]]
             if (gi < 0).any():  # pragma: no cover - a callable child is active for its solution
                 s = int(reps[xs][np.flatnonzero(gi < 0)[0]])
                 raise HMDPError(f"internal: child {k!r} of {task.name!r} has no row for state {s}")
@@ -483,7 +488,9 @@ def _build_node(
             pos = _ranges(starts, lens)
             src = np.repeat(xs, lens)
             parts_x.append(src)
-            parts_s.append(sol.exit_keys[K.indices[pos]] + _shift(an, sol.invariant, reps[src]))
+            if sol.invariant not in rep_shift:
+                rep_shift[sol.invariant] = _shift(an, sol.invariant, reps)
+            parts_s.append(sol.exit_keys[K.indices[pos]] + rep_shift[sol.invariant][src])
             parts_w.append(K.data[pos])
         parts_j.append(np.full(parts_x[-1].size, j, dtype=np.int64))
     ex = np.concatenate(parts_x)
@@ -683,6 +690,12 @@ def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bo
     keep[Z] = True
     keep |= smdp.terminal
     ids = np.flatnonzero(keep)
+    Wns = sp.csr_matrix((np.where(is_self, 0.0, W.data), W.indices, W.indptr), shape=W.shape)
+    if not Z.size:  # no state is another's successor: every value is in closed form
+        v = np.where(smdp.terminal, smdp.terminal_values, 0.0)
+        q = ((smdp.rewards.reshape(-1) + Wns @ v) / (1.0 - wself)).reshape(N, C)
+        q[~smdp.available] = -np.inf
+        return np.where(active, np.argmax(q, axis=1), 0).astype(np.int64), 0, True
     pos = np.full(N, -1, dtype=np.int64)
     pos[ids] = np.arange(ids.size)
     rows = (ids[:, None] * C + np.arange(C)[None, :]).reshape(-1)
@@ -701,7 +714,6 @@ def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bo
     res = value_iteration(sub_smdp, tol=tol, max_iter=max_iter, n_threads=_threads(ids.size))
     v = np.zeros(N)
     v[ids] = res.values
-    Wns = sp.csr_matrix((np.where(is_self, 0.0, W.data), W.indices, W.indptr), shape=W.shape)
     q = ((smdp.rewards.reshape(-1) + Wns @ v) / (1.0 - wself)).reshape(N, C)
     q[~smdp.available] = -np.inf
     return np.where(active, np.argmax(q, axis=1), 0).astype(np.int64), res.iterations, res.converged
@@ -749,17 +761,27 @@ def _evaluate(
             raise ModelError(
                 f"subtask {name!r}: its policy never leaves some states (singular evaluation system): {exc}"
             ) from exc
-        sol = lu.solve(np.column_stack([r[Z], ex_tv[Z]]))
-        real[Z], extra[Z] = sol[:, 0], sol[:, 1]
+        real[Z] = lu.solve(np.ascontiguousarray(r[Z]))
+        extra[Z] = lu.solve(np.ascontiguousarray(ex_tv[Z])) if ne else 0.0
         if need_kernel and ne:
+            # one right-hand side at a time: multi-column triangular solves go through threaded BLAS,
+            # which on a busy machine costs far more than the arithmetic
             B = Pex[Z].tocsc()
-            width = max(1, _BLOCK // max(1, Z.size))
-            blocks = []
-            for lo in range(0, ne, width):
-                X = lu.solve(B[:, lo : lo + width].toarray())
-                X[np.abs(X) < _KERNEL_EPS] = 0.0
-                blocks.append(sp.csr_matrix(X))
-            KZ = sp.csr_matrix(sp.hstack(blocks)) if len(blocks) > 1 else blocks[0]
+            kr: list[np.ndarray] = []
+            kc: list[np.ndarray] = []
+            kv: list[np.ndarray] = []
+            for j in np.flatnonzero(np.diff(B.indptr)):
+                x = lu.solve(B[:, [j]].toarray().ravel())
+                keep = np.flatnonzero(np.abs(x) >= _KERNEL_EPS)
+                kr.append(keep)
+                kc.append(np.full(keep.size, j, dtype=np.int64))
+                kv.append(x[keep])
+            if kr:
+                KZ = sp.csr_matrix(
+                    (np.concatenate(kv), (np.concatenate(kr), np.concatenate(kc))), shape=(Z.size, ne)
+                )
+            else:
+                KZ = sp.csr_matrix((Z.size, ne))
         elif need_kernel:
             KZ = sp.csr_matrix((Z.size, 0))
     out_idx = np.flatnonzero(outside)

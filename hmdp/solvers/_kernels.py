@@ -48,6 +48,31 @@ def row_mass(indptr, indices, weights, terminal, total_out, live_out):  # pragma
     return -1
 
 
+@njit(cache=True)
+def bfs_levels(indptr, indices, seeds, n):  # pragma: no cover - jitted
+    """Breadth-first distance [n] from ``seeds`` along the CSR graph; n + 1 where unreached."""
+    dist = np.full(n, n + 1, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int64)
+    tail = 0
+    for i in range(seeds.shape[0]):
+        s = seeds[i]
+        if dist[s] > 0:
+            dist[s] = 0
+            queue[tail] = s
+            tail += 1
+    head = 0
+    while head < tail:
+        s = queue[head]
+        head += 1
+        for k in range(indptr[s], indptr[s + 1]):
+            j = indices[k]
+            if dist[j] > dist[s] + 1:
+                dist[j] = dist[s] + 1
+                queue[tail] = j
+                tail += 1
+    return dist
+
+
 # ---- hard Bellman sweeps -----------------------------------------------------------------
 # Each sweep is a serial kernel over a state range [lo, hi) plus a parallel wrapper that
 # runs it on n_chunks chunks; callers use the serial kernel directly for small models or
@@ -191,6 +216,28 @@ def gs_range(
             for k in range(indptr[row], indptr[row + 1]):
                 j = np.uint32(indices[k])
                 acc += weights[k] * (v[j] if (j >= lo and j < hi) else v_old[j])
+            best = max(best, acc)
+        dabs = max(dabs, abs(best - v[s]))
+        v[s] = best
+    return dabs
+
+
+@njit(cache=True)
+def gs_ordered(indptr, indices, weights, rmask, terminal, terminal_values, order, v):  # pragma: no cover
+    """Gauss-Seidel in place on ``v``, visiting states in ``order`` [S]; returns max |change|."""
+    n_actions = rmask.shape[1]
+    dabs = 0.0
+    for i in range(order.shape[0]):
+        s = order[i]
+        if terminal[s]:
+            v[s] = terminal_values[s]
+            continue
+        best = -np.inf
+        for a in range(n_actions):
+            row = s * n_actions + a
+            acc = rmask[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                acc += weights[k] * v[np.uint32(indices[k])]
             best = max(best, acc)
         dabs = max(dabs, abs(best - v[s]))
         v[s] = best

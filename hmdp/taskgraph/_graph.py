@@ -135,7 +135,8 @@ class TaskGraph:
             raise ModelTypeError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
         if isinstance(root, ParameterizedSubtask):
             raise TaskGraphError(
-                f"root {root.name!r} is a ParameterizedSubtask; give one binding, e.g. {root.name}.bind(value)"
+                f"root {root.name!r} is a ParameterizedSubtask; give one binding, "
+                f"e.g. {root.name}.bind(value)"
             )
         if not isinstance(root, Subtask):
             raise TaskGraphError(f"root must be a Subtask; got {type(root).__name__}")
@@ -199,7 +200,8 @@ class TaskGraph:
         if fam is not None:
             return [b.name for b in fam.bindings()]
         raise TaskGraphError(
-            f"subtask {parent.name!r}: unknown child {child!r}; primitive actions: {', '.join(self.mdp.actions)}; "
+            f"subtask {parent.name!r}: unknown child {child!r}; "
+            f"primitive actions: {', '.join(self.mdp.actions)}; "
             f"subtasks: {', '.join(sorted(specs)) or '(none)'}"
         )
 
@@ -310,12 +312,17 @@ class TaskGraph:
                         f"subtask {t.name!r}: pseudo_reward raised {type(exc).__name__}: {exc} at {st!r}"
                     ) from exc
                 if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-                    raise TaskGraphError(f"subtask {t.name!r}: pseudo_reward must return a number; got {v!r} at {st!r}")
+                    raise TaskGraphError(
+                        f"subtask {t.name!r}: pseudo_reward must return a number; got {v!r} at {st!r}"
+                    )
                 arr[j] = float(v)
         bad = ~np.isfinite(arr)
         if bad.any():
-            s = int(idx[np.flatnonzero(bad)[0]])
-            raise TaskGraphError(f"subtask {t.name!r}: pseudo_reward is {float(arr[bad][0])!r} at {_describe(self.mdp.space, s)}")
+            bad_s = int(idx[np.flatnonzero(bad)[0]])
+            raise TaskGraphError(
+                f"subtask {t.name!r}: pseudo_reward is {float(arr[bad][0])!r} "
+                f"at {_describe(self.mdp.space, bad_s)}"
+            )
         out[idx] = arr
         return out
 
@@ -329,13 +336,16 @@ class TaskGraph:
                     f"{', '.join(space.names)}"
                 )
             if len(set(t.abstraction)) != len(t.abstraction):
-                raise TaskGraphError(f"subtask {t.name!r}: abstraction lists a variable twice: {t.abstraction!r}")
+                raise TaskGraphError(
+                    f"subtask {t.name!r}: abstraction lists a variable twice: {t.abstraction!r}"
+                )
         proj = Projection(space, t.abstraction)
         own = self._eval_predicate(t)
         terminal = own | self.mdp.terminal
         if not terminal.any():
             raise TaskGraphError(
-                f"subtask {t.name!r}: its terminal set is empty (the predicate holds nowhere and the MDP has no "
+                f"subtask {t.name!r}: its terminal set is empty "
+                f"(the predicate holds nowhere and the MDP has no "
                 f"terminal states), so it can never return"
             )
         prims = [k for k in kids if k in self._actions]
@@ -379,8 +389,9 @@ class TaskGraph:
         s, _, _ = self.crossing(t.active, t.terminal, acts)
         if s.size == 0:
             raise TaskGraphError(
-                f"subtask {t.name!r}: its terminal set ({int(t.terminal.sum())} states) cannot be entered from any "
-                f"active state by its primitive actions ({', '.join(t.primitives)}): it is unreachable under every "
+                f"subtask {t.name!r}: its terminal set ({int(t.terminal.sum())} states) cannot be entered "
+                f"from any active state by its primitive actions ({', '.join(t.primitives)}): "
+                f"it is unreachable under every "
                 f"policy"
             )
 
@@ -390,7 +401,9 @@ class TaskGraph:
         try:
             return self._actions[name]
         except KeyError:
-            raise TaskGraphError(f"{name!r} is not a primitive action; actions: {', '.join(self.mdp.actions)}") from None
+            raise TaskGraphError(
+                f"{name!r} is not a primitive action; actions: {', '.join(self.mdp.actions)}"
+            ) from None
 
     def is_primitive(self, name: str) -> bool:
         """Whether ``name`` is a primitive action (else a subtask name)."""
@@ -411,8 +424,13 @@ class TaskGraph:
 
             T = self.mdp.transitions
             out = np.zeros(self.mdp.n_states, dtype=np.bool_)
-            reachable(T.indptr, T.indices, self.mdp.n_actions, np.flatnonzero(self.mdp.initial > 0).astype(np.int64),
-                      out)
+            reachable(
+                T.indptr,
+                T.indices,
+                self.mdp.n_actions,
+                np.flatnonzero(self.mdp.initial > 0).astype(np.int64),
+                out,
+            )
             self._reachable = out
         return self._reachable
 
@@ -464,7 +482,7 @@ class TaskGraph:
         return tuple(t.name for t in self.subtasks)
 
     def subtask(self, name: str) -> BoundSubtask:
-        """The bound subtask called ``name``."""
+        """Return the bound subtask called ``name``."""
         hit = self._by_name.get(name)
         if hit is None:
             raise TaskGraphError(f"unknown subtask {name!r}; subtasks: {', '.join(self.names)}")
@@ -493,11 +511,13 @@ class TaskGraph:
         return out
 
     def __repr__(self) -> str:
-        return f"TaskGraph(root={self.root.name!r}, subtasks={len(self.subtasks)}, states={self.mdp.n_states})"
+        return (
+            f"TaskGraph(root={self.root.name!r}, subtasks={len(self.subtasks)}, states={self.mdp.n_states})"
+        )
 
     # ---- export ------------------------------------------------------------------------------------
     def to_networkx(self) -> nx.DiGraph:
-        """The graph as a :class:`networkx.DiGraph` (subtask and primitive nodes, parent -> child edges).
+        """Export the graph as a :class:`networkx.DiGraph` (subtask and primitive nodes, parent -> child).
 
         Node attributes: ``kind`` ("subtask" or "primitive"); subtasks also get ``family``,
         ``parameter``, ``abstraction`` and ``n_terminal``. Edge attribute ``order``: the child's
@@ -508,7 +528,11 @@ class TaskGraph:
         G = nx.DiGraph(name="taskgraph", root=self.root.name)
         for t in self.subtasks:
             G.add_node(
-                t.name, kind="subtask", family=t.family, parameter=t.parameter, abstraction=t.abstraction,
+                t.name,
+                kind="subtask",
+                family=t.family,
+                parameter=t.parameter,
+                abstraction=t.abstraction,
                 n_terminal=int(t.terminal.sum()),
             )
         for t in self.subtasks:
@@ -535,7 +559,7 @@ class TaskGraph:
         return "\n".join(lines) + "\n"
 
     def describe(self) -> str:
-        """A plain-text tree of the graph (each subtask once; shared subtasks are marked)."""
+        """Return a plain-text tree of the graph (each subtask once; shared subtasks are marked)."""
         lines: list[str] = []
         seen: set[str] = set()
 

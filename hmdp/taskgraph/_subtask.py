@@ -97,7 +97,9 @@ class Columns:
 
 def _check_name(name: Any, what: str) -> str:
     if not isinstance(name, str) or not name or any(c in name for c in "()/,"):
-        raise TaskGraphError(f"{what} name must be a non-empty string without '(', ')', '/', ','; got {name!r}")
+        raise TaskGraphError(
+            f"{what} name must be a non-empty string without '(', ')', '/', ','; got {name!r}"
+        )
     return name
 
 
@@ -242,7 +244,9 @@ class ParameterizedSubtask:
             if len(set(vals)) != len(vals):
                 raise TaskGraphError(f"subtask {name!r}: parameter {pname!r} has duplicate values {vals!r}")
         except TypeError:
-            raise TaskGraphError(f"subtask {name!r}: parameter values must be hashable; got {vals!r}") from None
+            raise TaskGraphError(
+                f"subtask {name!r}: parameter values must be hashable; got {vals!r}"
+            ) from None
         self.parameter: tuple[str, tuple[Hashable, ...]] = (pname, vals)
         self.children: tuple[Any, ...] = _check_children(name, children)
         if not callable(terminates):
@@ -261,7 +265,7 @@ class ParameterizedSubtask:
         return self.parameter[1]
 
     def bind(self, value: Hashable) -> Subtask:
-        """The binding for one parameter value, a :class:`Subtask` named ``f"{name}({value})"``.
+        """Return the binding for one parameter value, a :class:`Subtask` named ``f"{name}({value})"``.
 
         The same object is returned for the same value, so bindings can be shared.
         """
@@ -297,4 +301,6 @@ class ParameterizedSubtask:
         return tuple(self.bind(v) for v in self.parameter[1])
 
     def __repr__(self) -> str:
-        return f"ParameterizedSubtask({self.name!r}, parameter=({self.parameter[0]!r}, {list(self.values)!r}))"
+        return (
+            f"ParameterizedSubtask({self.name!r}, parameter=({self.parameter[0]!r}, {list(self.values)!r}))"
+        )
