@@ -75,7 +75,8 @@ def run_method(
         "evd_random": ev.evd_random,
         "evd_fraction": ev.evd_fraction,
         "success_rate": ev.success_rate,
-        "seconds_per_epoch": res.seconds_per_epoch,
+        "seconds_per_epoch": res.seconds_per_epoch,  # mean: includes first-call (numba, torch) costs
+        "median_seconds_per_epoch": float(np.median([h.seconds for h in res.history])),
         "train_seconds": train_s,
         "final_nll": res.final_nll,
     }
@@ -212,14 +213,14 @@ def _fmt(x: Any, spec: str = ".3g") -> str:
 def markdown(results: dict[str, Any]) -> str:
     lines = [f"Machine: {results['machine']}", ""]
     lines += [
-        "| domain | method | EVD | random EVD | EVD / random | success | s / epoch |",
+        "| domain | method | EVD | random EVD | EVD / random | success | median s / epoch |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in results["accuracy"]:
         lines.append(
             f"| {r['domain']} | {r['method']} | {_fmt(r['evd'])} | {_fmt(r['evd_random'])} | "
             f"{_fmt(100 * r['evd_fraction'], '.2f')}% | {_fmt(100 * r['success_rate'], '.1f')}% | "
-            f"{_fmt(r['seconds_per_epoch'] * 1e3, '.1f')} ms |"
+            f"{_fmt(r['median_seconds_per_epoch'] * 1e3, '.1f')} ms |"
         )
     lines += [
         "",
@@ -271,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             results["accuracy"].append(row)
             print(
                 f"{dom:8s} {m:12s} evd {row['evd']:.4g} ({100 * row['evd_fraction']:.2f}% of random) "
-                f"success {100 * row['success_rate']:.1f}% {1e3 * row['seconds_per_epoch']:.1f} ms/epoch",
+                f"success {100 * row['success_rate']:.1f}% "
+                f"{1e3 * row['median_seconds_per_epoch']:.1f} ms/epoch (median)",
                 flush=True,
             )
             if m == "chirl" and a.img:

@@ -181,8 +181,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--slip", type=float, default=0.0)
     p.add_argument("--tol", type=float, default=1e-8, help="flat value iteration tolerance")
     p.add_argument("--out", type=str, default=None, help="write the rows as JSON here")
-    p.add_argument("--plot", type=str, default="docs/img/hierarchy_benchmark.png")
+    p.add_argument(
+        "--plot",
+        type=str,
+        default=None,
+        help="PNG path (default docs/img/hierarchy_benchmark.png for the full grid, none with --quick)",
+    )
     a = p.parse_args(argv)
+    if a.plot is None and not (a.quick or a.sizes or a.terminals):
+        a.plot = "docs/img/hierarchy_benchmark.png"
     sizes = [5, 10, 20] if a.quick else [5, 10, 20, 30, 50]
     ks = [4, 8] if a.quick else [4, 8, 16]
     if a.sizes:

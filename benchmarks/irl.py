@@ -23,9 +23,13 @@ one Adam step. Three variants are measured on the same grid and the same demonst
 
 After the fixed number of iterations (from the same initialisation) each learned reward is scored by
 its EVD under the true reward: finite horizon for the two finite-horizon learners, discounted
-(gamma 0.99) for ``ours-disc`` (its own criterion). Every timing is a median over the iterations;
-each side runs in a subprocess with its thread count fixed through the environment
-(OMP/OPENBLAS/MKL/NUMBA_NUM_THREADS) and ``torch.set_num_threads``.
+(gamma 0.99) for ``ours-disc`` (its own criterion). Every timing is a median over the iterations,
+as wall time and as process CPU time (``time.process_time``, which leaves out the time spent
+waiting for a core on a shared machine). Each side runs in a subprocess with its thread count
+fixed through the environment (OMP/OPENBLAS/MKL/NUMBA_NUM_THREADS); imitation's torch gets the
+same count, ours runs its reward net on one torch thread (a sparse one-hot product of S entries,
+which a second thread only delays). The reward net is the same linear layer on both sides;
+imitation feeds it the dense one-hot observation matrix (as ``MCEIRL`` does), ours a sparse one.
 """
 
 from __future__ import annotations
@@ -226,10 +230,15 @@ class OurLearner:
 
 
 def run_ours(data_path: Path, out_path: Path, threads: int, discounted: bool) -> None:
-    """Our side in this process (a subprocess of the benchmark): warm up, iterate, write npz."""
+    """Our side in this process (a subprocess of the benchmark): warm up, iterate, write npz.
+
+    ``threads`` is informational: the caller pins numba (and BLAS) through the environment.
+    """
     import torch
 
-    torch.set_num_threads(threads)
+    # The reward net of ours is a sparse one-hot product (S entries): it gains nothing from a second
+    # torch thread and, on a shared machine, waits for it; the planning kernels get the numba threads.
+    torch.set_num_threads(1)  # ``threads`` reaches numba through NUMBA_NUM_THREADS (the caller's env)
     grid, data = load_problem(data_path)
     OurLearner(grid, data, discounted=discounted).step()  # warm-up: numba cache load, torch init
     learner = OurLearner(grid, data, discounted=discounted)

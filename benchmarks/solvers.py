@@ -353,13 +353,15 @@ def main(argv: list[str] | None = None) -> int:
                 res = value_iteration(tm, tol=args.eps, n_threads=nt)
                 taxi_row[f"solve_{nt}t"] = time.perf_counter() - t
             taxi_row["solve_iter"] = res.iterations
+            t = time.perf_counter()
+            res = value_iteration(tm, tol=args.eps, method="gauss-seidel")
+            taxi_row["solve_gs"] = time.perf_counter() - t
+            taxi_row["solve_gs_iter"] = res.iterations
             raw["taxi"] = taxi_row
 
     # ---- tables
     print(f"\n## Time per Bellman sweep (median of {repeats})\n")
-    print(
-        f"(ours 2t: below {PARALLEL_MIN_STATES:,} states the solvers run the serial kernel whatever the thread count)"
-    )
+    print(f"(ours 2t: below {PARALLEL_MIN_STATES:,} states the solvers run the serial kernel on any threads)")
     hdr = [
         "S",
         "nnz",
@@ -481,8 +483,10 @@ def main(argv: list[str] | None = None) -> int:
     if taxi_row:
         print(
             f"\nTaxi 50x50, 16 terminals: S = {taxi_row['S']:,}, built in {taxi_row['build_s']:.2f} s; "
-            f"value_iteration to {args.eps:g}: {fmt_t(taxi_row['solve_1t'])} (1 thread), "
-            f"{fmt_t(taxi_row['solve_2t'])} (2 threads), {taxi_row['solve_iter']} sweeps"
+            f"value_iteration to {args.eps:g}: Jacobi {fmt_t(taxi_row['solve_1t'])} (1 thread), "
+            f"{fmt_t(taxi_row['solve_2t'])} (2 threads), {taxi_row['solve_iter']} sweeps; Gauss-Seidel "
+            f"(breadth-first order, first call incl. ordering) {fmt_t(taxi_row['solve_gs'])}, "
+            f"{taxi_row['solve_gs_iter']} sweeps"
         )
     load1 = os.getloadavg()
     raw["load_end"] = load1

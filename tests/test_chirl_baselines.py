@@ -106,7 +106,8 @@ def test_independent_penalty_counts_only_own_sets():
     assert float(m.penalty(ctxs, l1, l2).detach()) == pytest.approx(expect, rel=1e-5)
     # the shared models count every parameter once per context
     lin = LinearReward(h, 5, seed=0, device="cpu")
-    ref = sum(float(l1 * p.abs().sum() + 0.5 * l2 * (p * p).sum()) for p in lin.parameters())
+    params = [p.detach() for p in lin.parameters()]
+    ref = sum(float(l1 * p.abs().sum() + 0.5 * l2 * (p * p).sum()) for p in params)
     assert float(lin.penalty(ctxs, l1, l2).detach()) == pytest.approx(3 * ref, rel=1e-5)
 
 

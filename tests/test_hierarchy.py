@@ -524,3 +524,18 @@ def test_learned_rewards_whose_leaves_never_exit():
     assert hs.policy.act(("Root", "Get"), s).startswith("Nav(")
     s2 = d.mdp.space.make(2, 2, "taxi", "G")  # Put likewise
     assert hs.value(s2) == pytest.approx(1 / (1 - g), abs=1e-9)
+
+
+def test_graphs_and_solutions_pickle():
+    import pickle
+
+    for d in (taxi.make(5, 4, slip=0.2), goalnav.make()):
+        g = pickle.loads(pickle.dumps(d.graph))
+        assert g.names == d.graph.names
+        np.testing.assert_array_equal(g["Root"].terminal, d.graph["Root"].terminal)
+        hs = solve_hierarchy(d.graph)
+        again = pickle.loads(pickle.dumps(hs))
+        np.testing.assert_array_equal(again.values, hs.values)
+        np.testing.assert_allclose(solve_hierarchy(g).values, hs.values, atol=1e-12)
+        s = int(np.flatnonzero(d.mdp.initial > 0)[0])
+        assert again.policy.act((g.root.name,), s) == hs.policy.act((g.root.name,), s)

@@ -121,9 +121,8 @@ def test_fused_backward_equals_per_step_kernels_on_a_parallel_sized_model(with_t
     np.testing.assert_allclose(PI, res.policy, atol=1e-12)
     D = np.empty((H + 1, S))
     x0 = np.full(S, 1.0 / S)
-    bad = HK.push_forward_fh(
-        prep.indptr, prep.indices, prep.weights, prep.terminal, prep.available, res.policy, x0, 1e-8, D
-    )
+    cols = HK.transpose_weights(prep.indptr, prep.indices, prep.weights, S)
+    bad = HK.pull_forward_fh(*cols, prep.terminal, prep.available, res.policy, x0, 1e-8, D, np.empty(S * A))
     assert bad == -1
     np.testing.assert_allclose(D, _dense_occupancy(model, res.policy, x0), atol=1e-13)
 

@@ -146,7 +146,7 @@ def test_plot_results_writes_png_and_svg(sweeps: dict[str, Path], tmp_path: Path
         assert head.startswith(b"\x89PNG") if p.suffix == ".png" else b"<?xml" in head or b"<svg" in head
     # deterministic files: drawing again gives the same SVG
     svg = (tmp_path / "figure5a.svg").read_bytes()
-    plot_results([sweeps["taxi"]], tmp_path, formats=("svg",))
+    plot_results([sweeps["goalnav"], sweeps["taxi"], sweeps["scaling"]], tmp_path, formats=("svg",))
     assert (tmp_path / "figure5a.svg").read_bytes() == svg
 
 

@@ -111,6 +111,27 @@ def test_gauss_seidel_blocks_independent_of_threads(monkeypatch):
     assert np.abs(a.values - vstar).max() <= 1e-10 + 1e-12
 
 
+def test_gauss_seidel_ordered_solves_shortest_paths_in_few_sweeps():
+    # a deterministic corridor 0 <- 1 <- ... <- n-1 (terminal 0), listed in the worst index order
+    n = 400
+    perm = np.random.default_rng(8).permutation(n)  # perm[i] = index of corridor cell i
+    rows, cols = [], []
+    for i in range(n):
+        s = perm[i]
+        rows += [2 * s, 2 * s + 1]
+        cols += [perm[max(i - 1, 0)], perm[min(i + 1, n - 1)]]  # action 0: toward 0, action 1: away
+    T = sp.csr_matrix((np.ones(2 * n), (rows, cols)), shape=(2 * n, n))
+    term = np.zeros(n, dtype=bool)
+    term[perm[0]] = True
+    model = TabularMDP(T, -np.ones((n, 2)), 0.99, terminal=term)
+    gs = value_iteration(model, method="gauss-seidel", tol=1e-9)
+    jac = value_iteration(model, tol=1e-9)
+    assert gs.iterations <= 3 < jac.iterations
+    expect = -(1 - 0.99 ** np.arange(n)) / (1 - 0.99)
+    np.testing.assert_allclose(gs.values[perm], expect, atol=1e-9)
+    np.testing.assert_allclose(jac.values[perm], expect, atol=1e-9)
+
+
 def test_results_reproducible_and_thread_independent():
     model = _random_mdp(5000, seed=1)
     a = value_iteration(model, n_threads=1)

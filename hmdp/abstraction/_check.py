@@ -127,6 +127,7 @@ class Analyzer:
         self._canon: dict[tuple[str, ...], np.ndarray] = {}
         self._codes: np.ndarray | None = None
         self._U: np.ndarray | None = None
+        self._changed_idx: dict[int, dict[str, np.ndarray]] = {}
         self._boundary: dict[NodeKey, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._changed: dict[int, dict[str, np.ndarray]] = {}
         self._bad: dict[tuple[int, tuple[str, ...]], np.ndarray] = {}
@@ -260,7 +261,7 @@ class Analyzer:
         acts = self.actions(node.task)
         if full_check:
             where = active & self.scope
-            changed = {v: any(bool((self.changed(a)[v] & where).any()) for a in acts) for v in proj.dropped}
+            changed = {v: any(bool(where[self.changed_at(a)[v]].any()) for a in acts) for v in proj.dropped}
         else:
             changed = self._changed_at(node.reps, acts, proj.dropped)
         node.invariant = tuple(v for v in proj.dropped if not changed[v])
@@ -319,6 +320,14 @@ class Analyzer:
                 m[U[(bits >> p) & 1 == 1]] = True
                 hit[v] = m
             self._changed[a] = hit
+        return hit
+
+    def changed_at(self, a: int) -> dict[str, np.ndarray]:
+        """As :meth:`changed`, as index arrays (usually short) (cached)."""
+        hit = self._changed_idx.get(a)
+        if hit is None:
+            hit = {v: np.flatnonzero(m) for v, m in self.changed(a).items()}
+            self._changed_idx[a] = hit
         return hit
 
     def mismatch(self, states: np.ndarray, reps: np.ndarray, a: int, proj: Projection) -> np.ndarray:
@@ -380,8 +389,17 @@ class Analyzer:
         out: list[AbstractionViolation] = []
         seen: set[tuple[str, str]] = set()
         phi = self.phi(proj)
-        where = np.flatnonzero(~node.terminal & self.scope)
-        rep = node.reps[node.lookup[phi[where]]]  # representative of each in-scope active state
+        lazy: dict[str, np.ndarray] = {}
+
+        def where_() -> np.ndarray:  # in-scope active states (computed on first use)
+            if "where" not in lazy:
+                lazy["where"] = np.flatnonzero(~node.terminal & self.scope)
+            return lazy["where"]
+
+        def rep_() -> np.ndarray:  # the representative of each
+            if "rep" not in lazy:
+                lazy["rep"] = node.reps[node.lookup[phi[where_()]]]  # type: ignore[index]
+            return lazy["rep"]
 
         def add(variable: str, s: int, condition: str, message: str) -> None:
             if (variable, condition) in seen:
@@ -403,9 +421,9 @@ class Analyzer:
         # 2. unchanged or constant
         live = ~node.terminal & self.scope
         for v in node.constant:
-            codes = self.code(v, where)
+            codes = self.code(v, where_())
             if codes.size and (codes != codes[0]).any():
-                changer, example = "?", int(where[int(np.flatnonzero(codes != codes[0])[0])])
+                changer, example = "?", int(where_()[int(np.flatnonzero(codes != codes[0])[0])])
                 for a in self.actions(task):
                     m = self.changed(a)[v] & live
                     if m.any():
@@ -424,6 +442,7 @@ class Analyzer:
             bad_states = self.bad_in_scope(a, proj)
             if not bad_states.any() or not (bad_states & live).any():
                 continue
+            where, rep = where_(), rep_()
             bad = self.mismatch(where, rep, a, proj)
             for k in np.flatnonzero(bad)[:1]:
                 s, r = int(where[k]), int(rep[k])
@@ -449,6 +468,7 @@ class Analyzer:
         # 4. children
         for cname in task.subtask_children:
             child = self.graph.subtask(cname)
+            where, rep = where_(), rep_()
             diff = child.terminal[where] != child.terminal[rep]
             if diff.any():
                 k = int(np.flatnonzero(diff)[0])
@@ -462,10 +482,10 @@ class Analyzer:
                 )
             ckept = set(self.projection(child).kept)
             for v in node.invariant:
-                if v in ckept and where.size:
+                if v in ckept and live.any():
                     add(
                         v,
-                        int(where[0]),
+                        int(np.flatnonzero(live)[0]),
                         "child-abstraction",
                         f"drops variable {v!r}, but its child {cname!r} keeps it "
                         f"(the child's choices may depend "
@@ -511,7 +531,7 @@ class Analyzer:
             fib = phi[rs]
             order = np.argsort(fib, kind="stable")
             fib_sorted = fib[order]
-            members = where[np.isin(phi[where], fib_sorted)]
+            members = where_()[np.isin(phi[where_()], fib_sorted)]
             lo = np.searchsorted(fib_sorted, phi[members], side="left")
             hi = np.searchsorted(fib_sorted, phi[members], side="right")
             from hmdp.taskgraph._graph import _ranges

@@ -13,11 +13,26 @@ import numpy as np
 
 from hmdp._errors import ModelError
 from hmdp._mdp import TabularMDP
+from hmdp._space import FactoredSpace
 from hmdp.taskgraph import Columns, ParameterizedSubtask, Subtask, TaskGraph
 
 __all__ = ["MOVES", "build"]
 
 MOVES: tuple[str, ...] = ("south", "north", "east", "west")
+
+
+# Predicates are small module-level classes (not closures) so that graphs and domains pickle.
+class _OtherDestination:
+    def __init__(self, space: FactoredSpace) -> None:
+        self.space = space
+
+    def __call__(self, cols: Columns, target: object) -> np.ndarray:
+        return cols.code("destination") != self.space.code("destination", target)  # type: ignore[arg-type]
+
+
+class _Never:
+    def __call__(self, cols: Columns) -> np.ndarray:
+        return np.zeros(len(cols), dtype=bool)
 
 
 def build(mdp: TabularMDP) -> TaskGraph:
@@ -38,11 +53,8 @@ def build(mdp: TabularMDP) -> TaskGraph:
         raise ModelError(f"not a GoalNav model: expected variables row, col, destination; got {names}")
     targets = list(mdp.space.variable("destination").values)
 
-    def other_destination(cols: Columns, target: object) -> np.ndarray:
-        return cols.code("destination") != mdp.space.code("destination", target)
-
-    def never(cols: Columns) -> np.ndarray:
-        return np.zeros(len(cols), dtype=bool)
+    other_destination = _OtherDestination(mdp.space)
+    never = _Never()
 
     nav = ParameterizedSubtask(
         "Nav",

@@ -46,6 +46,36 @@ WRONG_DROPOFF = -100.0
 _VARIABLES = ("row", "col", "passenger", "destination")
 
 
+# Predicates are small module-level classes (not closures) so that graphs and domains pickle.
+class _AtTarget:
+    def __init__(self, loc: dict[str, tuple[int, int]]) -> None:
+        self.loc = loc
+
+    def __call__(self, cols: Columns, target: str) -> np.ndarray:
+        r, c = self.loc[target]
+        return (cols.code("row") == r) & (cols.code("col") == c)
+
+
+class _Aboard:
+    def __init__(self, taxi_code: int, aboard: bool) -> None:
+        self.taxi_code, self.aboard = taxi_code, aboard
+
+    def __call__(self, cols: Columns) -> np.ndarray:
+        inside = cols.code("passenger") == self.taxi_code
+        return inside if self.aboard else ~inside
+
+
+class _Never:
+    def __call__(self, cols: Columns) -> np.ndarray:
+        return np.zeros(len(cols), dtype=bool)
+
+
+class _WrongLandmark:
+    def __call__(self, cols: Columns) -> np.ndarray:
+        # Put's exits: the delivery (passenger code == destination code) or a dropoff elsewhere
+        return np.where(cols.code("passenger") == cols.code("destination"), 0.0, WRONG_DROPOFF)
+
+
 def build(mdp: TabularMDP, landmarks: Mapping[str, tuple[int, int]]) -> TaskGraph:
     """Bind Taxi's task graph to a Taxi model.
 
@@ -70,23 +100,11 @@ def build(mdp: TabularMDP, landmarks: Mapping[str, tuple[int, int]]) -> TaskGrap
     fickle = "fickle" in names
     loc = {str(k): (int(r), int(c)) for k, (r, c) in landmarks.items()}
     taxi_code = mdp.space.code("passenger", "taxi")
-
-    def at_target(cols: Columns, target: str) -> np.ndarray:
-        r, c = loc[target]
-        return (cols.code("row") == r) & (cols.code("col") == c)
-
-    def aboard(cols: Columns) -> np.ndarray:
-        return cols.code("passenger") == taxi_code
-
-    def not_aboard(cols: Columns) -> np.ndarray:
-        return cols.code("passenger") != taxi_code
-
-    def never(cols: Columns) -> np.ndarray:
-        return np.zeros(len(cols), dtype=bool)
-
-    def wrong_landmark(cols: Columns) -> np.ndarray:
-        # Put's exits: the delivery (passenger code == destination code) or a dropoff elsewhere
-        return np.where(cols.code("passenger") == cols.code("destination"), 0.0, WRONG_DROPOFF)
+    at_target = _AtTarget(loc)
+    aboard = _Aboard(taxi_code, True)
+    not_aboard = _Aboard(taxi_code, False)
+    never = _Never()
+    wrong_landmark = _WrongLandmark()
 
     nav = ParameterizedSubtask(
         "Nav",

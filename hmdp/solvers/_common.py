@@ -139,7 +139,11 @@ class Prepared:
         return out
 
     def lower_bound(self) -> float:
-        """A value every state's V* is at least: ``min(0, r_min) / (1 - rho_hi) + min(0, tv_min)``."""
+        """Return a lower bound of V*: ``min(0, r_min) / (1 - rho_hi) + min(0, tv_min)``.
+
+        Every trajectory collects at least ``min(0, r_min)`` per (discounted) step and one
+        terminal value at most once.
+        """
         act = self.active
         r_min = min(0.0, float(self.rmask[act].min())) if act.any() else 0.0
         tv_min = min(0.0, float(self.terminal_values.min()))

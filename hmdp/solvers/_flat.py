@@ -24,7 +24,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from hmdp._errors import ModelError, ModelTypeError
-from hmdp.solvers import _kernels as K
+from hmdp.solvers import _kernels
 from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
@@ -46,6 +46,8 @@ from hmdp.solvers._common import (
 from hmdp.solvers._results import PolicyIterationResult, ValueIterationResult
 
 __all__ = ["policy_evaluation", "policy_iteration", "value_iteration"]
+
+K: Any = _kernels  # numba dispatchers: their signatures are known only at call time
 
 logger = logging.getLogger("hmdp.solvers")
 
@@ -152,7 +154,7 @@ def value_iteration(
         non-terminal states), which converges with the span of ``T V - V``.
         ``"gauss-seidel"``: in-place sweeps stopped by the sup-norm contraction bound,
         started (without ``values0``) from a lower bound of V* (``min(0, r_min) / (1 - gamma)``
-        off terminal states), so the iterates rise monotonically. With terminal states,
+        off terminal states), so the iterates stay below V* (monotonicity). With terminal states,
         states are visited by breadth-first distance to them (reverse transitions;
         serial): from a lower bound this carries the terminal values back along shortest
         paths in one sweep (deterministic Taxi converges in two or three sweeps).

@@ -47,7 +47,15 @@ on the states that are (``Z``), then gets every other state in closed form: with
 self-loop of weight ``w`` (an illegal ``pickup`` that stays put), the fixed point of
 ``V = max_a (alpha_a + w_a V)`` is ``max_a alpha_a / (1 - w_a)``. The same split gives the
 exact evaluation of the greedy policy and its exit kernel with one sparse LU
-factorization on ``Z``.
+factorization on ``Z`` (one right-hand side at a time: multi-column triangular solves go
+through threaded BLAS, which is slow on a busy machine). Subtasks of the same height in
+the graph (the 16 Nav bindings of a 50 x 50 Taxi) are solved together as one
+block-diagonal SMDP, on one numba thread below 200,000 states.
+
+Exactness: with abstraction, values are exact on the states reachable from
+``mdp.initial`` (where the abstraction conditions are checked); without, everywhere. The
+returned ``values`` are the exact values of the returned (greedy) policy, within the
+value-iteration tolerance of the recursively optimal ones.
 
 References
 ----------

@@ -10,7 +10,8 @@ same semantics as the per-step kernels:
   over available actions, ``pi_t = exp((Q_t - V_t) / t)``; terminal states held at their value with
   a uniform policy over their available actions (over all when none is), unavailable actions at
   ``Q = -inf``, ``pi = 0``.
-* :func:`push_forward_fh`: ``D_0 = x0``, ``D_{t+1} = D_t P_{pi_t}`` (nothing leaves a terminal state).
+* :func:`pull_forward_fh`: ``D_0 = x0``, ``D_{t+1} = D_t P_{pi_t}`` (nothing leaves a terminal state),
+  by columns of W (:func:`transpose_weights`), checking the policy on the way.
 
 The exponentials go through :func:`_exp_nonpositive`, a branch-free ``exp`` for arguments
 ``<= 0`` (Cody-Waite reduction ``x = k ln 2 + r``, ``|r| <= ln 2 / 2``, a degree-13 Taylor
@@ -223,14 +224,39 @@ def _normalise(terminal, available, temperature, plain, mantissa, pow2, v, pi): 
 
 
 @njit(cache=True)
-def push_forward_fh(
-    indptr, indices, weights, terminal, available, pi, x0, sum_tol, d_out
-):  # pragma: no cover
-    """``d_out[0] = x0``, ``d_out[t + 1] = d_out[t] @ P_{pi[t]}`` (scatter; nothing leaves a terminal state).
+def transpose_weights(indptr, indices, weights, n_states):  # pragma: no cover - jitted
+    """W by columns: ``(col_ptr [S+1] int64, col_rows [nnz] int32, col_weights [nnz])`` (a counting sort)."""
+    n_rows = indptr.shape[0] - 1
+    nnz = indices.shape[0]
+    col_ptr = np.zeros(n_states + 1, dtype=np.int64)
+    for k in range(nnz):
+        col_ptr[indices[k] + 1] += 1
+    for j in range(n_states):
+        col_ptr[j + 1] += col_ptr[j]
+    fill = col_ptr[:-1].copy()
+    col_rows = np.empty(nnz, dtype=np.int32)
+    col_weights = np.empty(nnz)
+    for row in range(n_rows):
+        for k in range(indptr[row], indptr[row + 1]):
+            j = indices[k]
+            col_rows[fill[j]] = row
+            col_weights[fill[j]] = weights[k]
+            fill[j] += 1
+    return col_ptr, col_rows, col_weights
 
-    Checks ``pi`` on the way (every non-terminal row: finite, non-negative, no mass on an unavailable
-    action, sum 1 within ``sum_tol``, the rule of ``check_policy``) and returns the first step that
-    fails, or -1; the caller re-checks that step to raise ``check_policy``'s message.
+
+@njit(cache=True)
+def pull_forward_fh(
+    col_ptr, col_rows, col_weights, terminal, available, pi, x0, sum_tol, d_out, buf
+):  # pragma: no cover - jitted
+    """``d_out[0] = x0``, ``d_out[t + 1] = d_out[t] @ P_{pi[t]}`` for ``t < H``, by columns of W.
+
+    Each step first forms ``buf[s * A + a] = d_t(s) pi_t(a|s)`` (0 at terminal states: nothing
+    leaves them), then gathers ``d_{t+1}(j) = sum_{(s, a) -> j} W(s, a, j) buf[s * A + a]`` (no
+    scattered read-modify-writes). Checks ``pi`` on the way (every non-terminal row: finite,
+    non-negative, no mass on an unavailable action, sum 1 within ``sum_tol``: the rule of
+    ``check_policy``) and returns the first step that fails, or -1; the caller re-checks that
+    step to raise ``check_policy``'s message.
     """
     horizon, n_states, n_actions = pi.shape
     for j in range(n_states):
@@ -239,25 +265,25 @@ def push_forward_fh(
         p_t = pi[t]
         x = d_out[t]
         y = d_out[t + 1]
-        for j in range(n_states):
-            y[j] = 0.0
         for s in range(n_states):
+            base = s * n_actions
             if terminal[s]:
+                for a in range(n_actions):
+                    buf[base + a] = 0.0
                 continue
             tot = 0.0
+            xs = x[s]
             for a in range(n_actions):
                 p = p_t[s, a]
                 if not np.isfinite(p) or p < 0.0 or (p > 0.0 and not available[s, a]):
                     return t
                 tot += p
+                buf[base + a] = p * xs
             if abs(tot - 1.0) > sum_tol:
                 return t
-            xs = x[s]
-            if xs == 0.0:
-                continue
-            for a in range(n_actions):
-                p = p_t[s, a] * xs
-                row = s * n_actions + a
-                for k in range(indptr[row], indptr[row + 1]):
-                    y[indices[k]] += p * weights[k]
+        for j in range(n_states):
+            acc = 0.0
+            for k in range(col_ptr[j], col_ptr[j + 1]):
+                acc += col_weights[k] * buf[col_rows[k]]
+            y[j] = acc
     return -1

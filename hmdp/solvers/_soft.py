@@ -178,9 +178,9 @@ def soft_value_iteration(
                 if res * steps_est <= tol:
                     # certificate with the current soft policy (lower side; see _common)
                     chunked_map(prep, K.soft_step_range, K.soft_step, *args, out, temp, q, np.empty(S), pi)
-                    n = future_steps(prep, pi)
-                    steps_est = n if n is not None else 2 * steps_est
-                    bound = raw = res * n if n is not None else np.inf
+                    n_steps = future_steps(prep, pi)
+                    steps_est = n_steps if n_steps is not None else 2 * steps_est
+                    bound = raw = res * n_steps if n_steps is not None else np.inf
             if bound <= tol:
                 conv = True
                 break

@@ -199,6 +199,9 @@ class _Unbound:
     def __repr__(self) -> str:
         return "<unbound>"
 
+    def __reduce__(self) -> str:
+        return "_UNBOUND"  # unpickles as the module's singleton
+
 
 _UNBOUND = _Unbound()
 
