@@ -247,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--img", default="docs/img", help="where the PNG pictures go ('' to skip)")
     p.add_argument("--device", default=None)
+    p.add_argument("--docs", default=None, help="a page whose <!-- chirl-results --> block gets the tables")
     p.add_argument("--quick", action="store_true", help="100 epochs, CHIRL and DeepMaxEntIRL, 5x5 timing")
     a = p.parse_args(argv)
     if a.quick:
@@ -299,6 +300,14 @@ def main(argv: list[str] | None = None) -> int:
     (out / "chirl_results.json").write_text(json.dumps(results, indent=1))
     md = markdown(results)
     (out / "chirl_results.md").write_text(md + "\n")
+    if a.docs:
+        page = Path(a.docs)
+        text = page.read_text()
+        start, end = "<!-- chirl-results:start -->", "<!-- chirl-results:end -->"
+        if start in text and end in text:
+            head, rest = text.split(start, 1)
+            _, tail = rest.split(end, 1)
+            page.write_text(f"{head}{start}\n{md}\n{end}{tail}")
     print(md)
     return 0
 

@@ -71,6 +71,8 @@ __all__ = [
     "JctNavTask",
     "TaxiTask",
     "make_task",
+    "rollouts",
+    "taxi_feature_names",
     "taxi_features",
     "taxi_graph",
 ]
@@ -98,9 +100,12 @@ class Evaluation:
     episodes: int  # number of executed episodes
     max_steps: int  # step cap of an episode
 
-    def as_dict(self) -> dict[str, float]:
+    def as_dict(self) -> dict[str, float | int]:
         """Return the fields as a plain dict (JSON-ready)."""
-        return {k: float(v) for k, v in dataclasses.asdict(self).items()}
+        return {
+            k: (int(v) if k in ("episodes", "max_steps") else float(v))
+            for k, v in dataclasses.asdict(self).items()
+        }
 
 
 @dataclass(frozen=True, eq=False)

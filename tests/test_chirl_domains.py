@@ -217,6 +217,9 @@ def test_taxi_expert_evaluation_and_random_evd(taxi):
     bad = {label: -r if label == "Get" else r for label, r in taxi.true_rewards().items()}
     ev_bad = taxi.evaluate(bad, episodes=5)
     assert ev_bad.evd > 1.0 and ev_bad.success_rate == 0.0
+    # every leaf reward negated: no Nav(t) ever reaches its target; still planned, scored, worse than random
+    worst = taxi.evaluate({label: -r for label, r in taxi.true_rewards().items()}, episodes=3)
+    assert worst.evd > worst.evd_random and worst.success_rate == 0.0 and worst.mean_return == -2000.0
     with pytest.raises(CHIRLError, match="no learned reward for context"):
         taxi.evaluate({"Get": taxi.true_rewards()["Get"]})
     with pytest.raises(CHIRLError, match=r"reward of context 'Get' must have shape \(\d+,\)"):
