@@ -7,8 +7,9 @@ What it measures (all on this machine, one process, CPU unless ``--device`` says
    of the uniform random policy's EVD, and the success rate of 200 episodes from ``mdp.initial``
    executed by call and return (Taxi: 200-step cap). Targets: CHIRL's fraction <= 5%, success >= 99%.
 2. Seconds per epoch of CHIRL (abstract leaves) and DeepMaxEntIRL (flat MDP per context) on flat
-   Taxi, measured side by side: the same demonstrations, epochs interleaved (one CHIRL epoch, one
-   DeepMaxEntIRL epoch, ...) so machine load hits both alike. Target: CHIRL >= 5x faster at 5x5.
+   Taxi, measured side by side: the same demonstrations, a whole training run each (``--epochs``),
+   epochs interleaved (one CHIRL epoch, one DeepMaxEntIRL epoch, ...) so machine load hits both
+   alike. Target: CHIRL >= 5x faster at 5x5.
 3. PNG pictures of learned reward maps beside the true ones (GoalNav: each destination; Taxi:
    Nav(t) under Get, Get per passenger location, Put per destination).
 
@@ -243,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default=",".join(ALL_METHODS))
     p.add_argument("--domains", default="taxi,goalnav")
     p.add_argument("--sizes", default="5,10", help="Taxi sizes of the timing comparison")
-    p.add_argument("--timing-epochs", type=int, default=40)
+    p.add_argument("--timing-epochs", type=int, default=None, help="epochs timed (default: --epochs)")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--img", default="docs/img", help="where the PNG pictures go ('' to skip)")
     p.add_argument("--device", default=None)
@@ -252,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.quick:
         a.epochs, a.methods, a.sizes, a.timing_epochs = 100, "chirl,deepirl", "5", 15
+    if a.timing_epochs is None:
+        a.timing_epochs = a.epochs
     methods = [m for m in a.methods.split(",") if m]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -266,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"machine": machine, "command": " ".join(sys.argv)}
     results.update(accuracy=[], timing=[])
     tasks: dict[str, IRLTask] = {}
-    for dom in a.domains.split(","):
+    for dom in (d for d in a.domains.split(",") if d):
         tasks[dom] = TaxiTask() if dom == "taxi" else GoalNavTask()
         for m in methods:
             row, learner = run_method(tasks[dom], m, a.trajectories, a.epochs, a.seed, a.device)

@@ -359,7 +359,7 @@ def benchmark(args: argparse.Namespace) -> list[dict[str, Any]]:
                     else:
                         cmd = [
                             sys.executable,
-                            __file__,
+                            str(Path(__file__).resolve()),
                             "--worker",
                             side,
                             "--data",

@@ -215,15 +215,25 @@ def our_solves(mdp: TabularMDP, eps: float, repeats: int) -> dict[str, Any]:
     value_iteration(fresh, tol=eps)
     out["vi_first_call"] = time.perf_counter() - t
     del fresh
-    for nt in (1, 2):
-        for name, fn in (
-            ("vi_jacobi", lambda nt=nt: value_iteration(mdp, tol=eps, n_threads=nt)),
-            ("vi_gs", lambda nt=nt: value_iteration(mdp, tol=eps, method="gauss-seidel", n_threads=nt)),
-            ("mpi", lambda nt=nt: policy_iteration(mdp, evaluation="modified", tol=eps, n_threads=nt)),
-        ):
-            res = fn()
-            t = median_time(fn, repeats, warmup=0)
-            out[f"{name}_{nt}t"] = t
+    runs = (
+        ("vi_jacobi", (1, 2), repeats, lambda nt: value_iteration(mdp, tol=eps, n_threads=nt)),
+        (
+            "mpi",
+            (1, 2),
+            repeats,
+            lambda nt: policy_iteration(mdp, evaluation="modified", tol=eps, n_threads=nt),
+        ),
+        # Gauss-Seidel's sup-norm rule needs ~10x the sweeps on this model: timed once
+        ("vi_gs", (2,), 1, lambda nt: value_iteration(mdp, tol=eps, method="gauss-seidel", n_threads=nt)),
+    )
+    for name, thread_counts, reps, fn in runs:
+        for nt in thread_counts:
+            times = []
+            for _ in range(max(1, reps)):
+                t = time.perf_counter()
+                res = fn(nt)
+                times.append(time.perf_counter() - t)
+            out[f"{name}_{nt}t"] = statistics.median(times)
             out[f"{name}_iter"] = res.iterations
             out[f"{name}_bound"] = float(res.error_bound)
             if name == "mpi":
@@ -257,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eps", type=float, default=1e-6, help="solve tolerance ||V - V*||_inf")
     ap.add_argument("--no-qe-solve", action="store_true", help="skip QuantEcon's full value iteration")
     ap.add_argument("--no-taxi", action="store_true", help="skip the Taxi 50x50 row")
+    ap.add_argument("--sweeps-only", action="store_true", help="time sweeps and probes only (no solves)")
     ap.add_argument("--json", default=None, help="write raw numbers to this file")
     args = ap.parse_args(argv)
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
@@ -302,6 +313,11 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
 
+        raw["sizes"][str(S)] = {"sweep": r}
+        if args.sweeps_only:
+            del mdp, prep, ddp
+            gc.collect()
+            continue
         # solves to eps
         s: dict[str, Any] = {"S": S}
         s.update(our_solves(mdp, args.eps, solve_repeats))
@@ -348,15 +364,16 @@ def main(argv: list[str] | None = None) -> int:
             taxi_row.update(time_ours(prep, repeats))
             P, R = action_major(tm)
             taxi_row["scipy"] = time_scipy(P, R, repeats)
-            for nt in (1, 2):
+            if not args.sweeps_only:
+                for nt in (1, 2):
+                    t = time.perf_counter()
+                    res = value_iteration(tm, tol=args.eps, n_threads=nt)
+                    taxi_row[f"solve_{nt}t"] = time.perf_counter() - t
+                taxi_row["solve_iter"] = res.iterations
                 t = time.perf_counter()
-                res = value_iteration(tm, tol=args.eps, n_threads=nt)
-                taxi_row[f"solve_{nt}t"] = time.perf_counter() - t
-            taxi_row["solve_iter"] = res.iterations
-            t = time.perf_counter()
-            res = value_iteration(tm, tol=args.eps, method="gauss-seidel")
-            taxi_row["solve_gs"] = time.perf_counter() - t
-            taxi_row["solve_gs_iter"] = res.iterations
+                res = value_iteration(tm, tol=args.eps, method="gauss-seidel")
+                taxi_row["solve_gs"] = time.perf_counter() - t
+                taxi_row["solve_gs_iter"] = res.iterations
             raw["taxi"] = taxi_row
 
     # ---- tables
@@ -414,45 +431,46 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(table(hdr, rows))
 
-    print(f"\n## Solve to ||V - V*||_inf <= {args.eps:g} (median of {solve_repeats}; iter = full sweeps)\n")
-    hdr = [
-        "S",
-        "VI Jacobi 1t",
-        "VI Jacobi 2t",
-        "iter",
-        "1st call 2t",
-        "VI GS 2t",
-        "iter",
-        "MPI 1t",
-        "MPI 2t",
-        "iter (+eval)",
-        "QuantEcon VI",
-        "iter",
-        "QE / best ours",
-        "max |V_QE - V_ours|",
-    ]
-    rows = []
-    for s in solve_rows:
-        best = min(s["vi_jacobi_2t"], s["vi_gs_2t"], s["mpi_2t"])
-        rows.append(
-            [
-                f"{s['S']:.0e}",
-                fmt_t(s["vi_jacobi_1t"]),
-                fmt_t(s["vi_jacobi_2t"]),
-                str(s["vi_jacobi_iter"]),
-                fmt_t(s["vi_first_call"]),
-                fmt_t(s["vi_gs_2t"]),
-                str(s["vi_gs_iter"]),
-                fmt_t(s["mpi_1t"]),
-                fmt_t(s["mpi_2t"]),
-                f"{s['mpi_iter']} (+{s['mpi_eval_sweeps']})",
-                fmt_t(s.get("qe_vi")),
-                str(s.get("qe_vi_iter", "-")),
-                f"{s['qe_vi'] / best:.0f}x" if "qe_vi" in s else "-",
-                f"{s['qe_vs_ours']:.1e}" if "qe_vs_ours" in s else "-",
-            ]
-        )
-    print(table(hdr, rows))
+    if solve_rows:
+        print(f"\n## Solve to ||V-V*|| <= {args.eps:g} (median of {solve_repeats},GS once; iter = sweeps)\n")
+        hdr = [
+            "S",
+            "VI Jacobi 1t",
+            "VI Jacobi 2t",
+            "iter",
+            "1st call 2t",
+            "VI GS 2t",
+            "iter",
+            "MPI 1t",
+            "MPI 2t",
+            "iter (+eval)",
+            "QuantEcon VI",
+            "iter",
+            "QE / best ours",
+            "max |V_QE - V_ours|",
+        ]
+        rows = []
+        for s in solve_rows:
+            best = min(s["vi_jacobi_2t"], s["vi_gs_2t"], s["mpi_2t"])
+            rows.append(
+                [
+                    f"{s['S']:.0e}",
+                    fmt_t(s["vi_jacobi_1t"]),
+                    fmt_t(s["vi_jacobi_2t"]),
+                    str(s["vi_jacobi_iter"]),
+                    fmt_t(s["vi_first_call"]),
+                    fmt_t(s["vi_gs_2t"]),
+                    str(s["vi_gs_iter"]),
+                    fmt_t(s["mpi_1t"]),
+                    fmt_t(s["mpi_2t"]),
+                    f"{s['mpi_iter']} (+{s['mpi_eval_sweeps']})",
+                    fmt_t(s.get("qe_vi")),
+                    str(s.get("qe_vi_iter", "-")),
+                    f"{s['qe_vi'] / best:.0f}x" if "qe_vi" in s else "-",
+                    f"{s['qe_vs_ours']:.1e}" if "qe_vs_ours" in s else "-",
+                ]
+            )
+        print(table(hdr, rows))
     mt = [s for s in solve_rows if "mdptoolbox_build" in s]
     if mt:
         print("\n## Construct + solve vs stock pymdptoolbox ValueIteration (epsilon 0.01, its span rule)\n")
@@ -480,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
                 ]
             )
         print(table(hdr, rows))
-    if taxi_row:
+    if taxi_row and "solve_1t" in taxi_row:
         print(
             f"\nTaxi 50x50, 16 terminals: S = {taxi_row['S']:,}, built in {taxi_row['build_s']:.2f} s; "
             f"value_iteration to {args.eps:g}: Jacobi {fmt_t(taxi_row['solve_1t'])} (1 thread), "

@@ -236,7 +236,8 @@ def _draw(
     extra = [] if extra is None else extra
     for m, s in data.items():
         label, colour = _style(m, extra)
-        ax.plot(s.x, s.mean, color=colour, label=label, marker="o", markersize=3, linewidth=1.5)
+        z = 3 if m == "chirl" else 2  # CHIRL on top where lines coincide
+        ax.plot(s.x, s.mean, color=colour, label=label, marker="o", markersize=3, linewidth=1.5, zorder=z)
         lo, hi = s.mean - s.std, s.mean + s.std
         if log_y:
             lo = np.where(lo > 0, lo, s.mean * 0.5)  # a band below zero has no place on a log axis
@@ -487,6 +488,9 @@ def plot_results(
 ) -> list[Path]:
     """Write every figure the results support: ``figure4``, ``figure5a``, ``figure5b``.
 
+    ``figure4`` needs two data sizes of some domain, ``figure5a`` CHIRL with HIRL or CHIRL-NoAbs
+    on Taxi, ``figure5b`` two or more Taxi grid sides.
+
     Parameters
     ----------
     sources : iterable of path
@@ -514,8 +518,11 @@ def plot_results(
     dest = Path(out) if out is not None else (srcs[0] if srcs[0].is_dir() else srcs[0].parent) / "figures"
     dest.mkdir(parents=True, exist_ok=True)
     written = []
-    fig = figure_comparison(rows, metric=metric, methods=None)
-    written += _save(fig, dest / "figure4", formats)
+    sizes_seen: dict[tuple[str, int], set[int]] = defaultdict(set)
+    for r in rows:
+        sizes_seen[(r["domain"], r["size"])].add(r["trajectories"])
+    if any(len(v) >= 2 for v in sizes_seen.values()):  # a curve needs two data sizes somewhere
+        written += _save(figure_comparison(rows, metric=metric, methods=None), dest / "figure4", formats)
     methods = {r["method"] for r in rows if r["domain"] == "taxi"}
     if {"chirl", "hirl"} <= methods or {"chirl", "chirl-noabs"} <= methods:
         written += _save(figure_ablation(rows, metric=metric), dest / "figure5a", formats)

@@ -271,6 +271,8 @@ def _sample_starts(mdp: Any, n: int) -> Any:
 
 
 def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> int:
+    import numpy as np
+
     from hmdp._errors import AbstractionError
     from hmdp.solvers import solve_hierarchy
 
@@ -296,6 +298,7 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
             abstraction = False
             hs = solve_hierarchy(graph, abstraction=False, tol=a.tol, max_iter=a.max_iter)
     solve_s = time.perf_counter() - t0
+    start = np.flatnonzero(mdp.initial > 0)
     samples = []
     for s in _sample_starts(mdp, a.samples):
         stack: tuple[str, ...] = (graph.root.name,)
@@ -307,7 +310,7 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
             {
                 "index": int(s),
                 "state": mdp.space.state(int(s)).as_dict(),
-                "value": float(hs.values[s]),
+                "value": hs.value(int(s)),
                 "action": child,
                 "stack": list(stack),
             }
@@ -316,7 +319,7 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
         "domain": domain.name,
         "params": dict(domain.params),
         "solver": "solve_hierarchy",
-        "method": "jacobi",
+        "method": "gauss-seidel",
         "abstraction": abstraction,
         "states": mdp.n_states,
         "actions": mdp.n_actions,
@@ -331,7 +334,8 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
         "stored_values": int(hs.n_stored),
         "stored_values_per_subtask": dict(hs.stored_values),
         "flat_q_values": int(mdp.n_states * mdp.n_actions),
-        "mean_initial_value": float(mdp.initial @ hs.values),
+        # the start states are reachable: no need for the full-state pass over the others
+        "mean_initial_value": float(mdp.initial[start] @ hs.values_at(start)),
         "samples": samples,
     }
     if note:

@@ -111,6 +111,7 @@ def _plan(**kw: Any) -> list[Cell]:
 
 
 # ---- plans and seeds -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_derive_seed_is_blake2b_of_repeat_method_size() -> None:
     ref = int.from_bytes(hashlib.blake2b(b"3|hirl|16", digest_size=8).digest()[:4], "little") & 0x7FFFFFFF
     assert derive_seed(3, "hirl", 16) == ref
@@ -283,6 +284,7 @@ def _comparable(rows: list[dict[str, str]]) -> list[tuple[str, ...]]:
     return sorted(tuple(v for k, v in r.items() if k not in skip) for r in rows)
 
 
+@pytest.mark.slow
 def test_joblib_processes_give_the_sequential_rows(tmp_path: Path) -> None:
     cells = _plan(sizes=(5, 10))
     run_sweep(cells, tmp_path / "seq", fake_cell, progress=False)
@@ -454,6 +456,7 @@ def _train_direct(cell: Cell) -> dict[str, Any]:
     )
 
 
+@pytest.mark.slow
 def test_real_cell_equals_chirl_train(tmp_path: Path) -> None:
     cells = plan_cells("goalnav", ["chirl"], [2], 1, 3, options={"episodes": 10})
     rep = run_sweep(cells, tmp_path, progress=False)  # the default cell function: chirl.bench.train_cell

@@ -156,13 +156,33 @@ def test_progress_line_on_a_terminal(monkeypatch):
     import os
 
     master, slave = pty.openpty()
+    fcntl.fcntl(master, fcntl.F_SETFL, os.O_NONBLOCK)
+    chunks: list[bytes] = []
+
+    def drain() -> None:
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except BlockingIOError:  # nothing more for now
+                return
+            except OSError:  # EIO: the terminal's other end is closed and everything was read
+                return
+            if not chunk:
+                return
+            chunks.append(chunk)
+
     with os.fdopen(slave, "w", buffering=1) as tty:
         monkeypatch.setattr(sys, "stderr", tty)
         with _Progress("solving", enabled=True, delay=0.0, every=0.05):
-            time.sleep(0.3)
+            # wait for three rewrites rather than a fixed time: on a loaded machine the progress
+            # thread may get its first time slice late (generous deadline, normally ~0.15 s)
+            deadline = time.monotonic() + 30.0
+            while b"".join(chunks).count(b"solving: ") < 3 and time.monotonic() < deadline:
+                time.sleep(0.02)
+                drain()
         monkeypatch.undo()
-    fcntl.fcntl(master, fcntl.F_SETFL, os.O_NONBLOCK)
-    data = os.read(master, 65536).decode()
+    drain()
+    data = b"".join(chunks).decode()
     os.close(master)
     frames = data.split("\r")
     assert sum(f.startswith("solving: ") for f in frames) >= 3  # rewritten in place

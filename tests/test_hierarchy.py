@@ -89,8 +89,8 @@ def test_taxi_flat_reference_agrees(taxi5):
 def test_taxi_hierarchical_equals_flat_with_abstraction(taxi5):
     d, flat = taxi5
     hs = solve_hierarchy(d.graph)
-    live = ~d.mdp.terminal & d.graph.reachable
-    assert live.sum() == 400
+    live = ~d.mdp.terminal  # every non-terminal state, reachable from mdp.initial or not
+    assert live.sum() == 496 and (live & d.graph.reachable).sum() == 400
     np.testing.assert_allclose(hs.values[live], flat.values[live], atol=1e-6)
     assert hs.converged and hs.abstraction
     # the start distribution's value, and one state by hand
@@ -113,23 +113,48 @@ def test_larger_taxi_equals_flat(size, k, slip):
     d = taxi.make(size, k, slip=slip)
     hs = solve_hierarchy(d.graph)
     flat = value_iteration(d.mdp, tol=1e-11)
-    live = ~d.mdp.terminal & d.graph.reachable
+    live = ~d.mdp.terminal
     np.testing.assert_allclose(hs.values[live], flat.values[live], atol=1e-6)
     starts = np.flatnonzero(d.mdp.initial > 0)[::37]
     np.testing.assert_allclose(executed_values(d.graph, hs.policy, starts), hs.values[starts], atol=1e-8)
 
 
-def test_taxi_unreachable_states_are_where_abstraction_is_inexact():
+def test_taxi_states_outside_the_checked_scope_are_solved_on_full_states():
     # gymnasium's Taxi keeps non-terminal states with the passenger already at its destination and the
     # taxi elsewhere; no episode reaches them, and there the MDP's terminal set depends on the destination
-    # that Nav and Get drop: the abstract values differ from the flat ones only there.
+    # that Nav and Get drop, so the abstraction is unsafe there. The solver solves them again on full
+    # states: their values are the flat optimum, and the executed policy collects them.
     d = taxi.make(5, 4)
     flat = value_iteration(d.mdp, tol=1e-11)
     hs = solve_hierarchy(d.graph)
-    off = np.abs(hs.values - flat.values) > 1e-6
     cols = d.mdp.space.decode()
-    assert off.any() and not (off & d.graph.reachable).any()
-    assert (cols[off, 2] == cols[off, 3]).all()  # passenger at its destination
+    expect = ~d.mdp.terminal & ~d.graph.reachable
+    np.testing.assert_array_equal(hs.outside, expect)
+    # the full-state pass runs on first use of an outside state's value, not for reachable ones
+    start = np.flatnonzero(d.mdp.initial > 0)
+    np.testing.assert_allclose(hs.values_at(start), flat.values[start], atol=1e-6)
+    assert "outside" not in hs.timings
+    assert expect.sum() == 96 and (cols[expect, 2] == cols[expect, 3]).all()  # passenger at destination
+    s = d.mdp.space.make(0, 1, "R", "R")  # one step east of R: the ride ends on arrival, -1
+    assert hs.value(s) == pytest.approx(-1.0, abs=1e-9) == flat.values[s.index]
+    out = np.flatnonzero(expect)
+    np.testing.assert_allclose(hs.values[out], flat.values[out], atol=1e-8)
+    np.testing.assert_allclose(executed_values(d.graph, hs.policy, out), hs.values[out], atol=1e-8)
+    # the abstract solutions alone would be wrong there (what the full-state pass repairs)
+    root = hs.solution("Root")
+    abstract = root.values[root.index(out)]
+    assert np.abs(abstract - flat.values[out]).max() > 1.0
+    assert set(hs.fallback) == set(hs.solutions) and hs.timings["outside"] > 0.0 and hs.converged
+    eager = solve_hierarchy(d.graph, outside="solve")
+    assert "outside" in eager.timings
+    np.testing.assert_allclose(eager.values, hs.values, atol=1e-12)
+    with pytest.raises(ModelError, match="outside must be 'lazy' or 'solve'"):
+        solve_hierarchy(d.graph, outside="never")
+    assert hs.policy.act(("Root", "Get"), s) == "Nav(R)"
+    assert hs.policy.choices(("Root", "Get", "Nav(R)"), np.asarray([s.index]))[0] == 3  # west
+    # without abstraction nothing is outside
+    full = solve_hierarchy(d.graph, abstraction=False)
+    assert not full.outside.any() and not full.fallback
 
 
 def test_gymnasium_taxi_model():
@@ -137,7 +162,7 @@ def test_gymnasium_taxi_model():
     g = build_taxi(mdp, GYM_LOC)
     hs = solve_hierarchy(g)
     flat = value_iteration(mdp, tol=1e-11)
-    live = ~mdp.terminal & g.reachable
+    live = ~mdp.terminal
     np.testing.assert_allclose(hs.values[live], flat.values[live], atol=1e-6)
 
 
@@ -212,7 +237,7 @@ def test_policy_act_and_choices():
 def test_progress_and_bad_arguments():
     d = taxi.make(5, 4)
     hs = solve_hierarchy(d.graph, progress=True)
-    assert set(hs.timings) == {"check", "build", "solve", "total"}
+    assert set(hs.timings) == {"check", "build", "solve", "total"}  # nothing outside asked for yet
     with pytest.raises(TypeError, match="graph must be a TaskGraph"):
         solve_hierarchy(d.mdp)
     with pytest.raises(TaskGraphError, match="rewards: unknown subtask or call path"):
@@ -333,7 +358,7 @@ def test_three_level_graph_equals_flat(slip, abstraction):
     assert g.check_abstractions() == []
     hs = solve_hierarchy(g, abstraction=abstraction)
     flat = optimal_values(mdp)
-    live = ~mdp.terminal & (g.reachable if abstraction else True)
+    live = ~mdp.terminal  # every non-terminal state, with abstraction too
     np.testing.assert_allclose(hs.values[live], flat[live], atol=1e-6)
     assert max(len(p) for p in hs.solutions) == 3  # Root / Collect / Go
     starts = np.flatnonzero(mdp.initial > 0)[::7]

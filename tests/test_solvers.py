@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+import weakref
 
 import numpy as np
 import pytest
@@ -153,6 +154,20 @@ def test_span_bound_needs_few_sweeps_on_random_model():
     assert res.iterations < plain_sup_norm_sweeps / 5
     exact = policy_iteration(model).values
     assert np.abs(res.values - exact).max() <= 1e-6
+
+
+def test_prepared_cache_does_not_keep_models_alive():
+    import gc
+
+    from hmdp.solvers import _common
+
+    model = _random_mdp(30, seed=9)
+    value_iteration(model)
+    key = weakref.ref(model.to_smdp())
+    assert key() in _common._CACHE
+    del model
+    gc.collect()
+    assert key() is None
 
 
 def test_results_are_frozen():

@@ -23,8 +23,10 @@ one, state for state) when, on the subtask's active states:
 The conditions are checked on the states reachable from ``mdp.initial`` (gymnasium's
 Taxi has states that no episode reaches, e.g. the passenger at its destination with the
 taxi elsewhere, where the MDP's terminal set depends on the dropped destination; the
-abstraction is exact on every reachable state). ``solve_hierarchy(abstraction=False)``
-works on full states and is exact everywhere.
+abstraction is exact on every reachable state). ``solve_hierarchy`` solves the states
+outside that scope again on full states (an :class:`Analyzer` without abstraction,
+restricted to their forward closure, ``region``), so its values are exact everywhere;
+``solve_hierarchy(abstraction=False)`` works on full states throughout.
 
 Calling contexts
 ----------------
@@ -116,13 +118,22 @@ def _digest(mask: np.ndarray) -> str:
 class Analyzer:
     """Calling contexts, fibers and safety conditions of a graph (shared by the check and the solver)."""
 
-    def __init__(self, graph: TaskGraph, *, abstraction: bool = True) -> None:
+    def __init__(
+        self, graph: TaskGraph, *, abstraction: bool = True, region: np.ndarray | None = None
+    ) -> None:
         self.graph = graph
         self.mdp = graph.mdp
         self.space = graph.mdp.space
         self.abstraction = abstraction
         S = self.mdp.n_states
+        if region is not None and abstraction:
+            raise ValueError("internal: a region restricts full-state solves only")  # pragma: no cover
+        #: bool (S,) or None: without abstraction, solve only the states of this set (closed under
+        #: every action: the solver's full-state pass over the states outside the checked scope)
+        self.region = region
         self.scope: np.ndarray = graph.reachable if abstraction else np.ones(S, dtype=bool)
+        if region is not None:
+            self.scope = region
         self._phi: dict[tuple[str, ...], np.ndarray] = {}
         self._canon: dict[tuple[str, ...], np.ndarray] = {}
         self._codes: np.ndarray | None = None
@@ -233,7 +244,7 @@ class Analyzer:
         node.projection = proj
         active = ~node.terminal
         if proj.is_identity:
-            states = np.flatnonzero(active).astype(np.int64)
+            states = np.flatnonzero(active if self.region is None else active & self.region).astype(np.int64)
             lookup = np.full(self.mdp.n_states, -1, dtype=np.int64)
             lookup[states] = np.arange(states.size)
             node.states, node.reps, node.lookup = states, states, lookup

@@ -75,7 +75,6 @@ PARALLEL_MIN_STATES = 20_000
 class Prepared:
     """An SMDP's arrays in kernel dtypes, validated, with row statistics."""
 
-    smdp: SMDP
     indptr: np.ndarray  # [S*A + 1] int64
     indices: np.ndarray  # [nnz] int32
     weights: np.ndarray  # [nnz] float64
@@ -155,6 +154,8 @@ class Prepared:
         return sp.csr_matrix((self.weights, self.indices, self.indptr), shape=(S * A, S))
 
 
+#: validated kernel arrays per SMDP object (weak keys: an entry goes with its model; Prepared
+#: must not refer back to the SMDP object itself, or the entry would never be freed)
 _CACHE: weakref.WeakKeyDictionary[Any, Prepared] = weakref.WeakKeyDictionary()
 
 
@@ -230,7 +231,6 @@ def _prepare(smdp: SMDP) -> Prepared:
     else:
         rho_lo = rho_hi = 0.0
     return Prepared(
-        smdp=smdp,
         indptr=indptr,
         indices=indices,
         weights=weights,

@@ -52,10 +52,19 @@ through threaded BLAS, which is slow on a busy machine). Subtasks of the same he
 the graph (the 16 Nav bindings of a 50 x 50 Taxi) are solved together as one
 block-diagonal SMDP, on one numba thread below 200,000 states.
 
-Exactness: with abstraction, values are exact on the states reachable from
-``mdp.initial`` (where the abstraction conditions are checked); without, everywhere. The
-returned ``values`` are the exact values of the returned (greedy) policy, within the
-value-iteration tolerance of the recursively optimal ones.
+Exactness: every value is exact, with or without abstraction. With abstraction, the
+conditions are checked on the states reachable from ``mdp.initial``; the active states
+outside that scope (gymnasium's Taxi keeps 96 of them: the passenger at its destination,
+the taxi elsewhere, where the abstraction is unsafe) are solved again on full states, on
+their forward closure, by the same solver without abstraction (on first use of their
+values or policy, or at once with ``outside="solve"``; :class:`HierarchySolution`), and
+:class:`SolvedPolicy` uses those full-state solutions there. The returned ``values`` are
+the exact values of the returned (greedy) policy, within the value-iteration tolerance of
+the recursively optimal ones.
+
+The safety check and the abstract state sets (fibers, representatives) are properties of
+the model and the graph: they are computed on a graph's first solve (``timings["check"]``)
+and reused by later solves of the same graph (CHIRL's re-solves with learned rewards).
 
 References
 ----------
@@ -69,6 +78,7 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
 from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -90,8 +100,9 @@ from hmdp._smdp import SMDP
 from hmdp._space import State
 from hmdp.abstraction._check import Analyzer, Node, describe_violations
 from hmdp.abstraction._projection import Projection
+from hmdp.solvers import _hkernels as _hk
 from hmdp.solvers._flat import value_iteration
-from hmdp.taskgraph._graph import TaskGraph, _ranges
+from hmdp.taskgraph._graph import TaskGraph
 
 __all__ = ["HierarchySolution", "SolvedPolicy", "SubtaskSolution", "solve_hierarchy"]
 
@@ -99,6 +110,11 @@ logger = logging.getLogger("hmdp.solvers")
 
 #: subtask SMDPs with fewer states are swept on one thread
 _PARALLEL_STATES = 200_000
+#: subtask SMDPs are solved by Gauss-Seidel sweeps, visiting states by distance to the exits: a
+#: navigation subtask (a shortest path to its exit) converges in a few sweeps instead of its diameter
+_VI_METHOD = "gauss-seidel"
+#: sibling subtask SMDPs with more states than this in all are solved one by one, not combined
+_COMBINE_STATES = 50_000
 #: kernel entries below this are dropped (weights are at most 1)
 _KERNEL_EPS = 1e-15
 
@@ -162,32 +178,46 @@ class SolvedPolicy(HierarchicalPolicy):
     """The recursively optimal hierarchical policy of a :class:`HierarchySolution`.
 
     ``act(stack, state)`` uses the solution of the exact call path when it has one
-    (contexts where a caller can interrupt), else the caller's first solution.
+    (contexts where a caller can interrupt), else the caller's first solution. At states
+    outside the abstraction's checked scope (:attr:`HierarchySolution.outside`) it uses the
+    full-state solutions (:attr:`HierarchySolution.fallback`) instead.
     """
 
     deterministic = True
 
-    def __init__(self, graph: TaskGraph, solutions: Mapping[tuple[str, ...], SubtaskSolution]) -> None:
+    def __init__(
+        self,
+        graph: TaskGraph,
+        solutions: Mapping[tuple[str, ...], SubtaskSolution],
+        outside: _OutsidePass | None = None,
+    ) -> None:
         super().__init__(graph)
         self._by_path = dict(solutions)
         self._by_name: dict[str, SubtaskSolution] = {}
         for path, sol in self._by_path.items():
             self._by_name.setdefault(path[-1], sol)
+        # the full-state pass over the states outside the abstraction's checked scope (None: no such state)
+        self._outside = outside
 
-    def _solution(self, stack: Sequence[str]) -> SubtaskSolution:
+    def _solution(self, stack: Sequence[str], outside: bool = False) -> SubtaskSolution:
         st = tuple(stack)
-        hit = self._by_path.get(st)
+        if outside and self._outside is not None:
+            fb = self._outside.solutions()
+            by_path, by_name = fb, {path[-1]: sol for path, sol in reversed(list(fb.items()))}
+        else:
+            by_path, by_name = self._by_path, self._by_name
+        hit = by_path.get(st)
         if hit is None:
             self._check_stack(st)
-            hit = self._by_name.get(st[-1])
+            hit = by_name.get(st[-1])
             if hit is None:
                 raise ExecutionError(f"no solution for subtask {st[-1]!r}")
         return hit
 
     def act(self, stack: Sequence[str], state: State | Sequence[Hashable] | int) -> str:
         """Return the child ``stack[-1]`` calls at ``state``; raise ExecutionError where it is terminal."""
-        sol = self._solution(stack)
         s = self._state_index(state)
+        sol = self._solution(stack, self._outside is not None and bool(self._outside.mask[s]))
         row = int(sol.index(s)[0])
         if row < 0:
             raise ExecutionError(
@@ -198,32 +228,85 @@ class SolvedPolicy(HierarchicalPolicy):
 
     def choices(self, stack: Sequence[str], states: np.ndarray) -> np.ndarray:
         """Chosen child columns for many full states (vectorized); -1 where the caller is terminal."""
+        idx = np.asarray(states, dtype=np.int64)
         sol = self._solution(stack)
-        rows = sol.index(np.asarray(states, dtype=np.int64))
-        return np.where(rows >= 0, sol.policy[np.maximum(rows, 0)], -1)
+        rows = sol.index(idx)
+        out = np.where(rows >= 0, sol.policy[np.maximum(rows, 0)], -1)
+        if self._outside is not None:
+            far = self._outside.mask[idx]
+            if far.any():
+                fb = self._solution(stack, True)
+                r2 = fb.index(idx[far])
+                out[far] = np.where(r2 >= 0, fb.policy[np.maximum(r2, 0)], -1)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
 class HierarchySolution:
-    """Result of :func:`solve_hierarchy`."""
+    """Result of :func:`solve_hierarchy`.
+
+    With abstraction, the active states that are not reachable from ``mdp.initial``
+    (:attr:`outside`) lie outside the scope where the abstraction conditions were checked,
+    and the abstraction may be unsafe there (gymnasium's Taxi: the passenger already at its
+    destination, the taxi elsewhere). Their values come from a second, full-state solve of
+    the hierarchy over the forward closure of those states, exact like
+    ``abstraction=False``; unless ``solve_hierarchy(outside="solve")`` ran it at once, it runs
+    on first use: reading :attr:`values`, :meth:`value` or :meth:`values_at` at such a state,
+    or asking :attr:`policy` there (``timings["outside"]`` then holds its seconds).
+    """
 
     graph: TaskGraph
-    values: np.ndarray  # [S] float64 root value of every flat state (0 where the root has ended)
+    _scope_values: np.ndarray  # [S] float64 root values; outside states filled by the full-state pass
     policy: SolvedPolicy  # the hierarchical policy (act(stack, state))
     solutions: Mapping[tuple[str, ...], SubtaskSolution]  # call path -> solution (shared where equal)
     stored_values: Mapping[str, int]  # subtask name -> stored C values (all its solutions)
     abstraction: bool
-    converged: bool  # every subtask's value iteration met its tolerance
-    timings: Mapping[str, float] = field(default_factory=dict)  # seconds: check, build, solve, total
+    _converged: bool  # every subtask's value iteration met its tolerance (abstract solve)
+    timings: Mapping[str, float] = field(default_factory=dict)  # seconds: check, build, solve, outside, total
+    _outside: _OutsidePass | None = None  # the full-state pass (None when no state is outside)
+
+    @property
+    def values(self) -> np.ndarray:
+        """Root value of every flat state, float64 (S,) (0 where the root has ended); exact everywhere."""
+        if self._outside is not None:
+            self._outside.run()
+        return self._scope_values
+
+    @property
+    def outside(self) -> np.ndarray:
+        """Bool (S,): active states outside the abstraction's checked scope (solved on full states)."""
+        if self._outside is None:
+            return np.zeros(self.graph.mdp.n_states, dtype=bool)
+        return self._outside.mask
+
+    @property
+    def fallback(self) -> Mapping[tuple[str, ...], SubtaskSolution]:
+        """Call path -> full-state solution used at the :attr:`outside` states (runs the pass)."""
+        return {} if self._outside is None else self._outside.solutions()
+
+    @property
+    def converged(self) -> bool:
+        """True when every subtask's value iteration met its tolerance (the full-state pass's once run)."""
+        if self._outside is not None and self._outside.done:
+            return self._converged and self._outside.converged
+        return self._converged
 
     @property
     def n_stored(self) -> int:
         """Total number of stored values (the MAXQ decomposition's table size)."""
         return int(sum(self.stored_values.values()))
 
+    def values_at(self, states: np.ndarray | Sequence[int]) -> np.ndarray:
+        """Root values at state indices, float64 (n,); runs the full-state pass only if one is outside."""
+        idx = np.asarray(states, dtype=np.int64)
+        if self._outside is not None and self._outside.mask[idx].any():
+            self._outside.run()
+        return self._scope_values[idx]
+
     def value(self, state: State | Sequence[Hashable] | int) -> float:
         """Root value of a full state (State, tuple of values or index)."""
-        return float(self.values[self.graph.mdp.state_index(state)])
+        s = self.graph.mdp.state_index(state)
+        return float(self.values_at(np.asarray([s]))[0])
 
     def solution(self, key: str | Sequence[str]) -> SubtaskSolution:
         """Return the solution for a call path (tuple, root first) or a subtask name (its first path)."""
@@ -249,6 +332,7 @@ def solve_hierarchy(
     tol: float = 1e-9,
     max_iter: int = 100_000,
     progress: bool = False,
+    outside: str = "lazy",
 ) -> HierarchySolution:
     """Recursively optimal MAXQ solution of a task graph, children first.
 
@@ -276,6 +360,12 @@ def solve_hierarchy(
         Value-iteration sweep limit per subtask.
     progress : bool
         Show a tqdm bar over the subtasks.
+    outside : {"lazy", "solve"}
+        With ``abstraction``, when to solve the active states that are not reachable from
+        ``mdp.initial`` (outside the scope where the abstraction is checked, so possibly
+        unsafe there) on full states: on first use of their values or policy (``"lazy"``)
+        or now (``"solve"``). Either way every value is exact (see
+        :class:`HierarchySolution`).
 
     Returns
     -------
@@ -290,13 +380,12 @@ def solve_hierarchy(
     """
     if not isinstance(graph, TaskGraph):
         raise ModelTypeError(f"graph must be a TaskGraph; got {type(graph).__name__}")
+    if outside not in ("lazy", "solve"):
+        raise ModelError(f"outside must be 'lazy' or 'solve'; got {outside!r}")
     t0 = time.perf_counter()
-    an = Analyzer(graph, abstraction=bool(abstraction))
     checked = bool(abstraction) and bool(check)
+    an, violations = _analysis(graph, bool(abstraction), checked)
     if checked:
-        violations = []
-        for key in an.order:
-            violations.extend(an.violations(an.nodes[key]))
         if violations:
             raise AbstractionError(
                 f"{len(violations)} unsafe abstraction condition(s) (solve with check=False to solve anyway, "
@@ -305,6 +394,192 @@ def solve_hierarchy(
     t1 = time.perf_counter()
     overrides = _check_overrides(graph, an, rewards, "rewards")
     t_overrides = _check_overrides(graph, an, terminal_rewards, "terminal_rewards")
+    n_jobs = _count_jobs(an, overrides, t_overrides)
+    S = graph.mdp.n_states
+    # states outside the checked scope (not reachable from mdp.initial) where the root is active: the
+    # abstraction may be unsafe there; a full-state pass solves them (now or on first use)
+    outside_mask = ~an.scope & ~graph.root.terminal if abstraction else np.zeros(S, dtype=bool)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_jobs, desc="solve_hierarchy", unit="subtask")
+    solutions, timing = _solve_all(graph, an, overrides, t_overrides, checked, tol, max_iter, bar)
+    if bar is not None:
+        bar.close()
+    root_sol = solutions[(graph.root.name,)]
+    rows = root_sol.index(np.arange(S, dtype=np.int64))
+    values = np.where(rows >= 0, root_sol.values[np.maximum(rows, 0)], 0.0)
+    final = {id(sol): sol for sol in solutions.values()}
+    stored: dict[str, int] = {}
+    for sol in final.values():
+        stored[sol.name] = stored.get(sol.name, 0) + sol.stored_values
+    stored = {t.name: stored[t.name] for t in graph.subtasks if t.name in stored}
+    t2 = time.perf_counter()
+    timings = {"check": t1 - t0, "build": timing["build"], "solve": timing["solve"], "total": t2 - t0}
+    logger.info(
+        "solve_hierarchy: %d subtask solutions, %d stored values, check %.3fs, build %.3fs, solve %.3fs",
+        len(final),
+        sum(stored.values()),
+        timings["check"],
+        timings["build"],
+        timings["solve"],
+    )
+    lazy = None
+    if outside_mask.any():
+        lazy = _OutsidePass(
+            graph,
+            outside_mask,
+            values,
+            timings,
+            _to_full(an, overrides),
+            _to_full(an, t_overrides),
+            tol,
+            max_iter,
+        )
+        if outside == "solve":
+            lazy.run()
+    return HierarchySolution(
+        graph=graph,
+        _scope_values=values,
+        policy=SolvedPolicy(graph, solutions, lazy),
+        solutions=solutions,
+        stored_values=stored,
+        abstraction=bool(abstraction),
+        _converged=all(s.converged for s in final.values()),
+        timings=timings,
+        _outside=lazy,
+    )
+
+
+class _OutsidePass:
+    """The full-state solve of the states outside the abstraction's checked scope (run once, on demand).
+
+    It solves the hierarchy without abstraction on the forward closure of those states
+    (closed under every action, so the restricted full-state solve is exact there) and
+    writes the root values of the outside states into the solution's value array.
+    """
+
+    def __init__(
+        self,
+        graph: TaskGraph,
+        mask: np.ndarray,
+        values: np.ndarray,
+        timings: dict[str, float],
+        overrides: dict[Any, np.ndarray],
+        t_overrides: dict[Any, np.ndarray],
+        tol: float,
+        max_iter: int,
+    ) -> None:
+        self.graph, self.mask, self.values, self.timings = graph, mask, values, timings
+        self.overrides, self.t_overrides, self.tol, self.max_iter = overrides, t_overrides, tol, max_iter
+        self.done = False
+        self.converged = True
+        self._solutions: dict[tuple[str, ...], SubtaskSolution] = {}
+
+    def run(self) -> None:
+        """Solve the outside states on full states (once) and fill their values."""
+        if self.done:
+            return
+        t0 = time.perf_counter()
+        graph = self.graph
+        region = _closure(graph, self.mask)
+        an = Analyzer(graph, abstraction=False, region=region)
+        sols, _ = _solve_all(
+            graph, an, self.overrides, self.t_overrides, False, self.tol, self.max_iter, None
+        )
+        root = sols[(graph.root.name,)]
+        out_idx = np.flatnonzero(self.mask)
+        rows = root.index(out_idx)
+        if (rows < 0).any():  # pragma: no cover - every outside state is active in the region's root
+            raise HMDPError(
+                f"internal: state {int(out_idx[rows < 0][0])} is missing from the full-state pass"
+            )
+        self.values[out_idx] = root.values[rows]
+        self._solutions = sols
+        self.converged = all(s.converged for s in sols.values())
+        self.timings["outside"] = time.perf_counter() - t0
+        self.done = True
+        logger.info(
+            "solve_hierarchy: %d states outside the checked scope solved on full states "
+            "(closure %d) in %.3fs",
+            out_idx.size,
+            int(region.sum()),
+            self.timings["outside"],
+        )
+
+    def solutions(self) -> dict[tuple[str, ...], SubtaskSolution]:
+        """Call path -> full-state solution (runs the pass)."""
+        self.run()
+        return self._solutions
+
+
+#: per graph, (abstraction, checked) -> (Analyzer with its fibers, violations): the safety check and the
+#: abstract state sets are properties of the model and the graph, computed once and reused by every solve
+_ANALYSES: weakref.WeakKeyDictionary[TaskGraph, dict[tuple[bool, bool], tuple[Analyzer, list[Any]]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _analysis(graph: TaskGraph, abstraction: bool, checked: bool) -> tuple[Analyzer, list[Any]]:
+    """Return the graph's (cached) Analyzer and, when ``checked``, its abstraction violations."""
+    per_graph = _ANALYSES.setdefault(graph, {})
+    hit = per_graph.get((abstraction, checked))
+    if hit is None:
+        an = Analyzer(graph, abstraction=abstraction)
+        violations: list[Any] = []
+        if checked:
+            for key in an.order:
+                violations.extend(an.violations(an.nodes[key]))
+        for node in an.nodes.values():
+            an.fibers(node, full_check=checked)
+        hit = (an, violations)
+        if not violations:  # an unsafe graph raises; nothing worth keeping
+            per_graph[(abstraction, checked)] = hit
+    return hit
+
+
+def _count_jobs(
+    an: Analyzer, overrides: Mapping[Any, np.ndarray], t_overrides: Mapping[Any, np.ndarray]
+) -> int:
+    """Count the distinct subtask solves (for the progress bar)."""
+    keys = set()
+    for path, key in an.path_key.items():
+        keys.add((key, id(_override(dict(overrides), path)), id(_override(dict(t_overrides), path))))
+    return len(keys)
+
+
+def _closure(graph: TaskGraph, start: np.ndarray) -> np.ndarray:
+    """Bool (S,): the states reachable from ``start`` (bool (S,)) under any actions, ``start`` included."""
+    from hmdp.abstraction._kernels import reachable
+
+    T = graph.mdp.transitions
+    out = np.zeros(graph.mdp.n_states, dtype=np.bool_)
+    reachable(T.indptr, T.indices, graph.mdp.n_actions, np.flatnonzero(start).astype(np.int64), out)
+    return out
+
+
+def _to_full(an: Analyzer, table: Mapping[Any, np.ndarray]) -> dict[Any, np.ndarray]:
+    """Map overrides over abstract spaces to the same overrides over full states (shape (S,))."""
+    out: dict[Any, np.ndarray] = {}
+    for key, r in table.items():
+        name = key if isinstance(key, str) else key[-1]
+        proj = an.projection(an.graph.subtask(name))
+        out[key] = r if proj.is_identity else r[an.phi(proj)]
+    return out
+
+
+def _solve_all(
+    graph: TaskGraph,
+    an: Analyzer,
+    overrides: Mapping[Any, np.ndarray],
+    t_overrides: Mapping[Any, np.ndarray],
+    checked: bool,
+    tol: float,
+    max_iter: int,
+    bar: Any,
+) -> tuple[dict[tuple[str, ...], SubtaskSolution], dict[str, float]]:
+    """Solve every calling context of ``an``, children first; return (path -> solution, timings)."""
     # plan: one job per distinct (context, overrides, children's jobs); paths share jobs
     jobs: dict[tuple[Any, ...], _Job] = {}
     path_job: dict[tuple[str, ...], tuple[Any, ...]] = {}
@@ -317,8 +592,8 @@ def solve_hierarchy(
         for g in node.task.subtask_children:
             kids[g], h = plan((*path, g))
             height = max(height, h + 1)
-        r = _override(overrides, path)
-        rt = _override(t_overrides, path)
+        r = _override(dict(overrides), path)
+        rt = _override(dict(t_overrides), path)
         mkey = (key, id(r), id(rt), tuple(kids[g] for g in node.task.subtask_children))
         job = jobs.get(mkey)
         if job is None:
@@ -329,11 +604,6 @@ def solve_hierarchy(
         return mkey, height
 
     plan((graph.root.name,))
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(jobs), desc="solve_hierarchy", unit="subtask")
     timing = {"build": 0.0, "solve": 0.0}
     solved: dict[tuple[Any, ...], SubtaskSolution] = {}
     for height in range(max(j.height for j in jobs.values()) + 1):
@@ -354,38 +624,7 @@ def solve_hierarchy(
         te = time.perf_counter()
         timing["build"] += ts - tb
         timing["solve"] += te - ts
-    if bar is not None:
-        bar.close()
-    solutions = {path: solved[m] for path, m in path_job.items()}
-    final = {id(sol): sol for sol in solutions.values()}
-    root_sol = solutions[(graph.root.name,)]
-    S = graph.mdp.n_states
-    rows = root_sol.index(np.arange(S, dtype=np.int64))
-    values = np.where(rows >= 0, root_sol.values[np.maximum(rows, 0)], 0.0)
-    stored: dict[str, int] = {}
-    for sol in final.values():
-        stored[sol.name] = stored.get(sol.name, 0) + sol.stored_values
-    stored = {t.name: stored[t.name] for t in graph.subtasks if t.name in stored}
-    t2 = time.perf_counter()
-    timings = {"check": t1 - t0, "build": timing["build"], "solve": timing["solve"], "total": t2 - t0}
-    logger.info(
-        "solve_hierarchy: %d subtask solutions, %d stored values, check %.3fs, build %.3fs, solve %.3fs",
-        len(final),
-        sum(stored.values()),
-        timings["check"],
-        timings["build"],
-        timings["solve"],
-    )
-    return HierarchySolution(
-        graph=graph,
-        values=values,
-        policy=SolvedPolicy(graph, solutions),
-        solutions=solutions,
-        stored_values=stored,
-        abstraction=bool(abstraction),
-        converged=all(s.converged for s in final.values()),
-        timings=timings,
-    )
+    return {path: solved[m] for path, m in path_job.items()}, timing
 
 
 def _check_overrides(
@@ -458,48 +697,47 @@ def _build_node(
     parts_j: list[np.ndarray] = []
     parts_s: list[np.ndarray] = []
     parts_w: list[np.ndarray] = []
-    local = np.arange(n, dtype=np.int64)
-    # per-representative quantities shared by sibling children (16 Nav bindings under Get)
-    rep_phi: dict[tuple[str, ...], np.ndarray] = {}
-    rep_shift: dict[tuple[str, ...], np.ndarray] = {}
+    reps_c = np.ascontiguousarray(reps, dtype=np.int64)
     for j, k in enumerate(task.children):
         if graph.is_primitive(k):
             a = graph.primitive_index(k)
             av = mdp.available[reps, a]
             avail[:, j] = av
             R[:, j] = mdp.rewards[reps, a] if reward is None else reward[states]
-            rows = reps * A + a
-            starts = T.indptr[rows]
-            lens = T.indptr[rows + 1] - starts
-            pos = _ranges(starts, lens)
-            parts_x.append(np.repeat(local, lens))
-            parts_s.append(T.indices[pos].astype(np.int64))
-            parts_w.append(T.data[pos] * mdp.gamma)
+            src, succ, w = _hk.primitive_entries(
+                T.indptr, T.indices, T.data, A, int(a), float(mdp.gamma), reps_c
+            )
         else:
             sol = kids[k]
             child = graph.subtask(k)
-            xs = np.flatnonzero(~child.terminal[reps])
-            kp = sol.projection.kept
-            if kp not in rep_phi:
-                rep_phi[kp] = reps if sol.projection.is_identity else an.phi(sol.projection)[reps]
-            gi = sol.lookup[rep_phi[kp][xs]]
-            if (gi < 0).any():  # pragma: no cover - a callable child is active for its solution
-                s = int(reps[xs][np.flatnonzero(gi < 0)[0]])
-                raise HMDPError(f"internal: child {k!r} of {task.name!r} has no row for state {s}")
-            avail[xs, j] = True
-            R[xs, j] = sol.values[gi]
             K = sol.exit_kernel
             if K is None:  # pragma: no cover - only the root has no kernel
                 raise HMDPError(f"internal: child {k!r} has no exit kernel")
-            starts = K.indptr[gi]
-            lens = K.indptr[gi + 1] - starts
-            pos = _ranges(starts, lens)
-            src = np.repeat(xs, lens)
-            parts_x.append(src)
-            if sol.invariant not in rep_shift:
-                rep_shift[sol.invariant] = _shift(an, sol.invariant, reps)
-            parts_s.append(sol.exit_keys[K.indices[pos]] + rep_shift[sol.invariant][src])
-            parts_w.append(K.data[pos])
+            space = an.space
+            inv_pos = [space.position(v) for v in sol.invariant]
+            src, succ, w, bad = _hk.macro_entries(
+                reps_c,
+                an.phi(sol.projection),
+                child.terminal,
+                sol.lookup,
+                sol.values,
+                K.indptr.astype(np.int64, copy=False),
+                K.indices,
+                K.data,
+                sol.exit_keys,
+                np.asarray([space.radix[p] for p in inv_pos], dtype=np.int64),
+                np.asarray([space.shape[p] for p in inv_pos], dtype=np.int64),
+                j,
+                R,
+                avail,
+            )
+            if bad >= 0:  # pragma: no cover - a callable child is active for its solution
+                raise HMDPError(
+                    f"internal: child {k!r} of {task.name!r} has no row for state {int(reps[bad])}"
+                )
+        parts_x.append(src)
+        parts_s.append(succ)
+        parts_w.append(w)
         parts_j.append(np.full(parts_x[-1].size, j, dtype=np.int64))
     ex = np.concatenate(parts_x)
     ej = np.concatenate(parts_j)
@@ -523,21 +761,17 @@ def _build_node(
     else:
         tv = np.where(task.terminal[exit_full], task.pseudo_rewards[exit_full], 0.0)
     N = n + ne
-    # CSR by a stable sort of the row ids: the parts are increasing runs (one per child), which timsort
-    # merges in O(nnz log C); no (row, column) pair repeats, so nothing needs summing
-    row_id = ex * C + ej
-    order = np.argsort(row_id, kind="stable")
-    indptr = np.zeros(N * C + 1, dtype=np.int64)
-    np.cumsum(np.bincount(row_id, minlength=N * C), out=indptr[1:])
-    W = sp.csr_matrix((ew[order], target[order].astype(np.int32), indptr), shape=(N * C, N))
+    # CSR by a counting sort of the row ids (entries keep their order within a row; no (row, column)
+    # pair repeats, so nothing needs summing)
+    indptr, indices, weights = _hk.rows_to_csr(ex * C + ej, target, ew, N * C)
     term = np.zeros(N, dtype=bool)
     term[n:] = True
     tvals = np.zeros(N)
     tvals[n:] = tv
     smdp = SMDP(
-        indptr=np.ascontiguousarray(W.indptr, dtype=np.int64),
-        indices=np.ascontiguousarray(W.indices, dtype=np.int32),
-        weights=np.ascontiguousarray(W.data, dtype=np.float64),
+        indptr=indptr,
+        indices=indices,
+        weights=weights,
         rewards=np.ascontiguousarray(np.vstack([R, np.zeros((ne, C))])),
         terminal=term,
         terminal_values=tvals,
@@ -647,7 +881,20 @@ def _combine(smdps: Sequence[SMDP]) -> tuple[SMDP, np.ndarray, int]:
 def _optimal_batch(
     smdps: Sequence[SMDP], tol: float, max_iter: int
 ) -> tuple[list[np.ndarray], list[int], list[bool]]:
-    """Greedy-optimal policies of independent SMDPs, solved together as one block-diagonal SMDP."""
+    """Greedy-optimal policies of independent SMDPs, solved together as one block-diagonal SMDP.
+
+    Small SMDPs (the Nav bindings) share one solve; large ones are solved one by one,
+    where copying them into one block-diagonal SMDP would cost more than it saves.
+    """
+    if len(smdps) > 1 and sum(m.n_states for m in smdps) > _COMBINE_STATES:
+        pols, its, convs = [], [], []
+        for m in smdps:
+            pol, it, conv = _optimal(m, tol, max_iter)
+            n = int((~m.terminal).sum())
+            pols.append(pol[:n].astype(np.int64))
+            its.append(it)
+            convs.append(conv)
+        return pols, its, convs
     smdp, offs, _ = _combine(smdps)
     policy, it, conv = _optimal(smdp, tol, max_iter)
     out = []
@@ -692,7 +939,7 @@ def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bo
     n_active = int(active.sum())
     use_split = n_active > 256 and Z.size < 0.5 * n_active and (wself < 1.0 - 1e-12).all()
     if not use_split:
-        res = value_iteration(smdp, tol=tol, max_iter=max_iter, n_threads=_threads(N))
+        res = value_iteration(smdp, tol=tol, max_iter=max_iter, method=_VI_METHOD, n_threads=_threads(N))
         return np.where(active, res.policy, 0).astype(np.int64), res.iterations, res.converged
     keep = np.zeros(N, dtype=bool)
     keep[Z] = True
@@ -719,7 +966,9 @@ def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bo
         terminal_values=smdp.terminal_values[ids],
         available=smdp.available[ids],
     )
-    res = value_iteration(sub_smdp, tol=tol, max_iter=max_iter, n_threads=_threads(ids.size))
+    res = value_iteration(
+        sub_smdp, tol=tol, max_iter=max_iter, method=_VI_METHOD, n_threads=_threads(ids.size)
+    )
     v = np.zeros(N)
     v[ids] = res.values
     q = ((smdp.rewards.reshape(-1) + Wns @ v) / (1.0 - wself)).reshape(N, C)
@@ -731,22 +980,16 @@ def _evaluate(
     smdp: SMDP, n: int, C: int, policy: np.ndarray, need_kernel: bool, name: str
 ) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix | None]:
     """Exact real value, objective value and exit kernel of a deterministic policy."""
-    W = smdp.weight_matrix()
     N = smdp.n_states
     ne = N - n
-    P = W[np.arange(n) * C + policy]  # [n, N]
     r = smdp.rewards[np.arange(n), policy]
     tv = smdp.terminal_values[n:]
-    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr))
-    cols = P.indices
-    is_self = cols == rows
-    pself = np.bincount(rows[is_self], weights=P.data[is_self], minlength=n)
-    inner = (cols < n) & ~is_self
-    exits = cols >= n
-    # same CSR structure, other entries zeroed: no re-sorting
-    Pin = sp.csr_matrix((np.where(inner, P.data, 0.0), np.where(inner, cols, 0), P.indptr), shape=(n, n))
-    Pex = sp.csr_matrix((np.where(exits, P.data, 0.0), np.where(exits, cols - n, 0), P.indptr), shape=(n, ne))
-    Z = _members(cols[inner], n)
+    in_ptr, in_cols, in_data, ex_ptr, ex_cols, ex_data, pself = _hk.policy_rows(
+        smdp.indptr, smdp.indices, smdp.weights, n, C, np.ascontiguousarray(policy, dtype=np.int64)
+    )
+    Pin = sp.csr_matrix((in_data, in_cols, in_ptr), shape=(n, n))
+    Pex = sp.csr_matrix((ex_data, ex_cols, ex_ptr), shape=(n, ne))
+    Z = _members(in_cols.astype(np.int64), n)
     if Z.size >= 0.5 * n:
         Z = np.arange(n, dtype=np.int64)
     outside = np.ones(n, dtype=bool)
@@ -808,6 +1051,8 @@ def _evaluate(
                 Ko = Ko + (Pin[out_idx][:, Z] @ KZ)
             stacked.append(sp.diags(1.0 / (1.0 - pself[out_idx])) @ Ko)
         perm = np.concatenate([Z, out_idx])
+        if not stacked:  # no active state (a subtask idle on the states solved)
+            return real, real + extra, sp.csr_matrix((0, ne))
         kernel = sp.csr_matrix(sp.vstack(stacked, format="csr")[np.argsort(perm)])
         kernel.eliminate_zeros()
         kernel.sort_indices()

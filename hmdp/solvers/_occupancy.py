@@ -148,8 +148,10 @@ def _finite_horizon(prep: Prepared, pi: np.ndarray, x0: np.ndarray, per_step: bo
     bad = 0
     if pi.dtype.kind in "fiu" and pi.dtype != bool:  # all H steps in one call, checking pi on the way
         probs = np.ascontiguousarray(pi, dtype=np.float64)
-        cols = HK.transpose_weights(prep.indptr, prep.indices, prep.weights, S)
-        bad = HK.pull_forward_fh(*cols, prep.terminal, prep.available, probs, x0, 1e-8, D, np.empty(S * A))
+        col_ptr, col_rows, col_weights = HK.transpose_weights(prep.indptr, prep.indices, prep.weights, S)
+        bad = HK.pull_forward_fh(
+            col_ptr, col_rows, col_weights, prep.terminal, prep.available, probs, x0, 1e-8, D, np.empty(S * A)
+        )
     if bad >= 0:  # step by step: raises check_policy's message for the first invalid step
         D[0] = x0
         for t in range(H):

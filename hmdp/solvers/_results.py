@@ -53,7 +53,7 @@ class SoftValueIterationResult:
 
     values: np.ndarray  # [S] or [H, S] float64: soft values t log sum_a exp(q / t)
     q: np.ndarray  # [S, A] or [H, S, A] float64: soft Q; -inf where unavailable
-    policy: np.ndarray  # [S, A] or [H, S, A] float64: exp((q - values) / t); rows sum to 1
+    policy: np.ndarray  # [S, A] or [H, S, A] float64: softmax of q / t over available actions; rows sum to 1
     iterations: int  # sweeps run (H for a finite horizon)
     converged: bool  # error_bound <= tol (always True for a finite horizon)
     residual: float  # ||V_k - V_{k-1}||_inf of the last sweep (0 for a finite horizon)
