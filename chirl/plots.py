@@ -21,6 +21,7 @@ import importlib
 import logging
 import math
 import os
+import sys
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -544,6 +545,12 @@ def add_plot_arguments(p: argparse.ArgumentParser) -> None:
 def run_plot(a: argparse.Namespace) -> int:
     """Run ``chirl plot`` from parsed arguments; prints the files written."""
     formats = [f.strip() for f in a.formats.split(",") if f.strip()]
-    for p in plot_results(a.dirs, a.out, metric=a.metric, formats=formats):
+    written = plot_results(a.dirs, a.out, metric=a.metric, formats=formats)
+    for p in written:
         print(p)
+    if not written:
+        print(
+            "chirl plot: no figure: the rows hold one data size per domain and one Taxi grid side",
+            file=sys.stderr,
+        )
     return 0

@@ -515,3 +515,85 @@ def test_smdp_solved_directly_equals_tabular():
     np.testing.assert_allclose(
         occupancy(raw, pol, np.ones(40)), occupancy(canon, pol, np.ones(40)), atol=1e-12
     )
+
+
+# ---- warm starts, callbacks, fused small-model paths --------------------------------------------
+@pytest.mark.parametrize("terminal", [False, True])
+def test_soft_warm_start_same_fixed_point_fewer_sweeps(terminal):
+    model = _random_mdp(60, seed=7)
+    if terminal:
+        model = model.replace(terminal=np.arange(60) % 7 == 0)
+    rng = np.random.default_rng(3)
+    r = rng.normal(size=60)
+    first = soft_value_iteration(model, rewards=r, tol=1e-10)
+    r2 = r + 1e-3 * rng.normal(size=60)
+    cold = soft_value_iteration(model, rewards=r2, tol=1e-10)
+    warm = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=first.values)
+    d = ref.dense(model)
+    V, _, PI = ref.soft_values(model, np.repeat(r2[:, None], d.A, axis=1), np.where(d.terminal, r2, 0.0), 1.0)
+    assert cold.converged and warm.converged
+    assert warm.iterations < (0.75 if terminal else 1.0) * cold.iterations
+    for res in (cold, warm):
+        np.testing.assert_allclose(res.values, V, rtol=0, atol=1e-10 * _scale(V))
+        assert res.error_bound <= 1e-10
+    np.testing.assert_allclose(warm.values, cold.values, rtol=0, atol=2e-10 * _scale(V))
+    np.testing.assert_allclose(warm.policy[~d.terminal], PI[~d.terminal], rtol=0, atol=1e-8)
+    # a bad start far away still converges to the same point (the bound holds from any start)
+    far = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=np.full(60, 1e3))
+    np.testing.assert_allclose(far.values, V, rtol=0, atol=1e-10 * _scale(V))
+    with pytest.raises(ModelError, match=r"values0\[2\] is nan"):
+        soft_value_iteration(model, values0=np.array([0, 0, np.nan] + [0] * 57))
+    with pytest.raises(ModelError, match=r"values0 must have shape \(60,\)"):
+        soft_value_iteration(model, values0=np.zeros(3))
+
+
+@SETTINGS
+@given(model=any_model, data=st.data())
+def test_callback_loop_equals_fused_kernel(model, data):
+    """The per-sweep Python loop (taken with a callback) and the fused kernel agree bit for bit."""
+    seen: list[tuple[int, float]] = []
+    r = np.random.default_rng(data.draw(st.integers(0, 2**16))).normal(size=model.n_states)
+    for run in (
+        lambda **k: value_iteration(model, tol=1e-9, **k),
+        lambda **k: soft_value_iteration(model, rewards=r, tol=1e-9, **k),
+        lambda **k: soft_value_iteration(model, tol=0, max_iter=7, **k),
+    ):
+        seen.clear()
+        a = run()
+        b = run(callback=lambda i, bnd: seen.append((i, bnd)))
+        np.testing.assert_array_equal(a.values, b.values)
+        assert (a.iterations, a.converged, a.error_bound) == (b.iterations, b.converged, b.error_bound)
+        assert [i for i, _ in seen] == list(range(1, b.iterations + 1))
+        if a.converged:
+            assert seen[-1][1] == b.error_bound
+
+
+def test_callback_reports_decreasing_bounds():
+    model = _random_mdp(40, seed=2)
+    for fn in (
+        lambda cb: value_iteration(model, tol=1e-8, callback=cb),
+        lambda cb: value_iteration(model, tol=1e-8, method="gauss-seidel", callback=cb),
+        lambda cb: policy_iteration(model, callback=cb),
+        lambda cb: policy_iteration(model, evaluation="modified", tol=1e-8, callback=cb),
+    ):
+        seen: list[tuple[int, float]] = []
+        res = fn(lambda i, b: seen.append((i, b)))
+        assert [i for i, _ in seen] == list(range(1, len(seen) + 1)) and len(seen) == res.iterations
+        bounds = [b for _, b in seen]
+        assert bounds[-1] == pytest.approx(res.error_bound, rel=1e-12, abs=1e-15)
+        assert bounds[-1] < bounds[0]
+
+
+def test_exact_solves_dense_and_sparse_paths_agree(monkeypatch):
+    from hmdp.solvers import _occupancy
+
+    model = _random_mdp(80, seed=5).replace(terminal=np.arange(80) % 9 == 0)
+    soft = soft_value_iteration(model, tol=1e-10)
+    start = np.random.default_rng(0).normal(size=80)
+    dense_mu = occupancy(model, soft.policy, start)
+    dense_v = policy_evaluation(model, soft.policy)
+    monkeypatch.setattr(_occupancy, "DENSE_MAX_STATES", 0)
+    monkeypatch.setattr(_flat, "DENSE_MAX_STATES", 0)
+    np.testing.assert_allclose(occupancy(model, soft.policy, start), dense_mu, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(policy_evaluation(model, soft.policy), dense_v, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(dense_mu, ref.occupancy(model, soft.policy, start), rtol=0, atol=1e-10)

@@ -69,6 +69,10 @@ UNDISCOUNTED = 1.0 - 1e-12
 _ROW_TOL = 1e-9
 #: below this many states, or on one thread, kernels run serially (no parallel launch)
 PARALLEL_MIN_STATES = 20_000
+#: exact policy solves (evaluation, occupancy) up to this many states use a dense LU
+#: (``numpy.linalg.solve``, ~0.1 ms at 100 states) instead of scipy's sparse SuperLU, whose
+#: fixed cost (matrix conversions, symbolic analysis) is ~1-2 ms and which fills in on random models
+DENSE_MAX_STATES = 1024
 
 
 @dataclass(frozen=True, eq=False)
@@ -404,6 +408,37 @@ def policy_matrix(prep: Prepared, probs: np.ndarray) -> sp.csr_matrix:
     P = sp.csr_matrix(Pi @ prep.weight_matrix())
     P.sum_duplicates()
     return P
+
+
+def dense_policy_matrix(prep: Prepared, probs: np.ndarray) -> np.ndarray:
+    """``P_pi`` as a dense (S, S) array (terminal rows 0); for ``S <= DENSE_MAX_STATES``."""
+    S = prep.n_states
+    out = np.empty((S, S))
+    K.dense_policy_matrix(prep.indptr, prep.indices, prep.weights, prep.terminal, probs, out)
+    return out
+
+
+def solve_policy_system(P: Any, rhs: np.ndarray, *, transpose: bool, what: str) -> np.ndarray:
+    """Solve ``(I - P) x = rhs`` (or ``(I - P)^T x = rhs``) for a dense array or sparse ``P``.
+
+    Raises :class:`ModelError` naming ``what`` when the system is singular.
+    """
+    S = P.shape[0]
+    if isinstance(P, np.ndarray):
+        M = -P.T if transpose else -P
+        M[np.diag_indices(S)] += 1.0
+        try:
+            x = np.linalg.solve(M, rhs)
+        except np.linalg.LinAlgError:
+            x = np.full(S, np.nan)
+    else:
+        M = sp.eye(S, format="csr") - P
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", spla.MatrixRankWarning)
+            x = np.atleast_1d(spla.spsolve(sp.csc_matrix(M.T if transpose else M), rhs))
+    if not np.isfinite(x).all():
+        raise ModelError(f"{what} is singular")
+    return np.asarray(x, dtype=np.float64)
 
 
 def policy_rho(prep: Prepared, probs: np.ndarray) -> tuple[float, float]:

@@ -17,15 +17,16 @@ problems. *J. Math. Anal. Appl.* 14, 38-43.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp.solvers import _kernels
 from hmdp.solvers._common import (
+    DENSE_MAX_STATES,
     UNDISCOUNTED,
     Prepared,
     check_choice,
@@ -35,13 +36,16 @@ from hmdp.solvers._common import (
     check_vector,
     chunked,
     chunked_map,
+    dense_policy_matrix,
     future_steps,
     macqueen,
     not_converged,
     policy_matrix,
     policy_rho,
     prepare,
+    solve_policy_system,
     threads,
+    use_parallel,
 )
 from hmdp.solvers._results import PolicyIterationResult, ValueIterationResult
 
@@ -134,6 +138,7 @@ def value_iteration(
     values0: np.ndarray | None = None,
     strict: bool = False,
     n_threads: int | None = None,
+    callback: Callable[[int, float], object] | None = None,
 ) -> ValueIterationResult:
     """Optimal values by value iteration, with a guaranteed error bound.
 
@@ -169,6 +174,12 @@ def value_iteration(
         (:class:`~hmdp.ConvergenceWarning`) when ``max_iter`` is reached first.
     n_threads : int, optional
         Numba threads for the sweeps (default: all).
+    callback : callable, optional
+        ``callback(iteration, bound)`` after every sweep, with the current guaranteed bound
+        on ``||values - V*||_inf`` (``inf`` while none is available, e.g. gamma = 1 before the
+        certificate); its return value is ignored (progress display: ``hmdp solve``).
+        Without a callback, Jacobi sweeps on models below the parallel threshold run in one
+        compiled call (no per-sweep Python overhead).
 
     Returns
     -------
@@ -190,9 +201,9 @@ def value_iteration(
         v[~prep.terminal] = prep.lower_bound()
     with threads(n_threads):
         if method == "jacobi":
-            v, it, res, bound, conv = _vi_jacobi(prep, v, tol, max_iter)
+            v, it, res, bound, conv = _vi_jacobi(prep, v, tol, max_iter, callback)
         else:
-            v, it, res, bound, conv = _vi_gauss_seidel(prep, v, tol, max_iter)
+            v, it, res, bound, conv = _vi_gauss_seidel(prep, v, tol, max_iter, callback)
         q, policy = _q_and_policy(prep, v)
     logger.debug("value_iteration(%s): %d sweeps, residual %.3g, bound %.3g", method, it, res, bound)
     if not conv and tol > 0:
@@ -210,16 +221,30 @@ def value_iteration(
 
 
 def _vi_jacobi(
-    prep: Prepared, v: np.ndarray, tol: float, max_iter: int
+    prep: Prepared, v: np.ndarray, tol: float, max_iter: int, callback: Any = None
 ) -> tuple[np.ndarray, int, float, float, bool]:
     sw = _Sweeper(prep)
     dmin = dmax = 0.0
     it = 0
+    if callback is None and not sw.undiscounted and not use_parallel(prep):
+        # small model: every sweep and the stopping test in one compiled call (same arithmetic)
+        c_lo = prep.rho_lo / (1.0 - prep.rho_lo)
+        c_hi = prep.rho_hi / (1.0 - prep.rho_hi)
+        it, dmin, dmax = K.vi_solve(*prep.hard_args, v, sw.out, c_lo, c_hi, tol, max_iter)
+        it, dmin, dmax = int(it), float(dmin), float(dmax)
+        if tol > 0:
+            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=False)
+            v[~prep.terminal] += shift
+            return v, it, _res(dmin, dmax), bound, bound <= tol
+        _, _, raw = sw.bound(dmin, dmax, tol, certify=False)
+        return v, it, _res(dmin, dmax), raw, False
     for it in range(1, max_iter + 1):
         v, dmin, dmax = sw.sweep(v)
-        if tol > 0:
-            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
-            if bound <= tol:
+        if tol > 0 or callback is not None:
+            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=tol > 0)
+            if callback is not None:
+                callback(it, float(bound))
+            if tol > 0 and bound <= tol:
                 v[~prep.terminal] += shift
                 return v, it, _res(dmin, dmax), bound, True
     shift, bound, raw = sw.bound(dmin, dmax, tol, certify=False)
@@ -234,7 +259,7 @@ def _res(dmin: float, dmax: float) -> float:
 
 
 def _vi_gauss_seidel(
-    prep: Prepared, v: np.ndarray, tol: float, max_iter: int
+    prep: Prepared, v: np.ndarray, tol: float, max_iter: int, callback: Any = None
 ) -> tuple[np.ndarray, int, float, float, bool]:
     nb = 1 if prep.n_states < _GS_BLOCK_THRESHOLD else _GS_BLOCKS
     order = prep.gs_order() if prep.terminal.any() else None
@@ -256,6 +281,8 @@ def _vi_gauss_seidel(
             res = float(dabs.max())
         if not sw.undiscounted:
             bound = rho / (1.0 - rho) * res
+            if callback is not None:
+                callback(it, float(bound))
             if tol > 0 and bound <= tol:
                 return v, it, res, bound, True
         elif tol > 0 and res * sw.steps_estimate <= tol and it < max_iter:
@@ -264,8 +291,12 @@ def _vi_gauss_seidel(
             v, dmin, dmax = sw.sweep(v)
             res = _res(dmin, dmax)
             _, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
+            if callback is not None:
+                callback(it, float(bound))
             if bound <= tol:
                 return v, it, res, bound, True
+        elif callback is not None:
+            callback(it, float(bound))
     return v, it, res, bound, False
 
 
@@ -326,15 +357,12 @@ def policy_evaluation(
 
 
 def _evaluate_exact(prep: Prepared, probs: np.ndarray) -> np.ndarray:
-    S = prep.n_states
-    P = policy_matrix(prep, probs)
+    P = dense_policy_matrix(prep, probs) if prep.n_states <= DENSE_MAX_STATES else policy_matrix(prep, probs)
     r = np.einsum("sa,sa->s", np.where(prep.active, prep.rewards, 0.0), probs)
     r[prep.terminal] = prep.terminal_values[prep.terminal]
-    A = sp.csc_matrix(sp.eye(S, format="csc") - P)
-    v = np.atleast_1d(spla.spsolve(A, r))
-    if not np.isfinite(v).all():
-        raise ModelError("policy evaluation: the linear system (I - P_pi) v = r_pi is singular")
-    return np.asarray(v, dtype=np.float64)
+    return solve_policy_system(
+        P, r, transpose=False, what="policy evaluation: the linear system (I - P_pi) v = r_pi"
+    )
 
 
 def _evaluate_iterative(

@@ -626,3 +626,119 @@ def push_forward_det(indptr, indices, weights, terminal, n_actions, policy, x, o
         row = s * n_actions + policy[s]
         for k in range(indptr[row], indptr[row + 1]):
             out[indices[k]] += xs * weights[k]
+
+
+# ---- fused solves for small models (the whole iteration in one call) ------------------------------
+# For models below the parallel threshold a Python-level loop costs a dispatch (argument unboxing,
+# tuple boxing) per sweep, ~10 us, which is most of a sweep on a few hundred states. These kernels
+# run the sweeps and the stopping test of hmdp.solvers._common (the two-sided MacQueen bound with
+# c_lo = rho_lo / (1 - rho_lo), c_hi = rho_hi / (1 - rho_hi)) in one compiled call. They return
+# (sweeps, dmin, dmax) of the last sweep with its result in ``v``; the caller recomputes the bound
+# from (dmin, dmax) with the same formula, so the fused and the looped solvers agree exactly.
+
+
+@njit(cache=True)
+def _macqueen_half_width(dmin, dmax, c_lo, c_hi):  # pragma: no cover - jitted
+    """``(hi - lo) / 2`` of :func:`hmdp.solvers._common.macqueen`."""
+    lo = dmin * (c_hi if dmin < 0 else c_lo)
+    hi = dmax * (c_hi if dmax > 0 else c_lo)
+    return (hi - lo) / 2
+
+
+@njit(cache=True)
+def vi_solve(
+    indptr, indices, weights, rmask, terminal, terminal_values, v, tmp, c_lo, c_hi, tol, max_iter
+):  # pragma: no cover - jitted
+    """Jacobi value iteration with :func:`sweep_range` until the MacQueen half-width is ``<= tol``.
+
+    ``tol <= 0`` runs exactly ``max_iter`` sweeps. ``tmp`` is a scratch buffer [S]; the last
+    iterate ends in ``v``. Returns ``(sweeps, dmin, dmax)`` of the last sweep.
+    """
+    n_states = v.shape[0]
+    cur = v
+    nxt = tmp
+    dmin = 0.0
+    dmax = 0.0
+    it = 0
+    while it < max_iter:
+        it += 1
+        dmin, dmax = sweep_range(
+            indptr, indices, weights, rmask, terminal, terminal_values, cur, nxt, 0, n_states
+        )
+        cur, nxt = nxt, cur
+        if tol > 0:
+            if not np.isfinite(dmin):
+                break
+            if _macqueen_half_width(dmin, dmax, c_lo, c_hi) <= tol:
+                break
+    if it % 2 == 1:
+        v[:] = tmp
+    return it, dmin, dmax
+
+
+@njit(cache=True)
+def soft_solve(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    available,
+    v,
+    tmp,
+    temperature,
+    c_lo,
+    c_hi,
+    tol,
+    max_iter,
+):  # pragma: no cover - jitted
+    """Soft value iteration with :func:`soft_range`, stopped like :func:`vi_solve`."""
+    n_states = v.shape[0]
+    cur = v
+    nxt = tmp
+    dmin = 0.0
+    dmax = 0.0
+    it = 0
+    while it < max_iter:
+        it += 1
+        dmin, dmax = soft_range(
+            indptr,
+            indices,
+            weights,
+            rewards,
+            terminal,
+            terminal_values,
+            available,
+            cur,
+            nxt,
+            temperature,
+            0,
+            n_states,
+        )
+        cur, nxt = nxt, cur
+        if not np.isfinite(dmin):
+            break
+        if tol > 0 and _macqueen_half_width(dmin, dmax, c_lo, c_hi) <= tol:
+            break
+    if it % 2 == 1:
+        v[:] = tmp
+    return it, dmin, dmax
+
+
+@njit(cache=True)
+def dense_policy_matrix(indptr, indices, weights, terminal, probs, out):  # pragma: no cover - jitted
+    """``out[s, s'] = sum_a probs[s, a] W(s, a, s')`` as a dense (S, S) array; terminal rows 0."""
+    n_states, n_actions = probs.shape
+    for s in range(n_states):
+        for j in range(n_states):
+            out[s, j] = 0.0
+        if terminal[s]:
+            continue
+        for a in range(n_actions):
+            p = probs[s, a]
+            if p == 0.0:
+                continue
+            row = s * n_actions + a
+            for k in range(indptr[row], indptr[row + 1]):
+                out[s, indices[k]] += p * weights[k]

@@ -25,6 +25,7 @@ from hmdp._errors import ModelError
 from hmdp.solvers import _horizon_kernels as HK
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import (
+    DENSE_MAX_STATES,
     UNDISCOUNTED,
     Prepared,
     check_choice,
@@ -32,9 +33,11 @@ from hmdp.solvers._common import (
     check_proper,
     check_tol,
     check_vector,
+    dense_policy_matrix,
     not_converged,
     policy_matrix,
     prepare,
+    solve_policy_system,
 )
 
 __all__ = ["occupancy"]
@@ -62,7 +65,8 @@ def occupancy(
     start : float array, shape (S,)
         Start vector; may be signed.
     method : {"exact", "iterative"}
-        ``"exact"``: sparse direct solve of ``(I - P_pi)^T mu = start``. ``"iterative"``:
+        ``"exact"``: direct solve of ``(I - P_pi)^T mu = start`` (dense LU up to
+        1024 states, sparse SuperLU above). ``"iterative"``:
         ``mu <- start + mu P_pi`` until ``||mu - mu*||_1 <= tol`` is guaranteed
         (tail bound ``rho / (1 - rho) ||start P^k||_1`` with ``rho`` the policy's largest
         row sum). Ignored for a finite-horizon policy.
@@ -86,15 +90,18 @@ def occupancy(
     if per_step:
         raise ModelError("per_step=True needs a finite-horizon policy of shape (H, S, A)")
     det, probs = check_policy(prep, policy)
+    what = "occupancy: the linear system (I - P_pi)^T mu = start"
+    if method == "exact" and S <= DENSE_MAX_STATES:  # small: dense LU, no scipy conversions
+        Pd = dense_policy_matrix(prep, probs)
+        if float(Pd.sum(axis=1).max()) >= UNDISCOUNTED:
+            check_proper(sp.csr_matrix(Pd), prep.terminal, "the policy")
+        return solve_policy_system(Pd, x0, transpose=True, what=what)
     P = policy_matrix(prep, probs)
     rho = float(np.asarray(P.sum(axis=1)).max()) if P.nnz else 0.0
     if rho >= UNDISCOUNTED:
         check_proper(P, prep.terminal, "the policy")
     if method == "exact":
-        mu = np.atleast_1d(spla.spsolve(sp.csc_matrix((sp.eye(S) - P).T), x0))
-        if not np.isfinite(mu).all():
-            raise ModelError("occupancy: the linear system (I - P_pi)^T mu = start is singular")
-        return np.asarray(mu, dtype=np.float64)
+        return solve_policy_system(P, x0, transpose=True, what=what)
     return _iterative(prep, P, det, probs, x0, rho, tol, max_iter, strict)
 
 

@@ -18,6 +18,7 @@ applies unchanged). Finite horizon ``H``: the backward recursion of imitation's
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,7 @@ from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
     check_tol,
+    check_vector,
     chunked,
     chunked_map,
     future_steps,
@@ -36,6 +38,7 @@ from hmdp.solvers._common import (
     not_converged,
     prepare,
     threads,
+    use_parallel,
 )
 from hmdp.solvers._results import SoftValueIterationResult
 
@@ -77,6 +80,8 @@ def soft_value_iteration(
     horizon: int | None = None,
     strict: bool = False,
     n_threads: int | None = None,
+    values0: np.ndarray | None = None,
+    callback: Callable[[int, float], object] | None = None,
 ) -> SoftValueIterationResult:
     """Soft values, soft Q and the maximum-entropy policy.
 
@@ -102,12 +107,42 @@ def soft_value_iteration(
         reward, with terminal states held at their value at every step.
     n_threads : int, optional
         Numba threads.
+    values0 : float array, shape (S,), optional
+        Infinite horizon: start the sweeps from these values instead of 0 (terminal entries
+        are replaced by their fixed values), e.g. the soft values of a nearby reward. The
+        stopping rule and its guarantee hold from any start (Notes); a good start only
+        takes fewer sweeps. Ignored with ``horizon``.
+    callback : callable, optional
+        Infinite horizon: ``callback(iteration, bound)`` after every sweep, with the current
+        guaranteed bound on ``||values - V_soft*||_inf`` (``inf`` while none is available);
+        its return value is ignored. Without a callback, models below the parallel
+        threshold run all sweeps in one compiled call.
 
     Returns
     -------
     SoftValueIterationResult
         ``policy`` rows sum to 1 over available actions; at terminal states the policy
         is uniform over the available actions (nothing is taken there).
+
+    Notes
+    -----
+    Why the stopping rule holds from any start ``V`` (``values0``). Write ``T`` for the soft
+    Bellman operator, ``V' = T V``, ``d = V' - V`` and ``m <= d <= M`` on the non-terminal
+    states ``N``. ``T`` is convex in ``V`` (log-sum-exp of affine maps) with Jacobian the
+    transition matrix ``P_U`` of the soft policy of ``U``, so for any ``U``, ``X``:
+    ``P_U (X - U) <= T X - T U <= P_X (X - U)``. With ``X = V*`` (the fixed point) and
+    ``U = V``: ``V* - V' = T V* - T V`` lies between ``P_V (V* - V)`` and ``P_* (V* - V)``;
+    writing ``V* - V = (V* - V') + d`` and solving the two linear inequalities with the
+    non-negative ``(I - P)^{-1} = sum_k P^k`` gives
+
+        sum_{k>=1} P_V^k d  <=  V* - V'  <=  sum_{k>=1} P_*^k d,
+
+    and each sum lies between ``m`` and ``M`` times ``sum_{k>=1} P^k 1_N``, itself between
+    ``rho_lo / (1 - rho_lo)`` and ``rho_hi / (1 - rho_hi)`` (:mod:`hmdp.solvers._common`).
+    Nothing here involves how ``V`` was reached: the same two-sided bound, hence the same
+    guarantee ``||values - V_soft*||_inf <= error_bound``, holds after the first sweep from
+    any ``values0``. (The cruder sup-norm form follows too: ``T`` is a ``rho_hi``-contraction
+    in the sup norm, ``||V' - V*|| <= rho_hi / (1 - rho_hi) ||d||``.)
     """
     prep = prepare(model)
     tol, max_iter = check_tol(tol, max_iter)
@@ -149,7 +184,11 @@ def soft_value_iteration(
             horizon=H,
         )
 
-    v = np.where(prep.terminal, tv, 0.0)
+    if values0 is None:
+        v = np.where(prep.terminal, tv, 0.0)
+    else:
+        v = check_vector(values0, S, "values0")
+        v[prep.terminal] = tv[prep.terminal]
     out = np.empty(S)
     q = np.empty((S, A))
     pi = np.empty((S, A))
@@ -161,29 +200,48 @@ def soft_value_iteration(
     dmin = dmax = 0.0
     it = 0
     with threads(n_threads):
-        for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
-            dmin, dmax = chunked(prep, K.soft_range, K.soft_sweep, *args, v, out, temp)
-            v, out = out, v
+        if callback is None and not undiscounted and not use_parallel(prep):
+            # small model: all sweeps and the stopping test in one compiled call
+            c_lo = prep.rho_lo / (1.0 - prep.rho_lo)
+            c_hi = prep.rho_hi / (1.0 - prep.rho_hi)
+            it, dmin, dmax = K.soft_solve(*args, v, out, temp, c_lo, c_hi, tol, max_iter)
+            it, dmin, dmax = int(it), float(dmin), float(dmax)
             if not np.isfinite(dmin):
                 bound = raw = 0.0
                 conv = tol > 0
-                break
-            if tol == 0:
-                continue
-            if not undiscounted:
+            elif tol > 0:
                 lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
                 shift, bound, raw = (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
-            else:
-                res = max(abs(dmin), abs(dmax))
-                if res * steps_est <= tol:
-                    # certificate with the current soft policy (lower side; see _common)
-                    chunked_map(prep, K.soft_step_range, K.soft_step, *args, out, temp, q, np.empty(S), pi)
-                    n_steps = future_steps(prep, pi)
-                    steps_est = n_steps if n_steps is not None else 2 * steps_est
-                    bound = raw = res * n_steps if n_steps is not None else np.inf
-            if bound <= tol:
-                conv = True
-                break
+                conv = bound <= tol
+        else:
+            for it in range(1, max_iter + 1):
+                dmin, dmax = chunked(prep, K.soft_range, K.soft_sweep, *args, v, out, temp)
+                v, out = out, v
+                if not np.isfinite(dmin):
+                    bound = raw = 0.0
+                    conv = tol > 0
+                    if callback is not None:
+                        callback(it, 0.0)
+                    break
+                if not undiscounted:
+                    if tol > 0 or callback is not None:
+                        lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
+                        shift, bound, raw = (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
+                elif tol > 0:
+                    res = max(abs(dmin), abs(dmax))
+                    if res * steps_est <= tol:
+                        # certificate with the current soft policy (lower side; see _common)
+                        chunked_map(
+                            prep, K.soft_step_range, K.soft_step, *args, out, temp, q, np.empty(S), pi
+                        )
+                        n_steps = future_steps(prep, pi)
+                        steps_est = n_steps if n_steps is not None else 2 * steps_est
+                        bound = raw = res * n_steps if n_steps is not None else np.inf
+                if callback is not None:
+                    callback(it, float(bound))
+                if tol > 0 and bound <= tol:
+                    conv = True
+                    break
         if not undiscounted and tol == 0 and np.isfinite(dmin):
             lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
             raw = max(abs(lo), abs(hi))
