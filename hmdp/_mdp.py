@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order
 
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp._smdp import SMDP
@@ -641,6 +640,8 @@ class TabularMDP:
 # ---- module helpers ---------------------------------------------------------------------------
 def _reachable(S: int, src: np.ndarray, dst: np.ndarray, start: np.ndarray) -> np.ndarray:
     """Bool mask (S,) of states reachable from ``start`` along edges ``src -> dst``."""
+    from scipy.sparse.csgraph import breadth_first_order  # lazy: ~60 ms of imports (linalg, laplacian)
+
     rows = np.concatenate([src, np.full(start.size, S)])
     cols = np.concatenate([dst, start])
     G = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(S + 1, S + 1))

@@ -11,9 +11,11 @@
 iteration), GoalNav flat by default (``--hierarchical`` for its task graph); then prints a
 table (model size, build and solve
 times, iterations, convergence, the mean value over ``mdp.initial`` and a few sample
-states) or, with ``--json``, one JSON object on stdout. A progress line runs on stderr
-while a solve takes longer than a second (``--no-progress`` turns it off); stdout stays
-clean for ``--json``.
+states) or, with ``--json``, one JSON object on stdout. Progress goes to stderr once a
+phase takes longer than a second (``--no-progress`` turns it off): a tqdm bar of the
+sweeps and the current guaranteed error bound for flat solves (fed by the solver's
+``callback``), an elapsed-time line while building and for hierarchical solves; stdout
+stays clean for ``--json``.
 
 Structure: one argparse sub-command per verb (``solve``), one sub-sub-command per domain,
 registered in :data:`DOMAINS` (argument adder + builder), so new verbs (``graph``) and
@@ -196,6 +198,52 @@ class _Progress:
             self._thread.join()
 
 
+class _SweepProgress:
+    """A tqdm bar on stderr fed by a solver's ``callback(iteration, bound)``.
+
+    The bar appears once the solve has run ``delay`` seconds (so short solves print
+    nothing) and shows the sweeps done, their rate and the current guaranteed error
+    bound against ``tol``; on a terminal it is redrawn in place and erased at the end,
+    elsewhere (a log file, CI) a line is written at most every ``log_every`` seconds.
+    tqdm is imported only when a bar is shown.
+    """
+
+    def __init__(
+        self, what: str, *, tol: float, enabled: bool, delay: float = 1.0, log_every: float = 10.0
+    ) -> None:
+        self.what, self.tol, self.enabled, self.delay, self.log_every = what, tol, enabled, delay, log_every
+        self.bar: Any = None
+        self._t0 = time.perf_counter()
+
+    def __enter__(self) -> _SweepProgress:
+        self._t0 = time.perf_counter()
+        return self
+
+    def update(self, iteration: int, bound: float) -> None:
+        """Solver callback: advance the bar to ``iteration`` and show ``bound``."""
+        if self.bar is None:
+            if not self.enabled or time.perf_counter() - self._t0 < self.delay:
+                return
+            from tqdm import tqdm
+
+            tty = sys.stderr.isatty()
+            self.bar = tqdm(
+                desc=f"hmdp: {self.what}",
+                unit=" sweeps",
+                file=sys.stderr,
+                leave=False,
+                dynamic_ncols=tty,
+                mininterval=0.1 if tty else self.log_every,
+                ascii=not tty,
+            )
+        self.bar.set_postfix_str(f"error bound {bound:.3g} (tol {self.tol:g})", refresh=False)
+        self.bar.update(iteration - self.bar.n)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 # ---- solve ----------------------------------------------------------------------------------------
 def _solve(a: argparse.Namespace) -> int:
     import numpy as np
@@ -214,8 +262,10 @@ def _solve(a: argparse.Namespace) -> int:
         return _solve_hierarchical(a, domain, build_s)
 
     t0 = time.perf_counter()
-    with _Progress(f"value iteration on {mdp.n_states:,} states", enabled=show):
-        sol = value_iteration(mdp, tol=a.tol, max_iter=a.max_iter, method=a.method)
+    with _SweepProgress(f"value iteration on {mdp.n_states:,} states", tol=a.tol, enabled=show) as bar:
+        sol = value_iteration(
+            mdp, tol=a.tol, max_iter=a.max_iter, method=a.method, callback=bar.update if show else None
+        )
     solve_s = time.perf_counter() - t0
 
     starts = np.flatnonzero(mdp.initial > 0)

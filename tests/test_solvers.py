@@ -570,13 +570,14 @@ def test_callback_loop_equals_fused_kernel(model, data):
 
 def test_callback_reports_decreasing_bounds():
     model = _random_mdp(40, seed=2)
+    seen: list[tuple[int, float]] = []
     for fn in (
         lambda cb: value_iteration(model, tol=1e-8, callback=cb),
         lambda cb: value_iteration(model, tol=1e-8, method="gauss-seidel", callback=cb),
         lambda cb: policy_iteration(model, callback=cb),
         lambda cb: policy_iteration(model, evaluation="modified", tol=1e-8, callback=cb),
     ):
-        seen: list[tuple[int, float]] = []
+        seen.clear()
         res = fn(lambda i, b: seen.append((i, b)))
         assert [i for i, _ in seen] == list(range(1, len(seen) + 1)) and len(seen) == res.iterations
         bounds = [b for _, b in seen]

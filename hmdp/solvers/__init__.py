@@ -14,11 +14,29 @@ The maths and the stopping rules are in the module docstrings of
 ``hmdp.solvers._common`` (bounds), ``_flat``, ``_soft`` and ``_occupancy``.
 """
 
+from typing import TYPE_CHECKING, Any
+
 from hmdp.solvers._flat import policy_evaluation, policy_iteration, value_iteration
-from hmdp.solvers._hierarchy import HierarchySolution, SolvedPolicy, SubtaskSolution, solve_hierarchy
 from hmdp.solvers._occupancy import occupancy
 from hmdp.solvers._results import PolicyIterationResult, SoftValueIterationResult, ValueIterationResult
 from hmdp.solvers._soft import soft_value_iteration
+
+if TYPE_CHECKING:
+    from hmdp.solvers._hierarchy import HierarchySolution, SolvedPolicy, SubtaskSolution, solve_hierarchy
+
+_LAZY = frozenset({"HierarchySolution", "SolvedPolicy", "SubtaskSolution", "solve_hierarchy"})
+
+
+def __getattr__(name: str) -> Any:
+    """Import the hierarchical solver on first use (keeps ``hmdp solve --flat`` imports short)."""
+    if name in _LAZY:
+        from hmdp.solvers import _hierarchy
+
+        value = getattr(_hierarchy, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'hmdp.solvers' has no attribute {name!r}")
+
 
 __all__ = [
     "HierarchySolution",

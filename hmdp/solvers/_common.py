@@ -55,7 +55,6 @@ from typing import Any
 import numba
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from hmdp._errors import ConvergenceError, ConvergenceWarning, ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP, _reachable
@@ -432,6 +431,8 @@ def solve_policy_system(P: Any, rhs: np.ndarray, *, transpose: bool, what: str) 
         except np.linalg.LinAlgError:
             x = np.full(S, np.nan)
     else:
+        import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
+
         M = sp.eye(S, format="csr") - P
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", spla.MatrixRankWarning)
@@ -467,6 +468,8 @@ def check_proper(P: sp.csr_matrix, terminal: np.ndarray, what: str) -> None:
 
 def future_steps(prep: Prepared, probs: np.ndarray) -> float | None:
     """``max_s sum_{k>=1} P^k 1_N`` for a policy (expected further non-terminal steps); None if improper."""
+    import scipy.sparse.linalg as spla  # lazy (import time of the small-model path)
+
     P = policy_matrix(prep, probs)
     S = prep.n_states
     live = ~prep.terminal

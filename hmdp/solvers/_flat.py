@@ -413,6 +413,7 @@ def policy_iteration(
     policy0: np.ndarray | None = None,
     strict: bool = False,
     n_threads: int | None = None,
+    callback: Callable[[int, float], object] | None = None,
 ) -> PolicyIterationResult:
     """Optimal policy by (modified) policy iteration.
 
@@ -438,6 +439,10 @@ def policy_iteration(
         Raise :class:`~hmdp.ConvergenceError` instead of warning at ``max_iter``.
     n_threads : int, optional
         Numba threads.
+    callback : callable, optional
+        ``callback(iteration, bound)`` after every improvement step, with the guaranteed
+        bound on ``||values - V*||_inf`` of that step (exact mode: of the evaluated policy's
+        values; ``inf`` while none is available); its return value is ignored.
 
     Returns
     -------
@@ -452,8 +457,8 @@ def policy_iteration(
         raise ModelError(f"eval_sweeps must be >= 0; got {eval_sweeps}")
     with threads(n_threads):
         if evaluation == "exact":
-            return _pi_exact(prep, policy0, max_iter, strict)
-        return _pi_modified(prep, tol, max_iter, int(eval_sweeps), strict)
+            return _pi_exact(prep, policy0, max_iter, strict, callback)
+        return _pi_modified(prep, tol, max_iter, int(eval_sweeps), strict, callback)
 
 
 def _proper_policy(prep: Prepared) -> np.ndarray:
@@ -476,7 +481,23 @@ def _proper_policy(prep: Prepared) -> np.ndarray:
     return policy
 
 
-def _pi_exact(prep: Prepared, policy0: Any, max_iter: int, strict: bool) -> PolicyIterationResult:
+def _exact_bound(prep: Prepared, v: np.ndarray, q: np.ndarray, policy: np.ndarray) -> float:
+    """Bound on ``||v - V*||_inf`` from the Bellman residual of a policy's exact values."""
+    term = prep.terminal
+    d = np.where(term, 0.0, q.max(axis=1) - v)
+    nonterm = ~term
+    if not nonterm.any():
+        return 0.0
+    if prep.rho_hi >= UNDISCOUNTED:
+        n = future_steps(prep, _onehot(prep, policy))
+        return float(np.abs(d).max()) * (n if n is not None else np.inf)
+    lo, hi = macqueen(float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo, prep.rho_hi)
+    return max(abs(lo), abs(hi))
+
+
+def _pi_exact(
+    prep: Prepared, policy0: Any, max_iter: int, strict: bool, callback: Any = None
+) -> PolicyIterationResult:
     undiscounted = prep.rho_hi >= UNDISCOUNTED
     if policy0 is not None:
         policy, _ = check_policy(prep, policy0)
@@ -500,21 +521,15 @@ def _pi_exact(prep: Prepared, policy0: Any, max_iter: int, strict: bool) -> Poli
         current = q[np.arange(prep.n_states), policy]
         keep = current >= qmax - 1e-12 * (1.0 + np.abs(qmax))
         new = np.where(keep | term, policy, greedy)
-        if np.array_equal(new, policy):
+        done = np.array_equal(new, policy)
+        if callback is not None:
+            callback(it, _exact_bound(prep, v, q, policy))
+        if done:
             conv = True
             break
         policy = new
     assert v is not None and q is not None
-    d = np.where(term, 0.0, q.max(axis=1) - v)
-    nonterm = ~term
-    if not nonterm.any():
-        bound = 0.0
-    elif undiscounted:
-        n = future_steps(prep, _onehot(prep, policy))
-        bound = float(np.abs(d).max()) * (n if n is not None else np.inf)
-    else:
-        lo, hi = macqueen(float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo, prep.rho_hi)
-        bound = max(abs(lo), abs(hi))
+    bound = _exact_bound(prep, v, q, policy)
     if not conv:
         not_converged("policy_iteration", it, bound, 0.0, strict)
     return PolicyIterationResult(
@@ -529,7 +544,9 @@ def _pi_exact(prep: Prepared, policy0: Any, max_iter: int, strict: bool) -> Poli
     )
 
 
-def _pi_modified(prep: Prepared, tol: float, max_iter: int, m: int, strict: bool) -> PolicyIterationResult:
+def _pi_modified(
+    prep: Prepared, tol: float, max_iter: int, m: int, strict: bool, callback: Any = None
+) -> PolicyIterationResult:
     S = prep.n_states
     sw = _Sweeper(prep, greedy=True)
     v = _start_values(prep, None)
@@ -539,11 +556,13 @@ def _pi_modified(prep: Prepared, tol: float, max_iter: int, m: int, strict: bool
     bound = np.inf
     sweeps = 0
     it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
+    for it in range(1, max_iter + 1):
         v, dmin, dmax = sw.sweep(v)
-        if tol > 0:
-            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
-            if bound <= tol:
+        if tol > 0 or callback is not None:
+            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=tol > 0)
+            if callback is not None:
+                callback(it, float(bound))
+            if tol > 0 and bound <= tol:
                 v[~prep.terminal] += shift
                 conv = True
                 break

@@ -48,9 +48,12 @@ self-loop of weight ``w`` (an illegal ``pickup`` that stays put), the fixed poin
 ``V = max_a (alpha_a + w_a V)`` is ``max_a alpha_a / (1 - w_a)``. The same split gives the
 exact evaluation of the greedy policy and its exit kernel with one sparse LU
 factorization on ``Z`` (one right-hand side at a time: multi-column triangular solves go
-through threaded BLAS, which is slow on a busy machine). Subtasks of the same height in
+through threaded BLAS, which is slow on a busy machine). Small subtasks of the same height in
 the graph (the 16 Nav bindings of a 50 x 50 Taxi) are solved together as one
-block-diagonal SMDP, on one numba thread below 200,000 states.
+block-diagonal SMDP, on one numba thread below 200,000 states. Value iteration uses
+Gauss-Seidel sweeps in breadth-first order from the exits (a navigation subtask converges
+in a few sweeps, not its diameter), and each model's rows are gathered from the flat model
+and the children's exit kernels by numba kernels (``_hkernels``) straight into CSR order.
 
 Exactness: every value is exact, with or without abstraction. With abstraction, the
 conditions are checked on the states reachable from ``mdp.initial``; the active states
@@ -615,10 +618,17 @@ def _solve_all(
             kid_sols = {g: solved[m] for g, m in job.kids.items()}
             built.append(_build_node(graph, an, job.node, kid_sols, job.reward, job.terminal_reward))
         ts = time.perf_counter()
-        policies, iterations, converged = _optimal_batch([b.smdp for b in built], tol, max_iter)
-        for (mkey, job), b, pol, it, conv in zip(level, built, policies, iterations, converged, strict=True):
-            need_kernel = any(len(p) > 1 for p in job.paths)
-            solved[mkey] = _finish_node(b, job, pol, it, conv, need_kernel)
+        policies, iterations, converged, batch = _optimal_batch([b.smdp for b in built], tol, max_iter)
+        needs = [any(len(p) > 1 for p in job.paths) for _, job in level]
+        evals: list[Any] = [None] * len(level)
+        if batch is not None:
+            evals = _evaluate_batch(batch, policies, any(needs), [b.node.task.name for b in built])
+        for (mkey, job), b, pol, it, conv, need_kernel, ev in zip(
+            level, built, policies, iterations, converged, needs, evals, strict=True
+        ):
+            if ev is not None and not need_kernel:
+                ev = (ev[0], ev[1], None)
+            solved[mkey] = _finish_node(b, job, pol, it, conv, need_kernel, ev)
             if bar is not None:
                 bar.update(1)
         te = time.perf_counter()
@@ -801,15 +811,23 @@ class _Built:
 
 
 def _finish_node(
-    b: _Built, job: _Job, policy: np.ndarray, iterations: int, converged: bool, need_kernel: bool
+    b: _Built,
+    job: _Job,
+    policy: np.ndarray,
+    iterations: int,
+    converged: bool,
+    need_kernel: bool,
+    evaluated: tuple[np.ndarray, np.ndarray, sp.csr_matrix | None] | None = None,
 ) -> SubtaskSolution:
-    """Exact evaluation of the chosen policy, its Q / C tables and exit kernel."""
+    """Exact evaluation of the chosen policy (unless given), its Q / C tables and exit kernel."""
     node, smdp, n = b.node, b.smdp, b.n
     task = node.task
     C = len(task.children)
     R, avail = b.rewards, b.available
     tvals = smdp.terminal_values
-    real, objective, kernel = _evaluate(smdp, n, C, policy, need_kernel, task.name)
+    if evaluated is None:
+        evaluated = _evaluate(smdp, n, C, policy, need_kernel, task.name)
+    real, objective, kernel = evaluated
     v_full = np.concatenate([objective, tvals[n:]])
     q = (R.reshape(-1) + (smdp.weight_matrix() @ v_full)[: n * C]).reshape(n, C)
     q[~avail] = -np.inf
@@ -843,65 +861,97 @@ def _finish_node(
     )
 
 
-def _combine(smdps: Sequence[SMDP]) -> tuple[SMDP, np.ndarray, int]:
-    """Block-diagonal union of SMDPs (actions padded to the widest); returns (smdp, state offsets, C)."""
-    if len(smdps) == 1:
-        return smdps[0], np.asarray([0, smdps[0].n_states], dtype=np.int64), smdps[0].n_actions
+@dataclass(frozen=True, eq=False)
+class _Batch:
+    """Block-diagonal union of sibling SMDPs: every block's active states first, then every exit."""
+
+    smdp: SMDP
+    act: np.ndarray  # [B + 1] offsets of each block's active states
+    ex: np.ndarray  # [B + 1] offsets of each block's exits (after all active states)
+    n_actions: int
+
+
+def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
+    """Block-diagonal union of SMDPs whose first ``ns[b]`` states are active (actions padded)."""
     Cm = max(m.n_actions for m in smdps)
-    offs = np.cumsum([0] + [m.n_states for m in smdps]).astype(np.int64)
+    act = np.cumsum([0, *ns]).astype(np.int64)
+    ex = np.cumsum([0, *(m.n_states - n for m, n in zip(smdps, ns, strict=True))]).astype(np.int64)
+    n_act = int(act[-1])
+    N = n_act + int(ex[-1])
     rows, cols, data = [], [], []
-    for m, off in zip(smdps, offs[:-1], strict=True):
+    rewards = np.zeros((N, Cm))
+    available = np.zeros((N, Cm), dtype=bool)
+    terminal = np.zeros(N, dtype=bool)
+    tvals = np.zeros(N)
+    for i, (m, n) in enumerate(zip(smdps, ns, strict=True)):
         C = m.n_actions
+        perm = np.concatenate(
+            [act[i] + np.arange(n, dtype=np.int64), n_act + ex[i] + np.arange(m.n_states - n, dtype=np.int64)]
+        )
         r = np.repeat(np.arange(m.n_states * C, dtype=np.int64), np.diff(m.indptr))
-        rows.append((off + r // C) * Cm + r % C)
-        cols.append(m.indices.astype(np.int64) + off)
+        rows.append(perm[r // C] * Cm + r % C)
+        cols.append(perm[m.indices])
         data.append(m.weights)
-    N = int(offs[-1])
-    row = np.concatenate(rows)
-    indptr = np.zeros(N * Cm + 1, dtype=np.int64)
-    np.cumsum(np.bincount(row, minlength=N * Cm), out=indptr[1:])
-
-    def pad(x: np.ndarray, fill: Any) -> np.ndarray:
-        out = np.full((x.shape[0], Cm), fill, dtype=x.dtype)
-        out[:, : x.shape[1]] = x
-        return out
-
+        rewards[perm, :C] = m.rewards
+        available[perm, :C] = m.available
+        terminal[perm] = m.terminal
+        tvals[perm] = m.terminal_values
+    indptr, indices, weights = _hk.rows_to_csr(
+        np.concatenate(rows), np.concatenate(cols), np.concatenate(data), N * Cm
+    )
     smdp = SMDP(
         indptr=indptr,
-        indices=np.concatenate(cols).astype(np.int32),
-        weights=np.concatenate(data),
-        rewards=np.ascontiguousarray(np.vstack([pad(m.rewards, 0.0) for m in smdps])),
-        terminal=np.concatenate([m.terminal for m in smdps]),
-        terminal_values=np.concatenate([m.terminal_values for m in smdps]),
-        available=np.vstack([pad(m.available, False) for m in smdps]),
+        indices=indices,
+        weights=weights,
+        rewards=rewards,
+        terminal=terminal,
+        terminal_values=tvals,
+        available=available,
     )
-    return smdp, offs, Cm
+    return _Batch(smdp=smdp, act=act, ex=ex, n_actions=Cm)
 
 
 def _optimal_batch(
     smdps: Sequence[SMDP], tol: float, max_iter: int
-) -> tuple[list[np.ndarray], list[int], list[bool]]:
+) -> tuple[list[np.ndarray], list[int], list[bool], _Batch | None]:
     """Greedy-optimal policies of independent SMDPs, solved together as one block-diagonal SMDP.
 
-    Small SMDPs (the Nav bindings) share one solve; large ones are solved one by one,
-    where copying them into one block-diagonal SMDP would cost more than it saves.
+    Small SMDPs (the Nav bindings) share one solve (the returned batch, reused for their
+    exact evaluation); large ones are solved one by one, where copying them into one
+    block-diagonal SMDP would cost more than it saves.
     """
-    if len(smdps) > 1 and sum(m.n_states for m in smdps) > _COMBINE_STATES:
+    ns = [int((~m.terminal).sum()) for m in smdps]
+    if len(smdps) == 1 or sum(m.n_states for m in smdps) > _COMBINE_STATES:
         pols, its, convs = [], [], []
-        for m in smdps:
+        for m, n in zip(smdps, ns, strict=True):
             pol, it, conv = _optimal(m, tol, max_iter)
-            n = int((~m.terminal).sum())
             pols.append(pol[:n].astype(np.int64))
             its.append(it)
             convs.append(conv)
-        return pols, its, convs
-    smdp, offs, _ = _combine(smdps)
-    policy, it, conv = _optimal(smdp, tol, max_iter)
+        return pols, its, convs, None
+    batch = _combine(smdps, ns)
+    policy, it, conv = _optimal(batch.smdp, tol, max_iter)
+    out = [policy[batch.act[i] : batch.act[i + 1]].astype(np.int64) for i in range(len(smdps))]
+    return out, [it] * len(smdps), [conv] * len(smdps), batch
+
+
+def _evaluate_batch(
+    batch: _Batch, policies: Sequence[np.ndarray], need_kernel: bool, names: Sequence[str]
+) -> list[tuple[np.ndarray, np.ndarray, sp.csr_matrix | None]]:
+    """:func:`_evaluate` of every block of a batch at once (one factorization), split per block."""
+    n = int(batch.act[-1])
+    real, objective, kernel = _evaluate(
+        batch.smdp, n, batch.n_actions, np.concatenate(policies), need_kernel, ", ".join(names)
+    )
     out = []
-    for m, off in zip(smdps, offs[:-1], strict=True):
-        n = int((~m.terminal).sum())
-        out.append(policy[off : off + n].astype(np.int64))
-    return out, [it] * len(smdps), [conv] * len(smdps)
+    for i in range(len(policies)):
+        a0, a1, e0, e1 = int(batch.act[i]), int(batch.act[i + 1]), int(batch.ex[i]), int(batch.ex[i + 1])
+        k = None
+        if kernel is not None:
+            k = sp.csr_matrix(kernel[a0:a1][:, e0:e1])
+            k.sort_indices()
+        out.append((real[a0:a1], objective[a0:a1], k))
+    return out
 
 
 def _members(idx: np.ndarray, size: int) -> np.ndarray:

@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from hmdp._errors import ModelError
 from hmdp.solvers import _horizon_kernels as HK
@@ -118,6 +117,8 @@ def _iterative(
 ) -> np.ndarray:
     S = prep.n_states
     if rho >= UNDISCOUNTED:
+        import scipy.sparse.linalg as spla  # lazy (import time)
+
         # tail factor: max_s of expected further counted entries sum_{k>=1} P^k 1 (exact solve)
         y = spla.spsolve(sp.csc_matrix(sp.eye(S) - P), np.asarray(P.sum(axis=1)).ravel())
         factor = float(np.max(np.atleast_1d(y))) if S else 0.0
