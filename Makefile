@@ -15,8 +15,10 @@ $(STAMP): setup.cfg pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(BIN)/hmdp solve taxi --size 5 --terminals 4 --flat
 	$(BIN)/hmdp solve taxi --size 5 --terminals 4
 	$(BIN)/hmdp solve taxi --size 10 --terminals 4 --slip 0.2
+	$(BIN)/chirl train taxi --trajectories 64 --epochs 150 --method chirl --seed 0
 
 lint: $(STAMP)
 	$(BIN)/ruff check hmdp chirl tests benchmarks

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -227,16 +228,24 @@ class _SweepProgress:
             from tqdm import tqdm
 
             tty = sys.stderr.isatty()
+            cols = rows = 0
+            if tty:
+                try:
+                    cols, rows = os.get_terminal_size(sys.stderr.fileno())
+                except OSError:
+                    pass
             self.bar = tqdm(
+                ncols=cols or 80,  # a pty without a size reports 0 x 0
+                nrows=rows or 24,  # (and tqdm hides bars below the last row)
                 desc=f"hmdp: {self.what}",
                 unit=" sweeps",
                 file=sys.stderr,
                 leave=False,
-                dynamic_ncols=tty,
+                dynamic_ncols=tty and cols > 0,
                 mininterval=0.1 if tty else self.log_every,
                 ascii=not tty,
             )
-        self.bar.set_postfix_str(f"error bound {bound:.3g} (tol {self.tol:g})", refresh=False)
+        self.bar.set_postfix_str(f"bound {bound:.3g}, tol {self.tol:g}", refresh=False)
         self.bar.update(iteration - self.bar.n)
 
     def __exit__(self, *exc: object) -> None:
@@ -262,7 +271,7 @@ def _solve(a: argparse.Namespace) -> int:
         return _solve_hierarchical(a, domain, build_s)
 
     t0 = time.perf_counter()
-    with _SweepProgress(f"value iteration on {mdp.n_states:,} states", tol=a.tol, enabled=show) as bar:
+    with _SweepProgress(f"value iteration ({mdp.n_states:,} states)", tol=a.tol, enabled=show) as bar:
         sol = value_iteration(
             mdp, tol=a.tol, max_iter=a.max_iter, method=a.method, callback=bar.update if show else None
         )
