@@ -235,8 +235,8 @@ class _SweepProgress:
                 except OSError:
                     pass
             self.bar = tqdm(
-                ncols=cols or 80,  # a pty without a size reports 0 x 0
-                nrows=rows or 24,  # (and tqdm hides bars below the last row)
+                ncols=(cols or 80) if tty else None,  # a pty without a size reports 0 x 0
+                nrows=(rows or 24) if tty else None,  # (and tqdm hides bars below the last row)
                 desc=f"hmdp: {self.what}",
                 unit=" sweeps",
                 file=sys.stderr,
