@@ -24,6 +24,9 @@ guarantee ``||values - V*||_inf <= (hi - lo) / 2``, and stop once that is ``<= t
 On a model whose rows all keep exactly gamma (no terminal states) the bound only
 needs the *span* of ``d`` to shrink, which it does much faster than ``||d||_inf``.
 
+Nothing above depends on how ``V`` was reached: the bounds hold after one sweep from any
+start, so warm starts (``values0=``) keep the guarantee and only change the sweep count.
+
 The same argument holds for the soft (log-sum-exp) operator, which is convex in
 ``Q`` with gradient the soft policy: ``P_{pi'} (V* - V) <= T V* - T V <= P_{pi*} (V* - V)``,
 and for a fixed policy (there ``V' - V^pi`` is exactly ``sum_k P^k d``).
