@@ -33,7 +33,7 @@ from hmdp.solvers import occupancy, soft_value_iteration, value_iteration
 
 
 def small_model(S: int, A: int = 4, k: int = 3, seed: int = 0) -> TabularMDP:
-    """A random model with 10% terminal states (at least one)."""
+    """Build a random model with 10% terminal states (at least one)."""
     rng = np.random.default_rng(seed)
     rows = np.repeat(np.arange(S * A), k)
     cols = rng.integers(0, S, size=S * A * k)
@@ -55,6 +55,30 @@ def median_us(fn: Callable[[], Any], repeats: int) -> float:
     return statistics.median(ts) * 1e6
 
 
+def _row(S: int, repeats: int, warm_ok: bool) -> str:
+    m = small_model(S)
+    rng = np.random.default_rng(1)
+    r = rng.normal(size=S)
+    start = np.full(S, 1.0 / S)
+    cold = soft_value_iteration(m, rewards=r, tol=1e-8)
+    state = {"v": cold.values, "r": r}
+
+    def warm_call() -> Any:
+        state["r"] = state["r"] + 1e-3 * rng.normal(size=S)
+        res = soft_value_iteration(m, rewards=state["r"], tol=1e-8, values0=state["v"])
+        state["v"] = res.values
+        return res
+
+    t_cold = median_us(lambda: soft_value_iteration(m, rewards=r, tol=1e-8), repeats)
+    warm = "-"
+    if warm_ok:
+        t_warm = median_us(warm_call, repeats)
+        warm = f"{t_warm:.0f} us ({warm_call().iterations})"
+    t_occ = median_us(lambda: occupancy(m, cold.policy, start), repeats)
+    t_vi = median_us(lambda: value_iteration(m, tol=1e-8), repeats)
+    return f"| {S} | {t_cold:.0f} us ({cold.iterations}) | {warm} | {t_occ:.0f} us | {t_vi:.0f} us |"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="25,104,500")
@@ -66,29 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| S | soft cold (sweeps) | soft warm (sweeps) | occupancy | value_iteration |")
     print("|---|---|---|---|---|")
     for S in [int(x) for x in args.sizes.split(",")]:
-        m = small_model(S)
-        rng = np.random.default_rng(1)
-        r = rng.normal(size=S)
-        start = np.full(S, 1.0 / S)
-        cold = soft_value_iteration(m, rewards=r, tol=1e-8)
-        state = {"v": cold.values, "r": r}
-
-        def warm_call() -> Any:
-            state["r"] = state["r"] + 1e-3 * rng.normal(size=S)
-            res = soft_value_iteration(m, rewards=state["r"], tol=1e-8, values0=state["v"])
-            state["v"] = res.values
-            return res
-
-        t_cold = median_us(lambda: soft_value_iteration(m, rewards=r, tol=1e-8), args.repeats)
-        if warm_ok:
-            t_warm = median_us(warm_call, args.repeats)
-            warm_it = warm_call().iterations
-            warm = f"{t_warm:.0f} us ({warm_it})"
-        else:
-            warm = "-"
-        t_occ = median_us(lambda: occupancy(m, cold.policy, start), args.repeats)
-        t_vi = median_us(lambda: value_iteration(m, tol=1e-8), args.repeats)
-        print(f"| {S} | {t_cold:.0f} us ({cold.iterations}) | {warm} | {t_occ:.0f} us | {t_vi:.0f} us |")
+        print(_row(S, args.repeats, warm_ok), flush=True)
     return 0
 
 

@@ -189,13 +189,7 @@ class Demonstrations:
                     f"trajectory {i}: expected (label, states, actions); got {item!r}"
                 ) from exc
             ctx = _context(hierarchy, label, i, 0)
-            st = list(states)
-            ac = list(actions)
-            if len(st) != len(ac) + 1:
-                raise DemonstrationError(
-                    f"trajectory {i}: {len(st)} states for {len(ac)} actions; need one state more "
-                    "than actions"
-                )
+            st, ac = _states_actions(states, actions, i)
             if not ac:
                 raise DemonstrationError(f"trajectory {i}, step 0: empty segment of context {ctx.label!r}")
             steps = np.arange(len(st), dtype=np.int64)
@@ -231,10 +225,6 @@ class Demonstrations:
             n = i + 1
             states, actions, labels = _unpack(item, i, "labels")
             T = len(actions)
-            if T == 0:
-                raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
-            if len(labels) != T:
-                raise DemonstrationError(f"trajectory {i}: {len(labels)} labels for {T} actions")
             ctxs = [_context(hierarchy, lab, i, t) for t, lab in enumerate(labels)]
             t0 = 0
             for t in range(1, T + 1):
@@ -278,10 +268,6 @@ class Demonstrations:
             n = i + 1
             states, actions, stacks = _unpack(item, i, "stacks")
             T = len(actions)
-            if T == 0:
-                raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
-            if len(stacks) != T:
-                raise DemonstrationError(f"trajectory {i}: {len(stacks)} stacks for {T} actions")
             stk = [tuple(s) for s in stacks]
             for t, s in enumerate(stk):
                 if not s:
@@ -417,19 +403,30 @@ class Demonstrations:
 
 
 # ---- helpers ---------------------------------------------------------------------------------
+def _states_actions(states: Any, actions: Any, i: int) -> tuple[list[Any], list[Any]]:
+    """Trajectory ``i``'s states and actions as lists, one state more than actions."""
+    st, ac = list(states), list(actions)
+    if len(st) != len(ac) + 1:
+        raise DemonstrationError(
+            f"trajectory {i}: {len(st)} states for {len(ac)} actions; need one state more than actions"
+        )
+    return st, ac
+
+
 def _unpack(item: Any, i: int, third: str) -> tuple[list[Any], list[Any], list[Any]]:
+    """Trajectory ``i`` as (states, actions, ``third``) lists: T >= 1 actions, T + 1 states, T labels."""
     try:
         states, actions, labels = item
     except (TypeError, ValueError) as exc:
         raise DemonstrationError(
             f"trajectory {i}: expected (states, actions, {third}); got {item!r}"
         ) from exc
-    states, actions, labels = list(states), list(actions), list(labels)
-    if len(states) != len(actions) + 1:
-        raise DemonstrationError(
-            f"trajectory {i}: {len(states)} states for {len(actions)} actions; need one state more "
-            "than actions"
-        )
+    states, actions = _states_actions(states, actions, i)
+    labels = list(labels)
+    if not actions:
+        raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
+    if len(labels) != len(actions):
+        raise DemonstrationError(f"trajectory {i}: {len(labels)} {third} for {len(actions)} actions")
     return states, actions, labels
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol, cast, runtime_checkable
 
 import torch
@@ -37,6 +37,47 @@ __all__ = ["BatchedMLP", "ModularReward", "ModuleFactory", "RewardModel", "defau
 def default_device() -> torch.device:
     """CUDA when available, CPU otherwise."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@contextlib.contextmanager
+def _seeded(seed: int | None) -> Iterator[None]:
+    """Build parameters under ``torch.manual_seed(seed)`` without touching the global RNG (no-op for None)."""
+    if seed is None:
+        yield
+        return
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield
+
+
+def _place(module: nn.Module, device: str | torch.device | None, dtype: torch.dtype) -> None:
+    """Move ``module`` to ``device`` (default :func:`default_device`) and ``dtype``."""
+    module.to(device=torch.device(device) if device is not None else default_device(), dtype=dtype)
+
+
+def _context_batch(
+    hierarchy: ContextHierarchy, contexts: Sequence[Any] | Context | str
+) -> tuple[list[Context], bool]:
+    """Resolve the contexts of a forward call; also say whether one context (not a sequence) was given."""
+    single = isinstance(contexts, (Context, str))
+    items: Sequence[Any] = [contexts] if single else cast(Sequence[Any], contexts)
+    ctxs = [hierarchy.context(c) for c in items]
+    if not ctxs:
+        raise ContextError("forward needs at least one context")
+    return ctxs, single
+
+
+def _feature_batch(features: torch.Tensor, n_contexts: int, in_features: int) -> torch.Tensor:
+    """Features ``(n, d)`` (shared by all contexts) or ``(B, n, d)`` as ``(B, n, d)``; B = ``n_contexts``."""
+    x = features
+    if x.dim() == 2:
+        x = x.unsqueeze(0).expand(n_contexts, -1, -1)
+    if x.dim() != 3 or x.shape[0] != n_contexts or x.shape[2] != in_features:
+        raise ValueError(
+            f"features must have shape (n, {in_features}) or ({n_contexts}, n, {in_features}); "
+            f"got {tuple(features.shape)}"
+        )
+    return x
 
 
 @runtime_checkable
@@ -224,10 +265,7 @@ class ModularReward(RewardModel):
         self.hierarchy = hierarchy
         self.in_features = int(in_features)
         self.width = int(width)
-        fork = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
-        with fork:
-            if seed is not None:
-                torch.manual_seed(int(seed))
+        with _seeded(seed):
             root_factory = factory if factory is not None else MLPFactory(root_hidden, activation=activation)
             node_factory = factory if factory is not None else MLPFactory(hidden, activation=activation)
             mods: dict[str, nn.Module] = {
@@ -252,7 +290,7 @@ class ModularReward(RewardModel):
         self._plans: dict[Any, list[tuple[tuple[str, ...], list[torch.Tensor]]]] = {}
         self._plan_rows: dict[Any, list[tuple[torch.Tensor, None]]] = {}
         self._counts: dict[Any, dict[str, torch.Tensor]] = {}
-        self.to(device=torch.device(device) if device is not None else default_device(), dtype=dtype)
+        _place(self, device, dtype)
 
     def path_modules(self, context: Context | str | Sequence[Any]) -> list[str]:
         """Names of the modules a context's reward goes through: ``root``, its variables, its leaf."""
@@ -272,19 +310,8 @@ class ModularReward(RewardModel):
         -------
         Tensor, shape (B, n) (or (n,) for a single context)
         """
-        single = isinstance(contexts, (Context, str))
-        items: Sequence[Any] = [contexts] if single else cast(Sequence[Any], contexts)
-        ctxs = [self.hierarchy.context(c) for c in items]
-        if not ctxs:
-            raise ContextError("forward needs at least one context")
-        x = features
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(len(ctxs), -1, -1)
-        if x.dim() != 3 or x.shape[0] != len(ctxs) or x.shape[2] != self.in_features:
-            raise ValueError(
-                f"features must have shape (n, {self.in_features}) or ({len(ctxs)}, n, {self.in_features}); "
-                f"got {tuple(features.shape)}"
-            )
+        ctxs, single = _context_batch(self.hierarchy, contexts)
+        x = _feature_batch(features, len(ctxs), self.in_features)
         plan = self._forward_plan(tuple(ctxs), x.device)
         if len(plan) == 1:  # one path: no gather / scatter
             _, values = plan[0]

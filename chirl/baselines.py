@@ -48,7 +48,15 @@ from chirl._demos import Demonstrations
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._learner import CHIRL, Evaluator
 from chirl._problems import LeafProblem
-from chirl._reward import BatchedMLP, ModularReward, RewardModel, default_device
+from chirl._reward import (
+    BatchedMLP,
+    ModularReward,
+    RewardModel,
+    _context_batch,
+    _feature_batch,
+    _place,
+    _seeded,
+)
 
 __all__ = [
     "METHODS",
@@ -78,23 +86,18 @@ class _ContextInput(RewardModel):
         self.in_features = int(in_features)
         self.n_contexts = hierarchy.n_contexts
 
-    def _contexts(self, contexts: Sequence[Context] | Context | str) -> tuple[list[Context], bool]:
-        items: Sequence[Any] = [contexts] if isinstance(contexts, (Context, str)) else contexts
-        single = isinstance(contexts, (Context, str))
-        ctxs = [self.hierarchy.context(c) for c in items]
-        if not ctxs:
-            raise ValueError("the reward model needs at least one context")
-        return ctxs, single
+    def forward(self, features: torch.Tensor, contexts: Sequence[Context] | Context) -> torch.Tensor:
+        """Rewards of ``B`` contexts: ``(n, d)`` or ``(B, n, d)`` -> ``(B, n)`` (``(n,)`` for one context)."""
+        ctxs, single = _context_batch(self.hierarchy, contexts)
+        x, idx = self._inputs(_feature_batch(features, len(ctxs), self.in_features), ctxs)
+        out = self._score(x, idx).squeeze(-1)
+        return out[0] if single else out
 
-    def _inputs(self, features: torch.Tensor, ctxs: list[Context]) -> tuple[torch.Tensor, torch.Tensor]:
-        x = features
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(len(ctxs), -1, -1)
-        if x.dim() != 3 or x.shape[0] != len(ctxs) or x.shape[2] != self.in_features:
-            raise ValueError(
-                f"features must have shape (n, {self.in_features}) or ({len(ctxs)}, n, {self.in_features}); "
-                f"got {tuple(features.shape)}"
-            )
+    def _score(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Return the output ``(B, n, 1)`` on inputs ``x`` ``(B, n, d + K)`` of contexts ``idx`` ``(B,)``."""
+        raise NotImplementedError
+
+    def _inputs(self, x: torch.Tensor, ctxs: list[Context]) -> tuple[torch.Tensor, torch.Tensor]:
         idx = torch.as_tensor([self.hierarchy.index(c) for c in ctxs], dtype=torch.long, device=x.device)
         onehot = nn.functional.one_hot(idx, self.n_contexts).to(x.dtype)  # (B, K)
         onehot = onehot[:, None, :].expand(-1, x.shape[1], -1)
@@ -102,22 +105,6 @@ class _ContextInput(RewardModel):
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}, contexts={self.n_contexts}"
-
-
-def _seeded(seed: int | None) -> Any:
-    return torch.random.fork_rng(devices=[]) if seed is not None else _Null()
-
-
-class _Null:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-
-def _place(module: nn.Module, device: str | torch.device | None, dtype: torch.dtype) -> None:
-    module.to(device=torch.device(device) if device is not None else default_device(), dtype=dtype)
 
 
 class LinearReward(_ContextInput):
@@ -144,17 +131,11 @@ class LinearReward(_ContextInput):
         super().__init__()
         self._setup(hierarchy, in_features)
         with _seeded(seed):
-            if seed is not None:
-                torch.manual_seed(int(seed))
             self.linear = nn.Linear(self.in_features + self.n_contexts, 1)
         _place(self, device, dtype)
 
-    def forward(self, features: torch.Tensor, contexts: Sequence[Context] | Context) -> torch.Tensor:
-        """Rewards of ``B`` contexts: ``(n, d)`` or ``(B, n, d)`` -> ``(B, n)`` (``(n,)`` for one context)."""
-        ctxs, single = self._contexts(contexts)
-        x, _ = self._inputs(features, ctxs)
-        out = self.linear(x).squeeze(-1)
-        return out[0] if single else out
+    def _score(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        return self.linear(x)
 
 
 def _mlp(sizes: Sequence[int], activation: str) -> nn.Sequential:
@@ -204,17 +185,11 @@ class MonolithicReward(_ContextInput):
         self._setup(hierarchy, in_features)
         self.hidden = tuple(int(h) for h in hidden)
         with _seeded(seed):
-            if seed is not None:
-                torch.manual_seed(int(seed))
             self.net = _mlp((self.in_features + self.n_contexts, *self.hidden, 1), activation)
         _place(self, device, dtype)
 
-    def forward(self, features: torch.Tensor, contexts: Sequence[Context] | Context) -> torch.Tensor:
-        """Rewards of ``B`` contexts: ``(n, d)`` or ``(B, n, d)`` -> ``(B, n)`` (``(n,)`` for one context)."""
-        ctxs, single = self._contexts(contexts)
-        x, _ = self._inputs(features, ctxs)
-        out = self.net(x).squeeze(-1)
-        return out[0] if single else out
+    def _score(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
 
 
 class IndependentReward(_ContextInput):
@@ -249,8 +224,6 @@ class IndependentReward(_ContextInput):
         self._setup(hierarchy, in_features)
         self.hidden = tuple(int(h) for h in hidden)
         with _seeded(seed):
-            if seed is not None:
-                torch.manual_seed(int(seed))
             self.nets = BatchedMLP(
                 self.n_contexts,
                 (self.in_features + self.n_contexts, *self.hidden, 1),
@@ -259,12 +232,8 @@ class IndependentReward(_ContextInput):
             )
         _place(self, device, dtype)
 
-    def forward(self, features: torch.Tensor, contexts: Sequence[Context] | Context) -> torch.Tensor:
-        """Rewards of ``B`` contexts: ``(n, d)`` or ``(B, n, d)`` -> ``(B, n)`` (``(n,)`` for one context)."""
-        ctxs, single = self._contexts(contexts)
-        x, idx = self._inputs(features, ctxs)
-        out = self.nets(x, idx).squeeze(-1)
-        return out[0] if single else out
+    def _score(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        return self.nets(x, idx)
 
     def penalty(self, contexts: Sequence[Context], l1: float, l2: float) -> torch.Tensor:
         """``sum_kappa l1 |theta_kappa| + l2/2 |theta_kappa|^2`` with ``theta_kappa`` kappa's own network."""

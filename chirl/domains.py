@@ -640,34 +640,14 @@ def taxi_graph(domain: Any) -> Any:
     """Dietterich's Taxi task graph over a Taxi domain's flat model (the domain's own when it has one).
 
     Root -> Get, Put; Get -> pickup, Nav(t); Put -> dropoff, Nav(t); Nav(t) -> the four moves;
-    abstractions Get (row, col, passenger), Put (row, col, destination), Nav (row, col).
+    abstractions Get (row, col, passenger), Put (row, col, destination), Nav (row, col). A domain
+    without a graph gets :func:`hmdp.domains.taxi_graph.build` over its ``mdp`` and ``landmarks``.
     """
     if getattr(domain, "graph", None) is not None:
         return domain.graph
-    from hmdp.taskgraph import ParameterizedSubtask, Subtask, TaskGraph
+    from hmdp.domains.taxi_graph import build
 
-    loc = dict(domain.landmarks)
-    nav = ParameterizedSubtask(
-        "Nav",
-        parameter=("target", list(loc)),
-        children=["north", "south", "east", "west"],
-        terminates=lambda s, t: (s.row, s.col) == loc[t],
-        abstraction=["row", "col"],
-    )
-    get = Subtask(
-        "Get",
-        children=["pickup", nav],
-        terminates=lambda s: s.passenger == "taxi",
-        abstraction=["row", "col", "passenger"],
-    )
-    put = Subtask(
-        "Put",
-        children=["dropoff", nav],
-        terminates=lambda s: s.passenger != "taxi",
-        abstraction=["row", "col", "destination"],
-    )
-    root = Subtask("Root", children=[get, put], terminates=lambda s: False)
-    return TaskGraph(domain.mdp, root)
+    return build(domain.mdp, dict(domain.landmarks))
 
 
 def taxi_features(space: Any, keep: Sequence[str] | None, states: np.ndarray) -> np.ndarray:

@@ -326,6 +326,12 @@ def _draw_grid(
         )
 
 
+def _heat_map(ax: Axes, grid: np.ndarray, cmap: str) -> None:
+    """Draw ``grid`` ``(H, W)`` as a heat map (NaN cells blank) with a "value" colour bar."""
+    im = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, origin="upper", interpolation="nearest")
+    ax.figure.colorbar(im, ax=ax, shrink=0.8, label="value")  # type: ignore[union-attr]  # an Axes' figure
+
+
 def _cell_labels(labels: Mapping[Any, Any] | None) -> dict[tuple[int, int], str]:
     """Labels as cell -> text; a mapping text -> cell (a domain's ``landmarks``) is inverted."""
     out: dict[tuple[int, int], str] = {}
@@ -384,9 +390,7 @@ def plot_values(
     grid = value_grid(sp, values, fixed=fixed, reduce=reduce, row=row, col=col)
     H, W = grid.shape
     ax = _new_axes(ax, (H, W))
-    masked = np.ma.masked_invalid(grid)
-    im = ax.imshow(masked, cmap=cmap, origin="upper", interpolation="nearest")
-    ax.figure.colorbar(im, ax=ax, shrink=0.8, label="value")  # type: ignore[union-attr]  # an Axes' figure
+    _heat_map(ax, grid, cmap)
     if annotate is None:
         annotate = max(H, W) <= 12
     if annotate and np.isfinite(grid).any():
@@ -472,9 +476,7 @@ def plot_policy(
     )
     ax = _new_axes(ax, (H, W))
     if values is not None:
-        grid = value_grid(sp, values, fixed=fixed, row=row, col=col)
-        im = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, origin="upper", interpolation="nearest")
-        ax.figure.colorbar(im, ax=ax, shrink=0.8, label="value")  # type: ignore[union-attr]  # an Axes' figure
+        _heat_map(ax, value_grid(sp, values, fixed=fixed, row=row, col=col), cmap)
     table = dict(MOVE_DIRECTIONS)
     if directions:
         table.update({k.lower(): v for k, v in directions.items()})
@@ -905,6 +907,13 @@ def _pick(contexts: list[tuple[tuple[str, ...], Any, FactoredSpace]], key: str |
     )
 
 
+def _abstract_values(sol: Any, space: FactoredSpace) -> np.ndarray:
+    """Spread a subtask solution's values over its abstract space ``(space.size,)``, NaN where inactive."""
+    vals = np.full(space.size, np.nan)
+    vals[np.asarray(sol.states, dtype=np.int64)] = np.asarray(sol.values, dtype=np.float64)
+    return vals
+
+
 def solution_panels(
     solution: Any, subtasks: Sequence[str | tuple[str, ...]] | None = None
 ) -> dict[str, tuple[FactoredSpace, np.ndarray]]:
@@ -925,8 +934,7 @@ def solution_panels(
     chosen = contexts if subtasks is None else [_pick(contexts, k) for k in subtasks]
     out: dict[str, tuple[FactoredSpace, np.ndarray]] = {}
     for path, sol, space in chosen:
-        vals = np.full(space.size, np.nan)
-        vals[np.asarray(sol.states, dtype=np.int64)] = np.asarray(sol.values, dtype=np.float64)
+        vals = _abstract_values(sol, space)
         label = path[-1] if sum(1 for p, _, _ in chosen if p[-1] == path[-1]) == 1 else " > ".join(path)
         out[label] = (space, vals)
     return out
@@ -1001,10 +1009,7 @@ def plot_subtask_policy(
     states = np.asarray(sol.states, dtype=np.int64)
     pol = np.full(space.size, -1, dtype=np.int64)
     pol[states] = np.asarray(sol.policy, dtype=np.int64)
-    vals = None
-    if show_values:
-        vals = np.full(space.size, np.nan)
-        vals[states] = np.asarray(sol.values, dtype=np.float64)
+    vals = _abstract_values(sol, space) if show_values else None
     return plot_policy(
         space,
         pol,

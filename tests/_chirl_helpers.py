@@ -8,6 +8,7 @@ from chirl import ContextHierarchy, Demonstrations, LeafProblem
 from chirl._maxent import state_reward_model
 from hmdp.domains import goalnav
 from hmdp.solvers import value_iteration
+from tests._execution_helpers import taxi_graph as taxi_graph  # re-export: the one hand-written Taxi graph
 
 
 def taxi_hierarchy() -> ContextHierarchy:
@@ -77,34 +78,6 @@ def goalnav_demos(hierarchy, problems, n_per_context=4, seed=0) -> Demonstration
                     break
             segs.append((p.context, st, ac))
     return Demonstrations.from_segments(hierarchy, segs, problems=problems)
-
-
-def taxi_graph(mdp, landmarks):
-    """Dietterich's Taxi task graph (DESIGN.md): Root -> Get, Put; Get, Put -> pickup/dropoff, Nav(t)."""
-    from hmdp.taskgraph import ParameterizedSubtask, Subtask, TaskGraph
-
-    loc = dict(landmarks)
-    nav = ParameterizedSubtask(
-        "Nav",
-        parameter=("target", list(loc)),
-        children=["north", "south", "east", "west"],
-        terminates=lambda s, target: (s.row, s.col) == loc[target],
-        abstraction=["row", "col"],
-    )
-    get = Subtask(
-        "Get",
-        children=["pickup", nav],
-        terminates=lambda s: s.passenger == "taxi",
-        abstraction=["row", "col", "passenger"],
-    )
-    put = Subtask(
-        "Put",
-        children=["dropoff", nav],
-        terminates=lambda s: s.passenger != "taxi",
-        abstraction=["row", "col", "destination"],
-    )
-    root = Subtask("Root", children=[get, put], terminates=lambda s: False)
-    return TaskGraph(mdp, root)
 
 
 def taxi_features(space, abstraction, states, terminal=None):

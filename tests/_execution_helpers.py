@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 from hmdp import TabularMDP
@@ -10,9 +10,18 @@ from hmdp.taskgraph import HierarchicalPolicy, ParameterizedSubtask, Subtask, Ta
 
 
 def taxi_graph(
-    mdp: TabularMDP, loc: dict[str, tuple[int, int]], *, put_children: Sequence[str] = ("dropoff", "nav")
+    mdp: TabularMDP,
+    landmarks: Mapping[str, tuple[int, int]] | Iterable[tuple[str, tuple[int, int]]],
+    *,
+    put_children: Sequence[str] = ("dropoff", "nav"),
 ) -> TaskGraph:
-    """Dietterich's Taxi graph, written here independently of hmdp.domains."""
+    """Dietterich's Taxi graph with per-State predicates, written here independently of hmdp.domains.
+
+    Root -> Get, Put; Get -> pickup, Nav(t); Put -> ``put_children`` ("nav" standing for Nav(t));
+    Nav(t) -> the four moves. No pseudo-reward. The tests' one hand-written copy of the graph
+    (the per-State reference for :func:`hmdp.domains.taxi_graph.build` and the chirl tests).
+    """
+    loc = dict(landmarks)
     nav = ParameterizedSubtask(
         "Nav",
         parameter=("target", list(loc)),

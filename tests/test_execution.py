@@ -18,22 +18,23 @@ from tests._execution_helpers import MixturePolicy, TablePolicy, taxi_graph
 # ---- fixtures ------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def det() -> tuple[Any, TaskGraph, Any, np.ndarray]:
-    d = taxi.make(size=5, terminals=4, slip=0.0)
+def solved_taxi(slip: float) -> tuple[Any, TaskGraph, Any, np.ndarray]:
+    """5x5 Taxi: the domain, the hand-written graph, its hierarchical solution, the flat optimal values."""
+    d = taxi.make(size=5, terminals=4, slip=slip)
     g = taxi_graph(d.mdp, dict(d.landmarks))
     hs = solve_hierarchy(g)
     flat = value_iteration(d.mdp, tol=1e-12).values
     return d, g, hs, flat
+
+
+@pytest.fixture(scope="module")
+def det() -> tuple[Any, TaskGraph, Any, np.ndarray]:
+    return solved_taxi(0.0)
 
 
 @pytest.fixture(scope="module")
 def rainy() -> tuple[Any, TaskGraph, Any, np.ndarray]:
-    d = taxi.make(size=5, terminals=4, slip=0.2)
-    g = taxi_graph(d.mdp, dict(d.landmarks))
-    hs = solve_hierarchy(g)
-    flat = value_iteration(d.mdp, tol=1e-12).values
-    return d, g, hs, flat
+    return solved_taxi(0.2)
 
 
 def corridor() -> tuple[TabularMDP, TaskGraph]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium
 import numpy as np
 import pytest
@@ -339,13 +341,15 @@ def go_ends(s, t) -> bool:
     return (s.row, s.col) == COINS[t] or (t != "H" and s.a == "bag" and s.b == "bag")
 
 
-def coin_graph(mdp: TabularMDP) -> TaskGraph:
+def coin_graph(mdp: TabularMDP, *, go_pseudo_reward: Any = None) -> TaskGraph:
+    """Root -> CollectA, CollectB, Return; each -> Go(to) -> moves (``go_pseudo_reward`` on Go)."""
     go = ParameterizedSubtask(
         "Go",
         parameter=("to", ["A", "B", "H"]),
         children=MOVES,
         terminates=go_ends,
         abstraction=["row", "col"],
+        pseudo_reward=go_pseudo_reward,
     )
     get_a = Subtask(
         "CollectA",
@@ -388,34 +392,8 @@ def test_pseudo_reward_shapes_only_its_own_subtask():
     mdp = coin_mdp(0.2)
     g = coin_graph(mdp)
     base = solve_hierarchy(g)
-    go = ParameterizedSubtask(
-        "Go",
-        parameter=("to", ["A", "B", "H"]),
-        children=MOVES,
-        terminates=go_ends,
-        abstraction=["row", "col"],
-        pseudo_reward=lambda s, t: 100.0 if (s.row, s.col) == COINS[t] else 0.0,
-    )
-    get_a = Subtask(
-        "CollectA",
-        children=["pick_a", go.bind("A")],
-        terminates=lambda s: s.a == "bag",
-        abstraction=["row", "col", "a"],
-    )
-    get_b = Subtask(
-        "CollectB",
-        children=["pick_b", go.bind("B")],
-        terminates=lambda s: s.b == "bag" or s.a == "floor",
-        abstraction=["row", "col", "b"],
-    )
-    home = Subtask(
-        "Return",
-        children=[go.bind("H")],
-        terminates=lambda s: (s.row, s.col) == COINS["H"],
-        abstraction=["row", "col"],
-    )
     shaped = solve_hierarchy(
-        TaskGraph(mdp, Subtask("Root", children=[get_a, get_b, home], terminates=lambda s: False))
+        coin_graph(mdp, go_pseudo_reward=lambda s, t: 100.0 if (s.row, s.col) == COINS[t] else 0.0)
     )
     np.testing.assert_allclose(shaped.values, base.values, atol=1e-8)  # not passed up
     sol = shaped.solution("Go(A)")

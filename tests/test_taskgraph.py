@@ -11,6 +11,7 @@ from hmdp import FactoredSpace, TabularMDP, TaskGraphError
 from hmdp.domains import taxi
 from hmdp.domains.taxi_graph import build as build_taxi
 from hmdp.taskgraph import Columns, ParameterizedSubtask, Subtask, TaskGraph
+from tests._execution_helpers import taxi_graph
 
 GYM_LOC = {"R": (0, 0), "G": (0, 4), "Y": (4, 0), "B": (4, 3)}
 MOVES = ["south", "north", "east", "west"]
@@ -19,31 +20,6 @@ MOVES = ["south", "north", "east", "west"]
 @pytest.fixture(scope="module")
 def taxi5():
     return taxi.make(5, 4)
-
-
-def per_state_taxi_graph(mdp: TabularMDP) -> TaskGraph:
-    """Taxi's graph written with per-State predicates (the DESIGN.md example)."""
-    nav = ParameterizedSubtask(
-        "Nav",
-        parameter=("target", ["R", "G", "Y", "B"]),
-        children=MOVES,
-        terminates=lambda s, target: (s.row, s.col) == GYM_LOC[target],
-        abstraction=["row", "col"],
-    )
-    get = Subtask(
-        "Get",
-        children=["pickup", nav],
-        terminates=lambda s: s.passenger == "taxi",
-        abstraction=["row", "col", "passenger"],
-    )
-    put = Subtask(
-        "Put",
-        children=["dropoff", nav],
-        terminates=lambda s: s.passenger != "taxi",
-        abstraction=["row", "col", "destination"],
-    )
-    root = Subtask("Root", children=[get, put], terminates=lambda s: False)
-    return TaskGraph(mdp, root)
 
 
 def line_mdp(n: int = 4, terminal_end: bool = True) -> TabularMDP:
@@ -85,7 +61,7 @@ def test_masks_match_predicates_and_per_state_form(taxi5):
         np.testing.assert_array_equal(g[f"Nav({t})"].terminal, expect)
     np.testing.assert_array_equal(g["Get"].terminal, (cols[:, 2] == 4) | mdp.terminal)
     np.testing.assert_array_equal(g["Root"].terminal, mdp.terminal)
-    slow = per_state_taxi_graph(mdp)
+    slow = taxi_graph(mdp, GYM_LOC)  # per-State predicates (the DESIGN.md example)
     for a, b in zip(g.subtasks, slow.subtasks, strict=True):
         assert a.name == b.name
         np.testing.assert_array_equal(a.terminal, b.terminal)

@@ -134,6 +134,21 @@ def _check_abstraction(name: str, abstraction: Any) -> tuple[str, ...] | None:
     return names
 
 
+def _check_behaviour(
+    name: str,
+    terminates: Predicate,
+    pseudo_reward: PseudoReward | None,
+    abstraction: Any,
+    vectorized: Any,
+) -> tuple[Predicate, PseudoReward | None, tuple[str, ...] | None, bool]:
+    """Validate what a (parameterized) subtask does: its predicates, abstraction and vectorized flag."""
+    if not callable(terminates):
+        raise TaskGraphError(f"subtask {name!r}: terminates must be callable; got {terminates!r}")
+    if pseudo_reward is not None and not callable(pseudo_reward):
+        raise TaskGraphError(f"subtask {name!r}: pseudo_reward must be callable; got {pseudo_reward!r}")
+    return terminates, pseudo_reward, _check_abstraction(name, abstraction), bool(vectorized)
+
+
 class Subtask:
     """A MAXQ subtask ``<T_i, A_i, R_i>``.
 
@@ -168,14 +183,9 @@ class Subtask:
     ) -> None:
         self.name = _check_name(name, "subtask")
         self.children: tuple[Any, ...] = _check_children(name, children)
-        if not callable(terminates):
-            raise TaskGraphError(f"subtask {name!r}: terminates must be callable; got {terminates!r}")
-        if pseudo_reward is not None and not callable(pseudo_reward):
-            raise TaskGraphError(f"subtask {name!r}: pseudo_reward must be callable; got {pseudo_reward!r}")
-        self.terminates = terminates
-        self.pseudo_reward = pseudo_reward
-        self.abstraction = _check_abstraction(name, abstraction)
-        self.vectorized = bool(vectorized)
+        self.terminates, self.pseudo_reward, self.abstraction, self.vectorized = _check_behaviour(
+            name, terminates, pseudo_reward, abstraction, vectorized
+        )
         # set by ParameterizedSubtask.bind
         self.family: str = name
         self.parameter: tuple[str, Hashable] | None = None
@@ -252,14 +262,9 @@ class ParameterizedSubtask:
             ) from None
         self.parameter: tuple[str, tuple[Hashable, ...]] = (pname, vals)
         self.children: tuple[Any, ...] = _check_children(name, children)
-        if not callable(terminates):
-            raise TaskGraphError(f"subtask {name!r}: terminates must be callable; got {terminates!r}")
-        if pseudo_reward is not None and not callable(pseudo_reward):
-            raise TaskGraphError(f"subtask {name!r}: pseudo_reward must be callable; got {pseudo_reward!r}")
-        self.terminates = terminates
-        self.pseudo_reward = pseudo_reward
-        self.abstraction = _check_abstraction(name, abstraction)
-        self.vectorized = bool(vectorized)
+        self.terminates, self.pseudo_reward, self.abstraction, self.vectorized = _check_behaviour(
+            name, terminates, pseudo_reward, abstraction, vectorized
+        )
         self._bindings: dict[Hashable, Subtask] = {}
 
     @property

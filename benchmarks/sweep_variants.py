@@ -1,0 +1,165 @@
+"""Probe of Bellman-sweep kernel variants at S = 1e6 (docs/benchmarks.md, "what was tried").
+
+Same random model as ``benchmarks/solvers.py``. Times (medians of 7, ms) at 1 and 2 numba
+threads: scipy's action-major baseline, the gather-only probe, the production kernel
+(``sweep_range`` serial, ``bellman_sweep`` over 256 chunks), the same loop with
+``fastmath`` + ``error_model="numpy"``, with fixed-trip ``for`` rows, with 2 / 16 chunks,
+and with a software prefetch of ``v[idx[k + D]]`` (LLVM ``llvm.prefetch``). Every variant
+is checked to give the production kernel's values (exactly; fastmath to rounding). Usage::
+
+    python benchmarks/sweep_variants.py [S]
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import njit, prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks.solvers import _gather_probe, action_major, random_model, time_scipy
+from hmdp.solvers import _kernels as K
+from hmdp.solvers._common import prepare
+
+
+@intrinsic
+def _prefetch(typingctx: Any, arr: Any, idx: Any) -> Any:
+    """``llvm.prefetch`` (read, high locality) of ``arr[idx]``."""
+    sig = types.void(arr, idx)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(
+            context, builder, aryty, ary, [args[1]], wraparound=False, boundscheck=False
+        )
+        i8p = ir.PointerType(ir.IntType(8))
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), "llvm.prefetch.p0"
+        )
+        builder.call(
+            fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)]
+        )
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+def _variant(fastmath: bool, for_rows: bool, prefetch: int) -> Callable[..., Any]:
+    @njit(fastmath=fastmath, error_model="numpy" if fastmath else "python")
+    def sweep(indptr, indices, weights, rmask, terminal, tv, v, v_out, lo, hi):  # pragma: no cover
+        n_actions = rmask.shape[1]
+        nnz = indices.shape[0]
+        dmin = np.inf
+        dmax = -np.inf
+        row = lo * n_actions
+        k = indptr[row]
+        for s in range(lo, hi):
+            best = -np.inf
+            for a in range(n_actions):
+                acc = rmask[s, a]
+                if for_rows:
+                    for j in range(indptr[row], indptr[row + 1]):
+                        acc += weights[j] * v[np.uint32(indices[j])]
+                else:
+                    end = indptr[row + 1]
+                    while k < end:
+                        if prefetch > 0 and k + prefetch < nnz:
+                            _prefetch(v, np.uint32(indices[k + prefetch]))
+                        acc += weights[k] * v[np.uint32(indices[k])]
+                        k += 1
+                best = max(best, acc)
+                row += 1
+            if terminal[s]:
+                best = tv[s]
+            else:
+                d = best - v[s]
+                dmin = min(dmin, d)
+                dmax = max(dmax, d)
+            v_out[s] = best
+        return dmin, dmax
+
+    return sweep
+
+
+def _parallel(kern: Callable[..., Any]) -> Callable[..., Any]:
+    @njit(parallel=True)
+    def par(
+        indptr, indices, weights, rmask, terminal, tv, v, v_out, n_chunks, lo_o, hi_o
+    ):  # pragma: no cover
+        n = rmask.shape[0]
+        for c in prange(n_chunks):
+            lo = n * c // n_chunks
+            hi = n * (c + 1) // n_chunks
+            a, b = kern(indptr, indices, weights, rmask, terminal, tv, v, v_out, lo, hi)
+            lo_o[c] = a
+            hi_o[c] = b
+
+    return par
+
+
+def _median(fn: Callable[[], Any], repeats: int = 7) -> float:
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1e3
+
+
+def main() -> int:
+    S = int(float(sys.argv[1])) if len(sys.argv) > 1 else 1_000_000
+    mdp, _ = random_model(S)
+    p = prepare(mdp)
+    v = np.random.default_rng(1).random(S)
+    ref = np.empty(S)
+    out = np.empty(S)
+    K.sweep_range(*p.hard_args, v, ref, 0, S)
+    P, R = action_major(mdp)
+    variants = {
+        "production": K.sweep_range,
+        "fastmath": _variant(True, False, 0),
+        "for-rows": _variant(False, True, 0),
+        "prefetch32": _variant(False, False, 32),
+        "prefetch128": _variant(False, False, 128),
+    }
+    for name, kern in variants.items():
+        kern(*p.hard_args, v, out, 0, S)
+        # fastmath may reassociate the row sums: equal to rounding, the others bit for bit
+        assert (
+            np.allclose(out, ref, rtol=1e-13, atol=0) if name == "fastmath" else np.array_equal(out, ref)
+        ), name
+    print(f"# S = {S:,}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    for nt in (1, 2):
+        numba.set_num_threads(nt)
+        row = {
+            "scipy": time_scipy(P, R, 7) * 1e3,
+            "gather": _median(lambda: _gather_probe(p.indices, p.weights, v)),
+        }
+        for name, kern in variants.items():
+            par = K.bellman_sweep if name == "production" else _parallel(kern)
+            row[f"{name} serial"] = _median(lambda kern=kern: kern(*p.hard_args, v, out, 0, S))
+            for nc in (256,) if name != "production" else (2, 16, 256):
+                lo, hi = np.empty(nc), np.empty(nc)
+                row[f"{name} {nc} chunks"] = _median(
+                    lambda par=par, nc=nc, lo=lo, hi=hi: par(*p.hard_args, v, out, nc, lo, hi)
+                )
+        print(f"{nt} thread(s): " + ", ".join(f"{k} {x:.1f} ms" for k, x in row.items()), flush=True)
+    print(f"# load average at end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
