@@ -27,7 +27,7 @@ def run_page(page: Path) -> dict[str, object]:
 def test_guide_code_blocks_run(capsys) -> None:
     ns = run_page(ROOT / "docs" / "guide.md")
     # the guide's claims, checked on its own objects
-    sol, v, hs, graph = ns["sol"], ns["v"], ns["hs"], ns["graph"]
+    sol, v, graph = ns["sol"], ns["v"], ns["graph"]
     assert sol.converged and np.allclose(v, sol.values, atol=1e-6)  # type: ignore[attr-defined]
     assert graph.check_abstractions() == []  # type: ignore[attr-defined]
     mu = ns["mu"]
