@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hmdp.solvers._kernels import uniform_available
+
 _LOG2E = 1.4426950408889634
 _LN2_HI = 6.93147180369123816490e-01
 _LN2_LO = 1.90821492927058770002e-10
@@ -201,17 +203,7 @@ def _normalise(terminal, available, temperature, plain, mantissa, pow2, v, pi): 
                 pi[s, a] = mantissa[base + a] * pow2[base + a] * inv
             continue
         if terminal[s]:
-            n_av = 0
-            for a in range(n_actions):
-                if available[s, a]:
-                    n_av += 1
-            for a in range(n_actions):
-                if n_av == 0:
-                    pi[s, a] = 1.0 / n_actions
-                elif available[s, a]:
-                    pi[s, a] = 1.0 / n_av
-                else:
-                    pi[s, a] = 0.0
+            uniform_available(available, s, pi)
             continue
         tot = 0.0
         for a in range(n_actions):

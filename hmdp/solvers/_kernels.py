@@ -410,6 +410,27 @@ def stochastic_policy_sweep(
 
 
 @njit(cache=True)
+def uniform_available(available, s, pi_out):  # pragma: no cover - jitted
+    """Write into ``pi_out[s]`` the uniform distribution over the available actions of ``s``.
+
+    Terminal states keep this policy (their value is fixed); a state with no available action
+    gets the uniform distribution over all actions.
+    """
+    n_actions = available.shape[1]
+    n_av = 0
+    for a in range(n_actions):
+        if available[s, a]:
+            n_av += 1
+    for a in range(n_actions):
+        if n_av == 0:
+            pi_out[s, a] = 1.0 / n_actions
+        elif available[s, a]:
+            pi_out[s, a] = 1.0 / n_av
+        else:
+            pi_out[s, a] = 0.0
+
+
+@njit(cache=True)
 def soft_range(
     indptr, indices, weights, rewards, terminal, terminal_values, available, v, v_out, temperature, lo, hi
 ):  # pragma: no cover - jitted
@@ -511,18 +532,9 @@ def soft_step_range(
     inv_t = 1.0 / temperature
     for s in range(lo, hi):
         if terminal[s]:
-            n_av = 0
             for a in range(n_actions):
                 q_out[s, a] = terminal_values[s]
-                if available[s, a]:
-                    n_av += 1
-            for a in range(n_actions):
-                if n_av == 0:
-                    pi_out[s, a] = 1.0 / n_actions
-                elif available[s, a]:
-                    pi_out[s, a] = 1.0 / n_av
-                else:
-                    pi_out[s, a] = 0.0
+            uniform_available(available, s, pi_out)
             v_out[s] = terminal_values[s]
             continue
         m = -np.inf
