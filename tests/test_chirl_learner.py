@@ -130,7 +130,6 @@ def test_learner_rejects_bad_configuration(goalnav):
 
 
 def test_warm_start_passes_previous_values(goalnav, monkeypatch, tmp_path):
-    import chirl._maxent as mx
     import hmdp.solvers
 
     _, probs, demos = goalnav
@@ -142,7 +141,6 @@ def test_warm_start_passes_previous_values(goalnav, monkeypatch, tmp_path):
         return real(model, **kw)
 
     monkeypatch.setattr(hmdp.solvers, "soft_value_iteration", soft_with_values0)
-    monkeypatch.setattr(mx, "_VALUES0", True)
     learner = CHIRL(probs, demos, seed=0, eval_every=0)
     learner.fit(2, progress=False)
     n = len(learner.trained_contexts)

@@ -330,6 +330,7 @@ CALLS = {
     "value_iteration": lambda m, **k: value_iteration(m, **k),
     "gauss-seidel": lambda m, **k: value_iteration(m, method="gauss-seidel", **k),
     "soft_value_iteration": lambda m, **k: soft_value_iteration(m, **k),
+    "soft_policy_iteration": lambda m, **k: soft_value_iteration(m, method="policy-iteration", **k),
     "policy_evaluation": lambda m, **k: policy_evaluation(
         m, np.zeros(m.n_states, int), method="iterative", **k
     ),

@@ -71,10 +71,15 @@ UNDISCOUNTED = 1.0 - 1e-12
 _ROW_TOL = 1e-9
 #: below this many states, or on one thread, kernels run serially (no parallel launch)
 PARALLEL_MIN_STATES = 20_000
-#: exact policy solves (evaluation, occupancy) up to this many states use a dense LU
+#: exact policy solves (evaluation, occupancy) up to this many states may use a dense LU
 #: (``numpy.linalg.solve``, ~0.1 ms at 100 states) instead of scipy's sparse SuperLU, whose
-#: fixed cost (matrix conversions, symbolic analysis) is ~1-2 ms and which fills in on random models
+#: fixed cost is ~0.3 ms and which fills in on random models with many successors
 DENSE_MAX_STATES = 1024
+#: ... but only when the model is small or its rows are dense: a dense LU of 1024 states costs
+#: ~40 ms on one thread and, through threaded BLAS, ~300 ms while another process holds a core,
+#: against ~1.5 ms for SuperLU on a grid-world's policy matrix (JctNav, 8,000 non-zeros)
+DENSE_ALWAYS_STATES = 128
+DENSE_MIN_FILL = 1.0 / 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -418,6 +423,51 @@ def dense_policy_matrix(prep: Prepared, probs: np.ndarray) -> np.ndarray:
     out = np.empty((S, S))
     K.dense_policy_matrix(prep.indptr, prep.indices, prep.weights, prep.terminal, probs, out)
     return out
+
+
+def use_dense(prep: Prepared) -> bool:
+    """Whether exact policy solves on this model use a dense LU (see ``DENSE_MIN_FILL``)."""
+    S = prep.n_states
+    if S <= DENSE_ALWAYS_STATES:
+        return True
+    # nnz(W) bounds nnz(P_pi) from above; a model this dense fills a sparse LU in anyway
+    return S <= DENSE_MAX_STATES and prep.indices.size >= DENSE_MIN_FILL * S * S
+
+
+def policy_solve(
+    prep: Prepared, probs: np.ndarray, rhs: np.ndarray, *, transpose: bool, what: str
+) -> np.ndarray:
+    """Solve ``(I - P_pi) x = rhs`` (``transpose``: ``(I - P_pi)^T x = rhs``) exactly.
+
+    Dense LU for small or dense models (:func:`use_dense`), else SuperLU on ``I - P_pi``
+    assembled in CSR by a numba kernel (minimum-degree ordering on ``A^T + A``, which suits
+    the near-symmetric sparsity of grid models: 1.3 ms against COLAMD's 6 ms at 1024 states).
+    Raises :class:`ModelError` naming ``what`` when the system is singular.
+
+    Parameters
+    ----------
+    prep : Prepared
+    probs : float array, shape (S, A)
+        A checked stochastic policy (rows at terminal states are ignored).
+    rhs : float array, shape (S,)
+    """
+    if use_dense(prep):
+        return solve_policy_system(dense_policy_matrix(prep, probs), rhs, transpose=transpose, what=what)
+    import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
+
+    S = prep.n_states
+    ptr, cols, vals = K.policy_system_csr(prep.indptr, prep.indices, prep.weights, prep.terminal, probs)
+    # the CSR arrays of M read as CSC are M^T: factor M^T and solve M x = b with trans="T"
+    mt = sp.csc_matrix((vals, cols, ptr), shape=(S, S))
+    mt.sort_indices()
+    try:
+        lu = spla.splu(mt, permc_spec="MMD_AT_PLUS_A")
+        x = lu.solve(np.ascontiguousarray(rhs, dtype=np.float64), trans="N" if transpose else "T")
+    except RuntimeError:  # SuperLU: "Factor is exactly singular"
+        x = np.full(S, np.nan)
+    if not np.isfinite(x).all():
+        raise ModelError(f"{what} is singular")
+    return np.asarray(x, dtype=np.float64)
 
 
 def solve_policy_system(P: Any, rhs: np.ndarray, *, transpose: bool, what: str) -> np.ndarray:

@@ -36,12 +36,12 @@ from hmdp.solvers._common import (
     check_vector,
     chunked,
     chunked_map,
-    dense_policy_matrix,
     future_steps,
     macqueen,
     not_converged,
     policy_matrix,
     policy_rho,
+    policy_solve,
     prepare,
     solve_policy_system,
     threads,
@@ -357,12 +357,12 @@ def policy_evaluation(
 
 
 def _evaluate_exact(prep: Prepared, probs: np.ndarray) -> np.ndarray:
-    P = dense_policy_matrix(prep, probs) if prep.n_states <= DENSE_MAX_STATES else policy_matrix(prep, probs)
     r = np.einsum("sa,sa->s", np.where(prep.active, prep.rewards, 0.0), probs)
     r[prep.terminal] = prep.terminal_values[prep.terminal]
-    return solve_policy_system(
-        P, r, transpose=False, what="policy evaluation: the linear system (I - P_pi) v = r_pi"
-    )
+    what = "policy evaluation: the linear system (I - P_pi) v = r_pi"
+    if prep.n_states <= DENSE_MAX_STATES:
+        return policy_solve(prep, probs, r, transpose=False, what=what)
+    return solve_policy_system(policy_matrix(prep, probs), r, transpose=False, what=what)
 
 
 def _evaluate_iterative(

@@ -754,3 +754,46 @@ def dense_policy_matrix(indptr, indices, weights, terminal, probs, out):  # prag
             row = s * n_actions + a
             for k in range(indptr[row], indptr[row + 1]):
                 out[s, indices[k]] += p * weights[k]
+
+
+@njit(cache=True)
+def policy_system_csr(indptr, indices, weights, terminal, probs):  # pragma: no cover - jitted
+    """CSR arrays ``(indptr, indices, data)`` of ``I - P_pi``, ``P_pi = sum_a probs[s, a] W(s, a, .)``.
+
+    Terminal rows are the identity row. Duplicate columns (two actions reaching one
+    state) are summed through a dense accumulator with a per-row marker; columns are
+    left unsorted (the caller sorts them, in C).
+    """
+    n_states, n_actions = probs.shape
+    cap = indptr[indptr.shape[0] - 1] + n_states
+    ptr = np.empty(n_states + 1, dtype=np.int64)
+    cols = np.empty(cap, dtype=np.int32)
+    vals = np.empty(cap)
+    acc = np.zeros(n_states)
+    mark = np.full(n_states, -1, dtype=np.int64)
+    nnz = 0
+    for s in range(n_states):
+        ptr[s] = nnz
+        start = nnz
+        mark[s] = s
+        acc[s] = 1.0
+        cols[nnz] = s
+        nnz += 1
+        if not terminal[s]:
+            for a in range(n_actions):
+                p = probs[s, a]
+                if p == 0.0:
+                    continue
+                row = s * n_actions + a
+                for k in range(indptr[row], indptr[row + 1]):
+                    j = np.int64(indices[k])
+                    if mark[j] != s:
+                        mark[j] = s
+                        acc[j] = 0.0
+                        cols[nnz] = j
+                        nnz += 1
+                    acc[j] -= p * weights[k]
+        for t in range(start, nnz):
+            vals[t] = acc[cols[t]]
+    ptr[n_states] = nnz
+    return ptr, cols[:nnz], vals[:nnz]

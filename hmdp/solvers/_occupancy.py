@@ -32,9 +32,9 @@ from hmdp.solvers._common import (
     check_proper,
     check_tol,
     check_vector,
-    dense_policy_matrix,
     not_converged,
     policy_matrix,
+    policy_solve,
     prepare,
     solve_policy_system,
 )
@@ -90,11 +90,11 @@ def occupancy(
         raise ModelError("per_step=True needs a finite-horizon policy of shape (H, S, A)")
     det, probs = check_policy(prep, policy)
     what = "occupancy: the linear system (I - P_pi)^T mu = start"
-    if method == "exact" and S <= DENSE_MAX_STATES:  # small: dense LU, no scipy conversions
-        Pd = dense_policy_matrix(prep, probs)
-        if float(Pd.sum(axis=1).max()) >= UNDISCOUNTED:
-            check_proper(sp.csr_matrix(Pd), prep.terminal, "the policy")
-        return solve_policy_system(Pd, x0, transpose=True, what=what)
+    if method == "exact" and S <= DENSE_MAX_STATES:  # small: no scipy policy matrix unless needed
+        row_sums = np.einsum("sa,sa->s", np.where(prep.active, prep.total, 0.0), probs)
+        if float(row_sums.max(initial=0.0)) >= UNDISCOUNTED:
+            check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
+        return policy_solve(prep, probs, x0, transpose=True, what=what)
     P = policy_matrix(prep, probs)
     rho = float(np.asarray(P.sum(axis=1)).max()) if P.nnz else 0.0
     if rho >= UNDISCOUNTED:

@@ -1,0 +1,141 @@
+"""Soft policy iteration and the sparse exact policy solves, against dense numpy references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hmdp import SMDP, ModelError, TabularMDP
+from hmdp.solvers import occupancy, policy_evaluation, soft_value_iteration
+from hmdp.solvers._common import DENSE_ALWAYS_STATES, prepare, use_dense
+from tests import reference as ref
+from tests.strategies import mdps, proper_mdps, smdps
+
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _scale(v: np.ndarray) -> float:
+    return 1.0 + float(np.abs(v).max())
+
+
+def _sparse_mdp(S: int, *, seed: int, gamma: float = 0.95, terminal: bool = True) -> TabularMDP:
+    """A model above the dense threshold with 3 successors per row (the sparse LU path)."""
+    rng = np.random.default_rng(seed)
+    A, k = 4, 3
+    rows = np.repeat(np.arange(S * A), k)
+    cols = rng.integers(0, S, size=S * A * k)
+    T = sp.csr_matrix((rng.random(S * A * k) + 0.1, (rows, cols)), shape=(S * A, S))
+    T = sp.csr_matrix(sp.diags(1.0 / np.asarray(T.sum(axis=1)).ravel()) @ T)
+    term = (np.arange(S) % 11 == 0) if terminal else None
+    avail = rng.random((S, A)) < 0.8
+    avail[:, 0] = True
+    return TabularMDP(T, rng.normal(size=(S, A)), gamma, terminal=term, available=avail)
+
+
+def _reference(model, rewards, temperature=1.0):
+    d = ref.dense(model)
+    if rewards is None:
+        return d, *ref.soft_values(model, d.R, d.tv, temperature)
+    if rewards.ndim == 1:
+        R, tv = np.repeat(rewards[:, None], d.A, axis=1), np.where(d.terminal, rewards, 0.0)
+    else:
+        R, tv = rewards, d.tv
+    return d, *ref.soft_values(model, R, tv, temperature)
+
+
+@SETTINGS
+@given(
+    data=st.data(),
+    model=st.one_of(mdps(), smdps()),
+    kind=st.sampled_from(["model", "state", "pair"]),
+    temperature=st.sampled_from([1.0, 0.3, 3.0]),
+    warm=st.booleans(),
+)
+def test_policy_iteration_matches_dense_reference(data, model, kind, temperature, warm):
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    S, A = model.n_states, model.n_actions
+    rewards = {"model": None, "state": rng.normal(size=S), "pair": rng.normal(size=(S, A))}[kind]
+    d, V, Q, PI = _reference(model, rewards, temperature)
+    values0 = rng.normal(size=S) * 10 if warm else None
+    res = soft_value_iteration(
+        model, rewards=rewards, temperature=temperature, tol=1e-10, method="policy-iteration", values0=values0
+    )
+    assert res.converged and res.error_bound <= 1e-10
+    atol = 1e-10 + 1e-12 * _scale(V)
+    np.testing.assert_allclose(res.values, V, rtol=0, atol=atol)
+    live = ~d.terminal
+    np.testing.assert_allclose(res.q[live], Q[live], rtol=0, atol=atol)
+    np.testing.assert_allclose(res.policy[live], PI[live], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(res.policy.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(res.values[d.terminal], (d.tv if kind != "state" else rewards)[d.terminal])
+
+
+@SETTINGS
+@given(model=proper_mdps())
+def test_policy_iteration_gamma_one_proper(model):
+    # every soft policy is proper (a route to the terminal state has positive probability); the
+    # rewards pay for more than the entropy bonus (<= log A a step), so soft values are finite
+    d = ref.dense(model)
+    r = d.R - np.log(d.A) - 0.5
+    d, V, _, _ = _reference(model, r)
+    res = soft_value_iteration(model, rewards=r, tol=1e-9, method="policy-iteration")
+    assert res.converged
+    np.testing.assert_allclose(res.values, V, rtol=0, atol=1e-8 * _scale(V))
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_sparse_path_policy_iteration_and_occupancy(terminal):
+    model = _sparse_mdp(400, seed=1, terminal=terminal)
+    prep = prepare(model)
+    assert model.n_states > DENSE_ALWAYS_STATES and not use_dense(prep)
+    rng = np.random.default_rng(2)
+    r = rng.normal(size=400)
+    _, V, _, PI = _reference(model, r)
+    vi = soft_value_iteration(model, rewards=r, tol=1e-10)
+    pi_ = soft_value_iteration(model, rewards=r, tol=1e-10, method="policy-iteration")
+    np.testing.assert_allclose(pi_.values, V, rtol=0, atol=1e-10 * _scale(V))
+    np.testing.assert_allclose(pi_.values, vi.values, rtol=0, atol=2e-10 * _scale(V))
+    assert pi_.iterations <= 8  # quadratic convergence: a handful of exact solves
+    # warm start from a nearby reward takes fewer solves and reaches the same point
+    r2 = r + 1e-2 * rng.normal(size=400)
+    cold = soft_value_iteration(model, rewards=r2, tol=1e-10, method="policy-iteration")
+    warm = soft_value_iteration(model, rewards=r2, tol=1e-10, method="policy-iteration", values0=pi_.values)
+    assert warm.iterations < cold.iterations
+    np.testing.assert_allclose(warm.values, cold.values, rtol=0, atol=2e-10 * _scale(V))
+    # exact occupancy and policy evaluation on the sparse path equal the dense numpy solves
+    start = rng.normal(size=400)
+    expect = ref.occupancy(model, PI, start)
+    np.testing.assert_allclose(occupancy(model, PI, start), expect, rtol=0, atol=1e-10 * _scale(expect))
+    det = vi.policy.argmax(axis=1)
+    v_ref = ref.policy_values(model, det)
+    np.testing.assert_allclose(policy_evaluation(model, det), v_ref, rtol=0, atol=1e-10 * _scale(v_ref))
+
+
+def test_policy_iteration_counts_and_warns():
+    model = _sparse_mdp(300, seed=3, gamma=0.99)
+    with pytest.warns(match="stopped after 1 iterations"):
+        res = soft_value_iteration(model, tol=1e-12, max_iter=1, method="policy-iteration")
+    assert not res.converged and res.error_bound > 1e-12
+    # the reported bound is a true bound on the returned values
+    _, V, _, _ = _reference(model, None)
+    assert np.abs(res.values - V).max() <= res.error_bound * (1 + 1e-9)
+
+
+def test_policy_iteration_bad_arguments():
+    model = _sparse_mdp(20, seed=4)
+    with pytest.raises(ModelError, match="method must be one of 'value-iteration', 'policy-iteration'"):
+        soft_value_iteration(model, method="newton")
+    with pytest.raises(ModelError, match="method='policy-iteration' is for the infinite horizon"):
+        soft_value_iteration(model, horizon=3, method="policy-iteration")
+
+
+@pytest.mark.parametrize("S", [2, 300])
+def test_policy_iteration_never_terminating_model_is_an_error(S):
+    # an SMDP whose rows keep all weight and no terminal state (a TabularMDP refuses this at
+    # construction): the soft policy's linear system (I - P) is singular
+    model = SMDP.from_arrays(sp.identity(S, format="csr"), -np.ones((S, 1)))
+    with pytest.raises(ModelError, match=r"soft policy iteration: the linear system .* is singular"):
+        soft_value_iteration(model, method="policy-iteration")
