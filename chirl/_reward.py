@@ -313,17 +313,25 @@ class ModularReward(RewardModel):
         ctxs, single = _context_batch(self.hierarchy, contexts)
         x = _feature_batch(features, len(ctxs), self.in_features)
         plan = self._forward_plan(tuple(ctxs), x.device)
+        # the root module has one parameter set: on a feature matrix shared by the batch its
+        # output is the same for every context, so it is computed once and broadcast
+        zero1 = torch.zeros(1, dtype=torch.long, device=x.device)
+        h = self.blocks["root"](x[:1], zero1).expand(x.shape[0], -1, -1) if features.dim() == 2 else None
         if len(plan) == 1:  # one path: no gather / scatter
             _, values = plan[0]
-            return self._path(plan[0][0], x, values).squeeze(-1)[0 if single else slice(None)]
+            return self._path(plan[0][0], x, values, h).squeeze(-1)[0 if single else slice(None)]
         out = torch.empty(x.shape[0], x.shape[1], device=x.device, dtype=x.dtype)
         for (path, values), (idx, _) in zip(plan, self._plan_rows[(tuple(ctxs), x.device)], strict=True):
-            out[idx] = self._path(path, x[idx], values).squeeze(-1)
+            out[idx] = self._path(path, x[idx], values, None if h is None else h[idx]).squeeze(-1)
         return out[0] if single else out
 
-    def _path(self, path: tuple[str, ...], h: torch.Tensor, values: list[torch.Tensor]) -> torch.Tensor:
+    def _path(
+        self, path: tuple[str, ...], x: torch.Tensor, values: list[torch.Tensor], h: torch.Tensor | None
+    ) -> torch.Tensor:
+        """One path's modules on features ``x`` (B, n, d); ``h``: the root's output, when known."""
         zero = values[-1]  # zeros (B,) for the root and the leaf
-        h = self.blocks["root"](h, zero)
+        if h is None:
+            h = self.blocks["root"](x, zero)
         for node, v in zip(path, values[:-1], strict=True):
             h = self.blocks[node](h, v)
         return self.blocks[f"leaf:{path[-1]}"](h, zero)

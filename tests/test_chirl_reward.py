@@ -79,6 +79,20 @@ def test_stacked_features_and_errors():
         torch.testing.assert_close(r[b], m(x[b], c))
     with pytest.raises(ValueError, match=r"features must have shape"):
         m(torch.randn(10, 5), ctxs)
+    # a shared (n, d) matrix (the root module runs once) equals the same rows stacked per context,
+    # values and gradients
+    shared = torch.randn(10, 4)
+    r_shared = m(shared, ctxs)
+    r_stack = m(shared.expand(3, -1, -1).clone(), ctxs)
+    torch.testing.assert_close(r_shared, r_stack)
+    g_shared = torch.autograd.grad(r_shared.sum(), list(m.parameters()), allow_unused=True)
+    g_stack = torch.autograd.grad(
+        m(shared.expand(3, -1, -1).clone(), ctxs).sum(), list(m.parameters()), allow_unused=True
+    )
+    for a, b in zip(g_shared, g_stack, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b)
 
 
 def test_penalty_counts_each_context_path():

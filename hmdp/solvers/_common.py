@@ -456,18 +456,32 @@ def policy_solve(
     import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
 
     S = prep.n_states
-    ptr, cols, vals = K.policy_system_csr(prep.indptr, prep.indices, prep.weights, prep.terminal, probs)
+    order = prep.lazy.get("lu_order")
+    perm, inv = order if order is not None else (np.arange(S), np.arange(S))
+    ptr, cols, vals = K.policy_system_csr(
+        prep.indptr, prep.indices, prep.weights, prep.terminal, probs, perm, inv
+    )
     # the CSR arrays of M read as CSC are M^T: factor M^T and solve M x = b with trans="T"
     mt = sp.csc_matrix((vals, cols, ptr), shape=(S, S))
     mt.sort_indices()
+    b = np.ascontiguousarray(rhs, dtype=np.float64)[perm]
     try:
-        lu = spla.splu(mt, permc_spec="MMD_AT_PLUS_A")
-        x = lu.solve(np.ascontiguousarray(rhs, dtype=np.float64), trans="N" if transpose else "T")
+        # Every policy of a model has the pattern of the model's rows (over its available
+        # actions), so the fill-reducing order is found once (minimum degree on A^T + A:
+        # 1.3 ms against COLAMD's 6 ms at JctNav's 1024 states, but 4 ms of ordering alone
+        # on Taxi's Get) and later factorizations run in that order, at 0.3 ms.
+        lu = spla.splu(mt, permc_spec="NATURAL" if order is not None else "MMD_AT_PLUS_A")
+        y = lu.solve(b, trans="N" if transpose else "T")
     except RuntimeError:  # SuperLU: "Factor is exactly singular"
-        x = np.full(S, np.nan)
-    if not np.isfinite(x).all():
+        y = np.full(S, np.nan)
+    if not np.isfinite(y).all():
         raise ModelError(f"{what} is singular")
-    return np.asarray(x, dtype=np.float64)
+    if order is None:
+        new_to_old = np.argsort(lu.perm_c)
+        prep.lazy["lu_order"] = (new_to_old, np.argsort(new_to_old))
+    x = np.empty(S)
+    x[perm] = y
+    return x
 
 
 def solve_policy_system(P: Any, rhs: np.ndarray, *, transpose: bool, what: str) -> np.ndarray:

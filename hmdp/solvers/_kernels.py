@@ -757,12 +757,14 @@ def dense_policy_matrix(indptr, indices, weights, terminal, probs, out):  # prag
 
 
 @njit(cache=True)
-def policy_system_csr(indptr, indices, weights, terminal, probs):  # pragma: no cover - jitted
-    """CSR arrays ``(indptr, indices, data)`` of ``I - P_pi``, ``P_pi = sum_a probs[s, a] W(s, a, .)``.
+def policy_system_csr(indptr, indices, weights, terminal, probs, perm, inv):  # pragma: no cover - jitted
+    """CSR arrays ``(indptr, indices, data)`` of ``I - P_pi`` with states renumbered by ``perm``.
 
-    Terminal rows are the identity row. Duplicate columns (two actions reaching one
-    state) are summed through a dense accumulator with a per-row marker; columns are
-    left unsorted (the caller sorts them, in C).
+    ``P_pi = sum_a probs[s, a] W(s, a, .)``; row ``i`` of the result is state ``perm[i]``
+    and column ``inv[j]`` is state ``j`` (``inv`` is the inverse permutation), so the result
+    is ``M[perm][:, perm]``. Terminal rows are identity rows. Duplicate columns (two actions
+    reaching one state) are summed through a dense accumulator with a per-row marker;
+    columns are left unsorted (the caller sorts them, in C).
     """
     n_states, n_actions = probs.shape
     cap = indptr[indptr.shape[0] - 1] + n_states
@@ -772,12 +774,13 @@ def policy_system_csr(indptr, indices, weights, terminal, probs):  # pragma: no 
     acc = np.zeros(n_states)
     mark = np.full(n_states, -1, dtype=np.int64)
     nnz = 0
-    for s in range(n_states):
-        ptr[s] = nnz
+    for i in range(n_states):
+        s = perm[i]
+        ptr[i] = nnz
         start = nnz
-        mark[s] = s
-        acc[s] = 1.0
-        cols[nnz] = s
+        mark[i] = i
+        acc[i] = 1.0
+        cols[nnz] = i
         nnz += 1
         if not terminal[s]:
             for a in range(n_actions):
@@ -786,9 +789,9 @@ def policy_system_csr(indptr, indices, weights, terminal, probs):  # pragma: no 
                     continue
                 row = s * n_actions + a
                 for k in range(indptr[row], indptr[row + 1]):
-                    j = np.int64(indices[k])
-                    if mark[j] != s:
-                        mark[j] = s
+                    j = inv[indices[k]]
+                    if mark[j] != i:
+                        mark[j] = i
                         acc[j] = 0.0
                         cols[nnz] = j
                         nnz += 1
