@@ -7,6 +7,8 @@
   sharing) and CHIRL without state abstraction.
 * :func:`figure_scaling` (Figure 5b): seconds per epoch (and EVD) against the Taxi grid side,
   per method, with the ratio of each method's time to CHIRL's written at the largest grid.
+* :func:`summary_tables`: the numbers behind the figures as markdown tables (mean ± sd and the
+  number of repeats per cell), written beside them as ``tables.md``.
 
 Nothing is recomputed: every number is a mean or standard deviation (``ddof=1``; 0 for a single
 repeat) over the rows of a group. ``chirl plot DIR [DIR ...]`` writes every figure the rows
@@ -48,6 +50,7 @@ __all__ = [
     "plot_results",
     "run_plot",
     "series",
+    "summary_tables",
 ]
 
 logger = logging.getLogger(__name__)
@@ -487,7 +490,7 @@ def plot_results(
     metric: str = "evd",
     formats: Sequence[str] = ("png", "svg"),
 ) -> list[Path]:
-    """Write every figure the results support: ``figure4``, ``figure5a``, ``figure5b``.
+    """Write every figure the results support (``figure4``, ``figure5a``, ``figure5b``) and ``tables.md``.
 
     ``figure4`` needs two data sizes of some domain, ``figure5a`` CHIRL with HIRL or CHIRL-NoAbs
     on Taxi, ``figure5b`` two or more Taxi grid sides.
@@ -529,9 +532,73 @@ def plot_results(
         written += _save(figure_ablation(rows, metric=metric), dest / "figure5a", formats)
     if len({r["size"] for r in rows if r["domain"] == "taxi"}) >= 2:
         written += _save(figure_scaling(rows, metric=metric), dest / "figure5b", formats)
+    tables = dest / "tables.md"
+    tables.write_text(summary_tables(rows, (metric, "success_rate", "seconds_per_epoch")), encoding="utf-8")
+    written.append(tables)
     for p in written:
         logger.info("wrote %s", p)
     return written
+
+
+def _fmt(mean: float, sd: float) -> str:
+    """``mean ± sd`` with three significant digits."""
+    return f"{mean:.3g} ± {sd:.2g}"
+
+
+def summary_tables(
+    rows: Sequence[Mapping[str, Any]],
+    metrics: Sequence[str] = ("evd", "success_rate", "seconds_per_epoch"),
+) -> str:
+    """Markdown tables of the rows, one per (domain, grid side) and metric.
+
+    Each table has one line per number of trajectories and one column per method; a cell is
+    ``mean ± sd (n)`` over the ``n`` repeats.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        Typed rows (:func:`load_results`); per (domain, size, method) only the largest epoch
+        count is kept, as in the figures.
+    metrics : sequence of str
+        Float columns tabulated.
+
+    Returns
+    -------
+    str
+        Markdown, one ``###`` heading per table.
+    """
+    rows = _latest_epochs(rows)
+    order = list(METHOD_STYLE)
+    panels = sorted(
+        {(r["domain"], r["size"]) for r in rows},
+        key=lambda k: (DOMAIN_ORDER.index(k[0]) if k[0] in DOMAIN_ORDER else len(DOMAIN_ORDER), k),
+    )
+    out: list[str] = []
+    for domain, size in panels:
+        sel = _select(rows, domain=domain, size=size)
+        methods = sorted({r["method"] for r in sel}, key=lambda m: (order.index(m) if m in order else 99, m))
+        epochs = sorted({r["epochs"] for r in sel})
+        for metric in metrics:
+            by = series(sel, metric)
+            title = DOMAIN_TITLES.get(domain, domain)
+            ep = "/".join(map(str, epochs))
+            out.append(f"### {title} {size}x{size}: {METRIC_LABELS.get(metric, metric)} ({ep} epochs)\n")
+            out.append("| trajectories | " + " | ".join(METHOD_STYLE.get(m, (m,))[0] for m in methods) + " |")
+            out.append("|---" * (len(methods) + 1) + "|")
+            xs = sorted({int(x) for sr in by.values() for x in sr.x})
+            for x in xs:
+                cells = []
+                for m in methods:
+                    sr = by.get(m)
+                    hit = np.flatnonzero(sr.x == x) if sr is not None else np.zeros(0, dtype=np.int64)
+                    if hit.size == 0:
+                        cells.append("")
+                        continue
+                    i = int(hit[0])
+                    cells.append(f"{_fmt(float(sr.mean[i]), float(sr.std[i]))} ({int(sr.count[i])})")
+                out.append(f"| {x} | " + " | ".join(cells) + " |")
+            out.append("")
+    return "\n".join(out)
 
 
 def add_plot_arguments(p: argparse.ArgumentParser) -> None:

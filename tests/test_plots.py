@@ -24,6 +24,7 @@ from chirl.plots import (
     load_results,
     plot_results,
     series,
+    summary_tables,
 )
 
 SPE = {"chirl": 0.01, "hirl": 0.02, "deepirl": 0.05, "maxent": 0.04, "chirl-noabs": 0.03}
@@ -140,8 +141,12 @@ def test_figure5a_and_5b(sweeps: dict[str, Path]) -> None:
 def test_plot_results_writes_png_and_svg(sweeps: dict[str, Path], tmp_path: Path) -> None:
     written = plot_results([sweeps["goalnav"], sweeps["taxi"], sweeps["scaling"]], tmp_path)
     names = sorted(p.name for p in written)
-    assert names == sorted(f"figure{n}.{e}" for n in ("4", "5a", "5b") for e in ("png", "svg"))
+    assert names == sorted(
+        [*(f"figure{n}.{e}" for n in ("4", "5a", "5b") for e in ("png", "svg")), "tables.md"]
+    )
     for p in written:
+        if p.suffix == ".md":
+            continue
         head = p.read_bytes()[:8]
         assert head.startswith(b"\x89PNG") if p.suffix == ".png" else b"<?xml" in head or b"<svg" in head
     # deterministic files: drawing again gives the same SVG
@@ -156,7 +161,7 @@ def test_chirl_plot_command(
     from chirl.cli import main
 
     assert main(["plot", str(sweeps["goalnav"]), "--out", str(tmp_path), "--formats", "png"]) == 0
-    assert capsys.readouterr().out.split() == [str(tmp_path / "figure4.png")]
+    assert capsys.readouterr().out.split() == [str(tmp_path / "figure4.png"), str(tmp_path / "tables.md")]
     assert main(["plot", str(tmp_path / "nowhere")]) == 2
     assert "no results file" in capsys.readouterr().err
 
@@ -167,3 +172,23 @@ def test_load_results_types_and_dedup(sweeps: dict[str, Path]) -> None:
     r = rows[0]
     assert isinstance(r["trajectories"], int) and isinstance(r["evd"], float) and r["size"] == 5
     assert math.isnan(r["nll"])
+
+
+def test_summary_tables_are_the_csv_means(sweeps: dict[str, Path]) -> None:
+    text = summary_tables(load_results([sweeps["goalnav"]]), ("evd", "seconds_per_epoch"))
+    ref = _csv_groups(sweeps["goalnav"], "evd", "trajectories")
+    blocks = text.split("### ")[1:]
+    heads = [b.splitlines()[0] for b in blocks]
+    assert len(heads) == 2
+    assert heads[0].startswith("GoalNav 5x5: EVD (") and heads[1].startswith(
+        "GoalNav 5x5: seconds per epoch ("
+    )
+    lines = [ln for ln in blocks[0].splitlines() if ln.startswith("| ")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert header[0] == "trajectories" and len(header) == 1 + len(ref)
+    for ln in lines[1:]:
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        x = int(cells[0])
+        for m, cell in zip(ref, cells[1:], strict=True):
+            vals = ref[m][x]
+            assert cell == f"{np.mean(vals):.3g} ± {np.std(vals, ddof=1):.2g} ({len(vals)})"
