@@ -31,10 +31,6 @@ import numpy as np
 from hmdp import SMDP, TabularMDP
 
 _SMALL = 50_000  # state-action pairs below which soft VI runs on one thread
-#: leaves up to this size use soft policy iteration: a few sparse LU solves instead of ~300
-#: sweeps (measured warm: 4.2x faster on Taxi 20x20's Nav leaf, 8x on its Get leaf, 3.4x on
-#: JctNav's 1024 states, 2x at 25 states); the LU's fill can grow faster than the states above
-_NEWTON_MAX_STATES = 200_000
 
 __all__ = ["DemoStatistics", "MaxEntStep", "demo_statistics", "maxent_step", "state_reward_model"]
 
@@ -156,8 +152,8 @@ def maxent_step(
     **solver_options
         Further keyword arguments of :func:`hmdp.solvers.soft_value_iteration`; ``n_threads``
         defaults to 1 on models with fewer than 50,000 state-action pairs, ``method`` to
-        ``"policy-iteration"`` on leaves of up to 200,000 states (a few sparse solves instead of
-        hundreds of sweeps; same fixed point and guarantee).
+        ``"auto"`` (soft policy iteration when value iteration would need more than 50 sweeps
+        from the warm start; the same fixed point and guarantee either way).
 
     Returns
     -------
@@ -176,9 +172,10 @@ def maxent_step(
         solver_options = {**solver_options, "n_threads": 1}  # thread start-up dominates small sweeps
     if values0 is not None:
         solver_options = {**solver_options, "values0": values0}
-    if "method" not in solver_options and m.n_states <= _NEWTON_MAX_STATES:
-        # a few exact sparse solves instead of ~log(tol)/log(gamma) sweeps (hmdp's docstring)
-        solver_options = {**solver_options, "method": "policy-iteration"}
+    if "method" not in solver_options:
+        # soft policy iteration (a few sparse LU solves) when the warm start is far from the fixed
+        # point, sweeps when it is near: see hmdp.solvers.soft_value_iteration's method="auto"
+        solver_options = {**solver_options, "method": "auto"}
     soft = soft_value_iteration(m, rewards=r, tol=tol, max_iter=max_iter, **solver_options)
     policy = np.asarray(soft.policy, dtype=np.float64)
     q = np.asarray(soft.q, dtype=np.float64)

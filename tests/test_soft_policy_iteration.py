@@ -139,3 +139,28 @@ def test_policy_iteration_never_terminating_model_is_an_error(S):
     model = SMDP.from_arrays(sp.identity(S, format="csr"), -np.ones((S, 1)))
     with pytest.raises(ModelError, match=r"soft policy iteration: the linear system .* is singular"):
         soft_value_iteration(model, method="policy-iteration")
+
+
+def test_auto_sweeps_near_the_fixed_point_and_newton_far_from_it():
+    model = _sparse_mdp(400, seed=5, gamma=0.99)
+    rng = np.random.default_rng(6)
+    r = rng.normal(size=400)
+    _, V, _, _ = _reference(model, r)
+    cold_vi = soft_value_iteration(model, rewards=r, tol=1e-10)
+    assert cold_vi.iterations > 50  # far: value iteration alone would need many sweeps
+    auto = soft_value_iteration(model, rewards=r, tol=1e-10, method="auto")
+    assert auto.converged and auto.iterations <= 8  # switched to Newton steps after 50 sweeps
+    np.testing.assert_allclose(auto.values, V, rtol=0, atol=1e-10 * _scale(V))
+    # near (a warm start from a slightly different reward): the sweeps finish, bit for bit value iteration
+    r2 = r + 1e-12 * rng.normal(size=400)
+    near_vi = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=auto.values)
+    near_auto = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=auto.values, method="auto")
+    assert near_vi.iterations <= 50
+    np.testing.assert_array_equal(near_auto.values, near_vi.values)
+    assert near_auto.iterations == near_vi.iterations
+    # undiscounted models stay with value iteration (no switch)
+    T = sp.csr_matrix(np.array([[0.5, 0.5], [0.0, 1.0]]))
+    m1 = TabularMDP(T, -np.ones((2, 1)), 1.0, terminal=np.array([False, True]))
+    a = soft_value_iteration(m1, method="auto")
+    b = soft_value_iteration(m1)
+    np.testing.assert_array_equal(a.values, b.values)

@@ -18,12 +18,13 @@ applies unchanged). Finite horizon ``H``: the backward recursion of imitation's
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from hmdp._errors import ModelError, ModelTypeError
+from hmdp._errors import ConvergenceWarning, ModelError, ModelTypeError
 from hmdp.solvers import _horizon_kernels as HK
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import (
@@ -120,7 +121,7 @@ def soft_value_iteration(
         guaranteed bound on ``||values - V_soft*||_inf`` (``inf`` while none is available);
         its return value is ignored. Without a callback, models below the parallel
         threshold run all sweeps in one compiled call.
-    method : {"value-iteration", "policy-iteration"}
+    method : {"value-iteration", "policy-iteration", "auto"}
         Infinite horizon. ``"value-iteration"``: Jacobi sweeps of the soft Bellman operator
         ``T`` (about ``log(tol) / log(gamma)`` sweeps). ``"policy-iteration"``: soft policy
         iteration, i.e. Newton's method on ``V = T V``: evaluate the soft policy ``pi`` of the
@@ -129,7 +130,12 @@ def soft_value_iteration(
         grid at gamma 0.95, 3 to 5 from a warm start, against ~400 sweeps), so it is the faster
         choice for models up to some 10^5 states whose LU stays sparse. Its stopping rule is
         the same two-sided bound on ``T V - V``, checked before every solve, so the result
-        carries the same guarantee; ``iterations`` counts the bound checks.
+        carries the same guarantee; ``iterations`` counts the bound checks. ``"auto"``: up to
+        ``AUTO_SWEEPS`` (50) value-iteration sweeps, then policy iteration from where they
+        stopped: a good warm start converges in the sweeps (CHIRL's later epochs on Taxi need 12
+        to 20), a cold start or a large reward step goes on with Newton steps (JctNav's epochs
+        would need 150 to 400 sweeps); value iteration only for undiscounted models and above
+        200,000 states. ``iterations`` (and the callback's count) restart at the switch.
 
     Returns
     -------
@@ -159,7 +165,7 @@ def soft_value_iteration(
     """
     prep = prepare(model)
     tol, max_iter = check_tol(tol, max_iter)
-    method = check_choice("method", method, ("value-iteration", "policy-iteration"))
+    method = check_choice("method", method, ("value-iteration", "policy-iteration", "auto"))
     if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.integer, np.floating)):
         raise ModelTypeError(f"temperature must be a number; got {type(temperature).__name__}")
     temp = float(temperature)
@@ -207,6 +213,25 @@ def soft_value_iteration(
     else:
         v = check_vector(values0, S, "values0")
         v[prep.terminal] = tv[prep.terminal]
+    if method == "auto":
+        if prep.rho_hi >= UNDISCOUNTED or S > AUTO_MAX_STATES or tol <= 0 or max_iter <= AUTO_SWEEPS:
+            method = "value-iteration"
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                first = soft_value_iteration(
+                    model,
+                    rewards=rewards,
+                    temperature=temp,
+                    tol=tol,
+                    max_iter=AUTO_SWEEPS,
+                    n_threads=n_threads,
+                    values0=v,
+                    callback=callback,
+                )
+            if first.converged:
+                return first
+            v, max_iter, method = np.array(first.values), max_iter - first.iterations, "policy-iteration"
     if method == "policy-iteration":
         with threads(n_threads):
             return _policy_iteration(prep, args, v, temp, tol, max_iter, strict, callback)
@@ -286,6 +311,13 @@ def soft_value_iteration(
         temperature=temp,
         horizon=None,
     )
+
+
+#: ``method="auto"``: value-iteration sweeps before switching to policy iteration (a Newton step
+#: costs 10 to 20 sweeps on CHIRL's leaves: one LU, one backup, Python overhead)
+AUTO_SWEEPS = 50
+#: ... and policy iteration only up to this many states (the LU's fill grows faster beyond)
+AUTO_MAX_STATES = 200_000
 
 
 def _policy_iteration(
