@@ -591,7 +591,7 @@ def summary_tables(
                 for m in methods:
                     sr = by.get(m)
                     hit = np.flatnonzero(sr.x == x) if sr is not None else np.zeros(0, dtype=np.int64)
-                    if hit.size == 0:
+                    if sr is None or hit.size == 0:
                         cells.append("")
                         continue
                     i = int(hit[0])
