@@ -183,7 +183,8 @@ def maxent_step(
     mask = stats.counts > 0
     logp = q[mask] - v[np.nonzero(mask)[0]]
     nll = float(-(stats.counts[mask] * logp).sum())
-    mu_r = np.asarray(occupancy(m, policy, stats.nu), dtype=np.float64)
+    # exact (one sparse LU) unless the leaf's LU would fill in, then the iterative tail-bounded sum
+    mu_r = np.asarray(occupancy(m, policy, stats.nu, method="auto", tol=1e-10), dtype=np.float64)
     return MaxEntStep(
         nll=nll,
         gradient=mu_r - stats.mu,

@@ -164,3 +164,28 @@ def test_auto_sweeps_near_the_fixed_point_and_newton_far_from_it():
     a = soft_value_iteration(m1, method="auto")
     b = soft_value_iteration(m1)
     np.testing.assert_array_equal(a.values, b.values)
+
+
+def test_auto_keeps_sweeping_where_a_sparse_lu_would_fill_in():
+    from hmdp.domains import goalnav
+    from hmdp.solvers._common import cheap_lu
+
+    rand = _sparse_mdp(3000, seed=8, gamma=0.99)  # an expander: LU fill grows like S^2
+    grid = goalnav.make_mdp(size=60)  # 3,600 states of a grid: its envelope is narrow
+    assert rand.n_states > 2000 and grid.n_states > 2000
+    assert not cheap_lu(prepare(rand)) and cheap_lu(prepare(grid))
+    r = np.random.default_rng(9).normal(size=3000)
+    a = soft_value_iteration(rand, rewards=r, method="auto")
+    b = soft_value_iteration(rand, rewards=r)
+    np.testing.assert_array_equal(a.values, b.values)
+
+
+def test_occupancy_auto_is_exact_or_iterative_by_fill():
+    from hmdp.domains import goalnav
+
+    for model in (_sparse_mdp(2500, seed=10), goalnav.make_mdp(size=50)):
+        pol = soft_value_iteration(model, tol=1e-10).policy
+        start = np.random.default_rng(11).normal(size=model.n_states)
+        exact = occupancy(model, pol, start)
+        auto = occupancy(model, pol, start, method="auto", tol=1e-10)
+        assert np.abs(auto - exact).sum() <= 1e-9 * _scale(exact)

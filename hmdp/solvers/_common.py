@@ -434,6 +434,46 @@ def use_dense(prep: Prepared) -> bool:
     return S <= DENSE_MAX_STATES and prep.indices.size >= DENSE_MIN_FILL * S * S
 
 
+#: sparse LU counts as cheap for a model whose reverse Cuthill-McKee envelope is at most this many
+#: times its non-zeros (grids: 5 to 30; random graphs: ~S / 40, i.e. 250 at 10^4 states, where one
+#: SuperLU factorization took 41 s against 0.24 s for a whole value-iteration solve)
+CHEAP_LU_ENVELOPE = 50
+#: ... and always below this many states (a dense-ish LU still costs milliseconds)
+CHEAP_LU_STATES = 2000
+
+
+def cheap_lu(prep: Prepared) -> bool:
+    """Whether exact sparse solves on this model's policies are cheap (cached per model).
+
+    Decided from the sparsity pattern alone, before any factorization: the envelope
+    (profile) of ``P + P^T`` in reverse Cuthill-McKee order bounds the fill of a banded LU,
+    and the minimum-degree LU that :func:`policy_solve` runs fills in no more than that.
+    """
+    got = prep.lazy.get("cheap_lu")
+    if got is not None:
+        return bool(got)
+    S, A = prep.n_states, prep.n_actions
+    if S <= CHEAP_LU_STATES:
+        ok = True
+    else:
+        from scipy.sparse.csgraph import reverse_cuthill_mckee  # lazy (import time)
+
+        rows = np.repeat(np.arange(S, dtype=np.int64), np.diff(prep.indptr).reshape(S, A).sum(axis=1))
+        pat = sp.csr_matrix((np.ones(rows.size), (rows, prep.indices)), shape=(S, S))
+        sym = (pat + pat.T + sp.identity(S, format="csr")).tocsr()
+        order = reverse_cuthill_mckee(sym, symmetric_mode=True)
+        rank = np.empty(S, dtype=np.int64)
+        rank[order] = np.arange(S)
+        coo = sym.tocoo()
+        r, c = rank[coo.row], rank[coo.col]
+        first = np.arange(S)
+        np.minimum.at(first, r, c)  # leftmost column of each row in the new order
+        envelope = float((np.arange(S) - first).sum()) + S
+        ok = envelope <= CHEAP_LU_ENVELOPE * sym.nnz
+    prep.lazy["cheap_lu"] = ok
+    return ok
+
+
 def policy_solve(
     prep: Prepared, probs: np.ndarray, rhs: np.ndarray, *, transpose: bool, what: str
 ) -> np.ndarray:

@@ -27,6 +27,7 @@ from hmdp.solvers._common import (
     DENSE_MAX_STATES,
     UNDISCOUNTED,
     Prepared,
+    cheap_lu,
     check_choice,
     check_policy,
     check_proper,
@@ -63,9 +64,11 @@ def occupancy(
         available actions sum to 1; entries at terminal states are ignored).
     start : float array, shape (S,)
         Start vector; may be signed.
-    method : {"exact", "iterative"}
-        ``"exact"``: direct solve of ``(I - P_pi)^T mu = start`` (dense LU up to
-        1024 states, sparse SuperLU above). ``"iterative"``:
+    method : {"exact", "iterative", "auto"}
+        ``"exact"``: direct solve of ``(I - P_pi)^T mu = start`` (dense LU for small or
+        dense models, sparse SuperLU otherwise). ``"auto"``: exact where a sparse LU stays
+        cheap (:func:`hmdp.solvers._common.cheap_lu`: grids, not random graphs), else
+        iterative. ``"iterative"``:
         ``mu <- start + mu P_pi`` until ``||mu - mu*||_1 <= tol`` is guaranteed
         (tail bound ``rho / (1 - rho) ||start P^k||_1`` with ``rho`` the policy's largest
         row sum). Ignored for a finite-horizon policy.
@@ -79,7 +82,7 @@ def occupancy(
     ndarray, shape (S,) (or (H+1, S) with ``per_step``)
     """
     prep = prepare(model)
-    method = check_choice("method", method, ("exact", "iterative"))
+    method = check_choice("method", method, ("exact", "iterative", "auto"))
     tol, max_iter = check_tol(tol, max_iter)
     S = prep.n_states
     x0 = check_vector(start, S, "start")
@@ -89,6 +92,8 @@ def occupancy(
     if per_step:
         raise ModelError("per_step=True needs a finite-horizon policy of shape (H, S, A)")
     det, probs = check_policy(prep, policy)
+    if method == "auto":
+        method = "exact" if cheap_lu(prep) else "iterative"
     what = "occupancy: the linear system (I - P_pi)^T mu = start"
     if method == "exact" and S <= DENSE_MAX_STATES:  # small: no scipy policy matrix unless needed
         row_sums = np.einsum("sa,sa->s", np.where(prep.active, prep.total, 0.0), probs)

@@ -30,6 +30,7 @@ from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
+    cheap_lu,
     check_choice,
     check_tol,
     check_vector,
@@ -126,16 +127,18 @@ def soft_value_iteration(
         ``T`` (about ``log(tol) / log(gamma)`` sweeps). ``"policy-iteration"``: soft policy
         iteration, i.e. Newton's method on ``V = T V``: evaluate the soft policy ``pi`` of the
         current ``V`` exactly, ``(I - P_pi) V' = T V - P_pi V`` (one sparse LU), and repeat;
-        it converges quadratically near the fixed point (5 to 8 solves from 0 on a 1024-state
-        grid at gamma 0.95, 3 to 5 from a warm start, against ~400 sweeps), so it is the faster
+        it converges quadratically near the fixed point (5 to 7 solves from 0 on a 1024-state
+        grid at gamma 0.95, 2 to 4 from a warm start, against ~400 sweeps), so it is the faster
         choice for models up to some 10^5 states whose LU stays sparse. Its stopping rule is
         the same two-sided bound on ``T V - V``, checked before every solve, so the result
         carries the same guarantee; ``iterations`` counts the bound checks. ``"auto"``: up to
         ``AUTO_SWEEPS`` (50) value-iteration sweeps, then policy iteration from where they
         stopped: a good warm start converges in the sweeps (CHIRL's later epochs on Taxi need 12
         to 20), a cold start or a large reward step goes on with Newton steps (JctNav's epochs
-        would need 150 to 400 sweeps); value iteration only for undiscounted models and above
-        200,000 states. ``iterations`` (and the callback's count) restart at the switch.
+        would need 150 to 400 sweeps); value iteration only for undiscounted models, above
+        200,000 states and where a sparse LU would fill in badly (random graphs; decided
+        from the sparsity pattern, ``hmdp.solvers._common.cheap_lu``). ``iterations`` (and the
+        callback's count) restart at the switch.
 
     Returns
     -------
@@ -214,7 +217,13 @@ def soft_value_iteration(
         v = check_vector(values0, S, "values0")
         v[prep.terminal] = tv[prep.terminal]
     if method == "auto":
-        if prep.rho_hi >= UNDISCOUNTED or S > AUTO_MAX_STATES or tol <= 0 or max_iter <= AUTO_SWEEPS:
+        if (
+            prep.rho_hi >= UNDISCOUNTED
+            or S > AUTO_MAX_STATES
+            or tol <= 0
+            or max_iter <= AUTO_SWEEPS
+            or not cheap_lu(prep)
+        ):
             method = "value-iteration"
         else:
             with warnings.catch_warnings():
