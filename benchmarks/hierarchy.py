@@ -13,10 +13,11 @@ states; 680,000 at N = 50, k = 16), one run:
   the abstract subtask models and solving them; then, timed apart, the full-state pass over
   the states outside the checked scope (not reachable from ``mdp.initial``), run on first
   use of their values;
-- wall and CPU (``time.process_time``) seconds, peak traced memory (``tracemalloc``, numpy
-  allocations included), stored values (flat: S x A Q values; hierarchical: completion
-  values C(i, s, a) over active abstract states and callable children), and the largest
-  difference of the values over the reachable non-terminal states and over all of them.
+- wall and CPU (``time.process_time``) seconds and the load average (JSON ``load_avg``), peak
+  traced memory (``tracemalloc``, numpy allocations included), stored values (flat: S x A Q
+  values; hierarchical: completion values C(i, s, a) over active abstract states and callable
+  children), and the largest difference of the values over the reachable non-terminal states
+  and over all of them.
 
 Writes a markdown table to stdout (and ``--out`` as JSON) and a PNG plot. Usage::
 
@@ -138,6 +139,9 @@ def run_one(n: int, k: int, slip: float, tol: float) -> dict[str, Any]:
         "speedup": f_wall / h_wall,
         "speedup_cpu": f_cpu / h_cpu,
         "speedup_first": f_wall / first_wall,
+        # the machine's load when the row was done (1, 5, 15 minutes): wall times on a shared machine
+        # are inflated by it, CPU times much less
+        "load_avg": list(os.getloadavg()),
     }
 
 

@@ -448,7 +448,7 @@ def test_bad_occupancy_arguments(small):
         ModelError, match=r"policy at step 1: policy puts probability 0\.5 on action 1 in state 1"
     ):
         occupancy(small, bad, np.ones(3))
-    with pytest.raises(ModelError, match="method must be one of 'exact', 'iterative'; got 'lu'"):
+    with pytest.raises(ModelError, match="method must be one of 'exact', 'iterative', 'auto'; got 'lu'"):
         occupancy(small, pol, np.ones(3), method="lu")
 
 

@@ -45,15 +45,28 @@ Most states of a subtask with macro children are never the *successor* of anothe
 state: a macro jumps to a handful of exit states. The solver runs value iteration only
 on the states that are (``Z``), then gets every other state in closed form: with a
 self-loop of weight ``w`` (an illegal ``pickup`` that stays put), the fixed point of
-``V = max_a (alpha_a + w_a V)`` is ``max_a alpha_a / (1 - w_a)``. The same split gives the
-exact evaluation of the greedy policy and its exit kernel with one sparse LU
-factorization on ``Z`` (one right-hand side at a time: multi-column triangular solves go
-through threaded BLAS, which is slow on a busy machine). Small subtasks of the same height in
-the graph (the 16 Nav bindings of a 50 x 50 Taxi) are solved together as one
-block-diagonal SMDP, on one numba thread below 200,000 states. Value iteration uses
-Gauss-Seidel sweeps in breadth-first order from the exits (a navigation subtask converges
-in a few sweeps, not its diameter), and each model's rows are gathered from the flat model
-and the children's exit kernels by numba kernels (``_hkernels``) straight into CSR order.
+``V = max_a (alpha_a + w_a V)`` is ``max_a alpha_a / (1 - w_a)``. The greedy policy is
+evaluated exactly on ``Z`` (its values and exit kernel), and one pass over the other
+states, in row order, picks each one's action and evaluates it from ``Z``'s exact values
+and kernel rows. An exact evaluation (on ``Z``, or on the whole model where most states
+are successors) takes one pass, each state after its successors, when the policy's chain
+is acyclic (navigation: shortest paths), and otherwise one sparse LU factorization (one
+right-hand side at a time: multi-column triangular solves go through threaded BLAS, which
+is slow on a busy machine). Small subtasks of the same height in the graph (the 16 Nav
+bindings of a 50 x 50 Taxi) are solved together as one block-diagonal SMDP. Value
+iteration is Gauss-Seidel in breadth-first order from the exits (a navigation subtask
+converges in a few sweeps, not its diameter), with the start values and stopping rule of
+``value_iteration(method="gauss-seidel")``, which it defers to for undiscounted models.
+
+A model is built by numba kernels (``_hkernels``) in one pass over its rows in CSR order,
+straight from the flat model and the children's exit kernels. What does not depend on
+rewards is kept per calling context with the graph's analysis: each representative's row
+in each child, the exit-key shifts, and the model's CSR pattern, which depends on the
+children's kernels only through their sparsity patterns and exit keys. A later solve whose
+children have the same patterns (the same model with other rewards, when every policy
+still reaches the same exits) copies that pattern and only gathers the new weights and
+rewards; otherwise it builds afresh. The Q and C tables of a :class:`SubtaskSolution` are
+computed on first use.
 
 Exactness: every value is exact, with or without abstraction. With abstraction, the
 conditions are checked on the states reachable from ``mdp.initial``; the active states
@@ -79,6 +92,7 @@ R. S. Sutton, D. Precup, S. Singh, "Between MDPs and semi-MDPs", Artificial Inte
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 import weakref
@@ -104,6 +118,7 @@ from hmdp._space import State
 from hmdp.abstraction._check import Analyzer, Node, describe_violations
 from hmdp.abstraction._projection import Projection
 from hmdp.solvers import _hkernels as _hk
+from hmdp.solvers._common import UNDISCOUNTED, not_converged
 from hmdp.solvers._flat import value_iteration
 from hmdp.taskgraph._graph import TaskGraph
 
@@ -120,6 +135,8 @@ _VI_METHOD = "gauss-seidel"
 _COMBINE_STATES = 50_000
 #: kernel entries below this are dropped (weights are at most 1)
 _KERNEL_EPS = 1e-15
+#: exact evaluations by LU factor the policy's chain by groups of connected components of this many states
+_LU_GROUP = 2048
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,14 +160,35 @@ class SubtaskSolution:
     exit_keys: np.ndarray  # [n_exit] int64 full index of each exit with the invariant variables zeroed
     values: np.ndarray  # [n] float64 real value of the policy (no pseudo-reward): what callers see
     objective: np.ndarray  # [n] float64 value including pseudo-rewards (what the subtask maximises)
-    q: np.ndarray  # [n, C] float64 objective Q(i, s, a); -inf where the child cannot be called
     child_values: np.ndarray  # [n, C] float64 V(a, s): expected reward of a primitive, V(child) of a macro
-    c: np.ndarray  # [n, C] float64 completion C(i, s, a) = q - child_values; -inf where not callable
     policy: np.ndarray  # [n] int64 chosen child column
     exit_kernel: sp.csr_matrix | None  # [n, n_exit] E[gamma^N 1{exit}] under policy (None for the root)
     interrupted: bool  # True when a caller's termination can end this subtask's calls
     iterations: int  # value-iteration sweeps
     converged: bool
+    _tables: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # q and c, once computed
+
+    @property
+    def q(self) -> np.ndarray:
+        """Objective ``Q(i, s, a)``, float64 [n, C]; -inf where the child cannot be called."""
+        return self._q_and_c()[0]
+
+    @property
+    def c(self) -> np.ndarray:
+        """Completion ``C(i, s, a) = q - child_values``, float64 [n, C]; -inf where not callable."""
+        return self._q_and_c()[1]
+
+    def _q_and_c(self) -> tuple[np.ndarray, np.ndarray]:
+        # computed on first use: a solve's callers read the values, policies and kernels only
+        if "q" not in self._tables:
+            n, m = self.n_states, self.smdp
+            v = m.terminal_values.copy()
+            v[:n] = self.objective
+            q, c = _hk.q_table(
+                m.indptr, m.indices, m.weights, self.child_values, m.available[:n], n, m.n_actions, v
+            )
+            self._tables["q"], self._tables["c"] = q, c
+        return self._tables["q"], self._tables["c"]
 
     @property
     def n_states(self) -> int:
@@ -411,8 +449,9 @@ def solve_hierarchy(
     if bar is not None:
         bar.close()
     root_sol = solutions[(graph.root.name,)]
-    rows = root_sol.index(np.arange(S, dtype=np.int64))
-    values = np.where(rows >= 0, root_sol.values[np.maximum(rows, 0)], 0.0)
+    proj = root_sol.projection
+    rows = root_sol.lookup if proj.is_identity else root_sol.lookup[an.phi(proj)]
+    values = _hk.root_values(rows, root_sol.values)
     final = {id(sol): sol for sol in solutions.values()}
     stored: dict[str, int] = {}
     for sol in final.values():
@@ -618,17 +657,10 @@ def _solve_all(
             kid_sols = {g: solved[m] for g, m in job.kids.items()}
             built.append(_build_node(graph, an, job.node, kid_sols, job.reward, job.terminal_reward))
         ts = time.perf_counter()
-        policies, iterations, converged, batch = _optimal_batch([b.smdp for b in built], tol, max_iter)
         needs = [any(len(p) > 1 for p in job.paths) for _, job in level]
-        evals: list[Any] = [None] * len(level)
-        if batch is not None:
-            evals = _evaluate_batch(batch, policies, any(needs), [b.node.task.name for b in built])
-        for (mkey, job), b, pol, it, conv, need_kernel, ev in zip(
-            level, built, policies, iterations, converged, needs, evals, strict=True
-        ):
-            if ev is not None and not need_kernel:
-                ev = (ev[0], ev[1], None)
-            solved[mkey] = _finish_node(b, job, pol, it, conv, need_kernel, ev)
+        results = _solve_level(built, needs, tol, max_iter)
+        for (mkey, job), b, res in zip(level, built, results, strict=True):
+            solved[mkey] = _finish_node(b, job, *res)
             if bar is not None:
                 bar.update(1)
         te = time.perf_counter()
@@ -680,6 +712,163 @@ def _shift(an: Analyzer, names: Sequence[str], idx: np.ndarray) -> np.ndarray:
     return out
 
 
+def _scratch(graph: TaskGraph) -> np.ndarray:
+    """Return the graph's int64 (S,) scratch array of -1 (exit numbering; every kernel restores it)."""
+    hit = _SCRATCH.get(graph)
+    if hit is None:
+        hit = np.full(graph.mdp.n_states, -1, dtype=np.int64)
+        _SCRATCH[graph] = hit
+    return hit
+
+
+#: per graph, an int64 (S,) array of -1 that the model builds use to number exits (_hk.build_rows)
+_SCRATCH: weakref.WeakKeyDictionary[TaskGraph, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def _inv_arrays(an: Analyzer, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Mixed radix and shape of the named variables, int64 each (``inv_radix``, ``inv_shape``)."""
+    space = an.space
+    pos = [space.position(v) for v in names]
+    return (
+        np.asarray([space.radix[p] for p in pos], dtype=np.int64),
+        np.asarray([space.shape[p] for p in pos], dtype=np.int64),
+    )
+
+
+@dataclass(eq=False)
+class _Plan:
+    """What building one node's model needs that depends on the model and the graph only (not rewards)."""
+
+    reps: np.ndarray  # [n] int64 representatives, contiguous
+    colkind: np.ndarray  # [C] int64: primitive column number (>= 0) or -1 - macro column number
+    prim_act: np.ndarray  # [n_prim] int64 flat action of each primitive column
+    prim_avail: np.ndarray  # [n, n_prim] bool
+    kid_lookups: tuple[np.ndarray, ...]  # the children's lookups G was read with (checked by identity)
+    G: np.ndarray  # [n, n_macro] int32 each macro child's row at each representative (-1: terminal)
+    kid_invariants: tuple[tuple[str, ...], ...]  # each macro child's invariant variables
+    m_group: np.ndarray  # [n_macro] int64 each macro child's column of SH (-1: no invariant variable)
+    SH: np.ndarray  # [n, n_groups] int32 (int64 for huge models) the invariant variables' part of each rep
+    inv_radix: np.ndarray  # [k] int64 the node's own invariant variables
+    inv_shape: np.ndarray  # [k] int64
+    n_exits: int = 0  # exits of the last build (room kept for them; a guess)
+    #: the model's structure for the children's kernel patterns of the last build
+    pattern: _Pattern | None = None
+    #: the structure of the block-diagonal batch this node's model led, for its siblings' patterns
+    batch: tuple[tuple[_Pattern | None, ...], _Batch] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Pattern:
+    """A node's model structure given its children's exit-kernel patterns (their weights aside).
+
+    Which entries a model has and where they lead depend on the children's kernels only through
+    their sparsity patterns and exit keys (a navigation child reaches its target from every
+    state, whatever its rewards); a later build whose children have the same patterns reuses
+    this and only gathers the new weights and rewards (:func:`_hk.refill`).
+    """
+
+    kid_ptrs: tuple[np.ndarray, ...]  # each macro child's kernel indptr, indices, exit keys: the key
+    kid_idx: tuple[np.ndarray, ...]
+    kid_keys: tuple[np.ndarray, ...]
+    indptr: (
+        np.ndarray
+    )  # [N * C + 1] int64 read-only, shared by the models (a leaf's: int32 where it fits, copied)
+    indices: np.ndarray  # [nnz] int32 (read-only, shared; a leaf's copied)
+    ksrc: np.ndarray  # [nnz] int32 each entry's entry in the children's kernels (concatenated), or
+    #: -1 - its number among the primitive entries
+    prim_w: np.ndarray  # [n_prim_entries] float64 gamma * T of each primitive entry
+    self_pos: np.ndarray  # entries into their own row's state, grouped by row
+    self_row: np.ndarray  # their rows
+    exit_keys: np.ndarray  # [n_exit] int64
+    exit_full: np.ndarray  # [n_exit] int64 one full state of each exit
+    zidx: np.ndarray  # sorted active states that are another state's successor
+
+    def matches(self, kernels: Sequence[sp.csr_matrix], keys: Sequence[np.ndarray]) -> bool:
+        """Whether the children's kernels and exit keys have the patterns this was built for."""
+        return all(
+            np.array_equal(K.indptr, p) and np.array_equal(K.indices, i) and np.array_equal(k, q)
+            for K, k, p, i, q in zip(kernels, keys, self.kid_ptrs, self.kid_idx, self.kid_keys, strict=True)
+        )
+
+
+#: per analysis node, its _Plan (weak keys: a plan goes with its Analyzer)
+_PLANS: weakref.WeakKeyDictionary[Node, _Plan] = weakref.WeakKeyDictionary()
+
+
+def _plan(graph: TaskGraph, an: Analyzer, node: Node, kids: Mapping[str, SubtaskSolution]) -> _Plan:
+    """Return the node's cached :class:`_Plan` (built on first use, or when the children's fibers differ)."""
+    task = node.task
+    macro = [k for k in task.children if not graph.is_primitive(k)]
+    lookups = tuple(kids[k].lookup for k in macro)
+    hit = _PLANS.get(node)
+    if (
+        hit is not None
+        and all(a is b for a, b in zip(hit.kid_lookups, lookups, strict=True))
+        and hit.kid_invariants == tuple(kids[k].invariant for k in macro)
+    ):
+        return hit
+    mdp = graph.mdp
+    reps = np.ascontiguousarray(node.reps, dtype=np.int64)
+    n = int(reps.size)
+    colkind = np.empty(len(task.children), dtype=np.int64)
+    prim_act: list[int] = []
+    for j, k in enumerate(task.children):
+        if graph.is_primitive(k):
+            colkind[j] = len(prim_act)
+            prim_act.append(int(graph.primitive_index(k)))
+        else:
+            colkind[j] = -1 - macro.index(k)
+    acts = np.asarray(prim_act, dtype=np.int64)
+    prim_avail = np.empty((n, acts.size), dtype=bool)
+    for jp, a in enumerate(acts):
+        prim_avail[:, jp] = mdp.available[reps, a]
+    G = np.empty((n, len(macro)), dtype=np.int32)
+    # the exit-key shift of each macro column: one per distinct set of invariant variables (Taxi's Get:
+    # the 16 Nav bindings share one), -1 for none
+    groups: list[tuple[str, ...]] = []
+    m_group = np.full(len(macro), -1, dtype=np.int64)
+    for jm, k in enumerate(macro):
+        inv = kids[k].invariant
+        if inv:
+            if inv not in groups:
+                groups.append(inv)
+            m_group[jm] = groups.index(inv)
+    SH = np.empty((n, len(groups)), dtype=np.int64 if graph.mdp.n_states >= 2**31 else np.int32)
+    for gi, inv in enumerate(groups):
+        _hk.shifts(reps, *_inv_arrays(an, inv), SH, gi)
+    for jm, k in enumerate(macro):
+        sol = kids[k]
+        bad = _hk.child_rows(reps, an.phi(sol.projection), graph.subtask(k).terminal, sol.lookup, G, jm)
+        if bad >= 0:  # pragma: no cover - a callable child is active for its solution
+            raise HMDPError(f"internal: child {k!r} of {task.name!r} has no row for state {int(reps[bad])}")
+    inv_radix, inv_shape = _inv_arrays(an, node.invariant)
+    plan = _Plan(
+        reps=reps,
+        colkind=colkind,
+        prim_act=acts,
+        prim_avail=prim_avail,
+        kid_lookups=lookups,
+        G=G,
+        kid_invariants=tuple(kids[k].invariant for k in macro),
+        m_group=m_group,
+        SH=SH,
+        inv_radix=inv_radix,
+        inv_shape=inv_shape,
+    )
+    _PLANS[node] = plan
+    return plan
+
+
+def _concat(parts: Sequence[np.ndarray], dtype: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenation of arrays and the offset of each, int64 (len + 1,)."""
+    off = np.zeros(len(parts) + 1, dtype=np.int64)
+    for i, a in enumerate(parts):
+        off[i + 1] = off[i] + a.size
+    if not parts:
+        return np.zeros(0, dtype=dtype), off
+    return np.ascontiguousarray(np.concatenate(parts), dtype=dtype), off
+
+
 def _build_node(
     graph: TaskGraph,
     an: Analyzer,
@@ -696,84 +885,147 @@ def _build_node(
         proj is None or reps is None or lookup is None or states is None
     ):  # pragma: no cover - fibers() fills them
         raise HMDPError(f"internal: subtask {task.name!r} has no fibers")
-    E = node.terminal
+    plan = _plan(graph, an, node, kids)
     n = int(reps.size)
     C = len(task.children)
-    A = mdp.n_actions
     T = mdp.transitions
-    R = np.zeros((n, C))
-    avail = np.zeros((n, C), dtype=bool)
-    parts_x: list[np.ndarray] = []
-    parts_j: list[np.ndarray] = []
-    parts_s: list[np.ndarray] = []
-    parts_w: list[np.ndarray] = []
-    reps_c = np.ascontiguousarray(reps, dtype=np.int64)
-    for j, k in enumerate(task.children):
-        if graph.is_primitive(k):
-            a = graph.primitive_index(k)
-            av = mdp.available[reps, a]
-            avail[:, j] = av
-            R[:, j] = mdp.rewards[reps, a] if reward is None else reward[states]
-            src, succ, w = _hk.primitive_entries(
-                T.indptr, T.indices, T.data, A, int(a), float(mdp.gamma), reps_c
-            )
+    prim_R = np.empty((n, plan.prim_act.size))
+    r_override = None if reward is None else reward[states]
+    for jp, a in enumerate(plan.prim_act):
+        prim_R[:, jp] = mdp.rewards[plan.reps, a] if r_override is None else r_override
+    macro = [kids[k] for k in task.children if not graph.is_primitive(k)]
+    kernels = [sol.exit_kernel for sol in macro]
+    if any(K is None for K in kernels):  # pragma: no cover - only the root has no kernel
+        raise HMDPError(f"internal: a child of {task.name!r} has no exit kernel")
+    ks = [K for K in kernels if K is not None]
+    m_values, m_voff = _concat([sol.values for sol in macro], np.float64)
+    entry_off = np.cumsum([0, *(int(K.nnz) for K in ks)])
+    m_kptr, m_kpoff = _concat(
+        [K.indptr.astype(np.int64) + off for K, off in zip(ks, entry_off, strict=False)], np.int64
+    )
+    m_kidx, _ = _concat([K.indices for K in ks], np.int32)
+    m_kdat, _ = _concat([K.data for K in ks], np.float64)
+    m_keys, m_koff = _concat([sol.exit_keys for sol in macro], np.int64)
+    identity = proj.is_identity
+    phi = lookup if identity else an.phi(proj)
+    keys_in = [sol.exit_keys for sol in macro]
+    pat = plan.pattern
+    # a model with subtask children shares its structure (indptr, indices: read-only) with every
+    # solve that reuses it: at N = 50, k = 16 that is 30 MB a solve not to allocate and fill. A leaf's
+    # is copied (CHIRL hands the leaves' models on to other solvers)
+    shared = bool(macro)
+    if pat is not None and pat.matches(ks, keys_in):
+        # the same structure as the last build: gather the new weights and rewards
+        N = n + int(pat.exit_keys.size)
+        if shared:
+            indptr, indices = pat.indptr, pat.indices
         else:
-            sol = kids[k]
-            child = graph.subtask(k)
-            K = sol.exit_kernel
-            if K is None:  # pragma: no cover - only the root has no kernel
-                raise HMDPError(f"internal: child {k!r} has no exit kernel")
-            space = an.space
-            inv_pos = [space.position(v) for v in sol.invariant]
-            src, succ, w, bad = _hk.macro_entries(
-                reps_c,
-                an.phi(sol.projection),
-                child.terminal,
-                sol.lookup,
-                sol.values,
-                K.indptr.astype(np.int64, copy=False),
-                K.indices,
-                K.data,
-                sol.exit_keys,
-                np.asarray([space.radix[p] for p in inv_pos], dtype=np.int64),
-                np.asarray([space.shape[p] for p in inv_pos], dtype=np.int64),
-                j,
+            indptr, indices = pat.indptr.astype(np.int64), pat.indices.copy()
+        R = np.empty((N, C))
+        R[n:] = 0.0
+        avail = np.empty((N, C), dtype=bool)
+        avail[n:] = False
+        weights = np.empty(indices.size)
+        top = _hk.refill(
+            plan.G,
+            plan.colkind,
+            prim_R,
+            plan.prim_avail,
+            m_values,
+            m_voff,
+            R,
+            avail,
+            pat.ksrc,
+            m_kdat,
+            pat.prim_w,
+            weights,
+            pat.self_pos,
+            pat.self_row,
+        )
+        exit_keys, exit_full, zidx = pat.exit_keys.copy(), pat.exit_full, pat.zidx.copy()
+    else:
+        # room for as many exits as the last build had: their rows come after the active ones, and
+        # growing these arrays later would copy them
+        room = n + plan.n_exits
+        R = np.empty((room, C))  # the active rows are all written by the build
+        avail = np.empty((room, C), dtype=bool)
+        indptr = np.empty(room * C + 1, dtype=np.int64)
+        indices, weights, exit_keys, exit_full, zidx, top, bad, ksrc, prim_w, self_pos, self_row = (
+            _hk.build_rows(
+                plan.reps,
+                plan.colkind,
+                T.indptr,
+                T.indices,
+                T.data,
+                mdp.n_actions,
+                plan.prim_act,
+                float(mdp.gamma),
+                prim_R,
+                plan.prim_avail,
+                plan.G,
+                m_values,
+                m_voff,
+                m_kptr,
+                m_kpoff,
+                m_kidx,
+                m_kdat,
+                m_keys,
+                m_koff,
+                plan.m_group,
+                plan.SH,
+                node.terminal,
+                phi,
+                identity,
+                lookup,
+                plan.inv_radix,
+                plan.inv_shape,
+                _scratch(graph),
+                indptr,
                 R,
                 avail,
             )
-            if bad >= 0:  # pragma: no cover - a callable child is active for its solution
-                raise HMDPError(
-                    f"internal: child {k!r} of {task.name!r} has no row for state {int(reps[bad])}"
-                )
-        parts_x.append(src)
-        parts_s.append(succ)
-        parts_w.append(w)
-        parts_j.append(np.full(parts_x[-1].size, j, dtype=np.int64))
-    ex = np.concatenate(parts_x)
-    ej = np.concatenate(parts_j)
-    es = np.concatenate(parts_s)
-    ew = np.concatenate(parts_w)
-    is_exit = E[es]
-    target = np.empty(es.size, dtype=np.int64)
-    act = ~is_exit
-    target[act] = lookup[an.phi(proj)[es[act]]] if not proj.is_identity else lookup[es[act]]
-    if (target[act] < 0).any():  # pragma: no cover - successors of active states are active or exits
-        s = int(es[act][np.flatnonzero(target[act] < 0)[0]])
-        raise HMDPError(f"internal: subtask {task.name!r}: successor {s} has no abstract row")
-    keys = es[is_exit] - _shift(an, node.invariant, es[is_exit])
-    exit_keys, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    ne = int(exit_keys.size)
-    target[is_exit] = n + inverse
-    exit_full = es[is_exit][first]
+        )
+        if bad >= 0:  # pragma: no cover - successors of active states are active or exits
+            raise HMDPError(
+                f"internal: subtask {task.name!r}: entry {int(bad)} leads to a state with no abstract row"
+            )
+        ne = int(exit_keys.size)
+        N = n + ne
+        plan.n_exits = ne
+        if N > room:  # more exits than room kept for them
+            R = np.concatenate([R[:n], np.zeros((ne, C))])
+            avail = np.concatenate([avail[:n], np.zeros((ne, C), dtype=bool)])
+            indptr = np.concatenate([indptr[: n * C + 1], np.empty(ne * C, dtype=np.int64)])
+        else:
+            R, avail, indptr = R[:N], avail[:N], indptr[: N * C + 1]
+        indptr[n * C + 1 :] = indices.size  # the exits' rows are empty and hold no reward
+        R[n:] = 0.0
+        avail[n:] = False
+        if shared:
+            indptr.flags.writeable = False
+            indices.flags.writeable = False
+            p_indptr, p_indices = indptr, indices
+        else:  # (int32 where it fits: half the memory; the copy back to int64 costs the same)
+            p_indptr = indptr.astype(np.int32) if indices.size < 2**31 else indptr.copy()
+            p_indices = indices.copy()
+        plan.pattern = _Pattern(
+            kid_ptrs=tuple(K.indptr.copy() for K in ks),
+            kid_idx=tuple(K.indices.copy() for K in ks),
+            kid_keys=tuple(k.copy() for k in keys_in),
+            indptr=p_indptr,
+            indices=p_indices,
+            ksrc=ksrc,
+            prim_w=prim_w,
+            self_pos=self_pos,
+            self_row=self_row,
+            exit_keys=exit_keys.copy(),
+            exit_full=exit_full,
+            zidx=zidx.copy(),
+        )
     if terminal_reward is not None:
-        ids = an.phi(proj)[exit_full] if not proj.is_identity else exit_full
-        tv = terminal_reward[ids]
+        tv = terminal_reward[exit_full if identity else phi[exit_full]]
     else:
         tv = np.where(task.terminal[exit_full], task.pseudo_rewards[exit_full], 0.0)
-    N = n + ne
-    # CSR by a counting sort of the row ids (entries keep their order within a row; no (row, column)
-    # pair repeats, so nothing needs summing)
-    indptr, indices, weights = _hk.rows_to_csr(ex * C + ej, target, ew, N * C)
     term = np.zeros(N, dtype=bool)
     term[n:] = True
     tvals = np.zeros(N)
@@ -782,12 +1034,22 @@ def _build_node(
         indptr=indptr,
         indices=indices,
         weights=weights,
-        rewards=np.ascontiguousarray(np.vstack([R, np.zeros((ne, C))])),
+        rewards=R,
         terminal=term,
         terminal_values=tvals,
-        available=np.vstack([avail, np.zeros((ne, C), dtype=bool)]),
+        available=avail,
     )
-    return _Built(node=node, smdp=smdp, n=n, rewards=R, available=avail, exit_keys=exit_keys.astype(np.int64))
+    return _Built(
+        node=node,
+        smdp=smdp,
+        n=n,
+        rewards=R[:n],
+        available=avail[:n],
+        exit_keys=exit_keys,
+        zidx=zidx,
+        top=float(top),
+        plan=plan,
+    )
 
 
 @dataclass(eq=False)
@@ -805,9 +1067,16 @@ class _Built:
     node: Node
     smdp: SMDP
     n: int
-    rewards: np.ndarray  # [n, C]
-    available: np.ndarray  # [n, C]
+    rewards: np.ndarray  # [n, C] (a view of smdp.rewards)
+    available: np.ndarray  # [n, C] (a view of smdp.available)
     exit_keys: np.ndarray  # [n_exit]
+    zidx: np.ndarray  # sorted active states that are another state's successor (Z)
+    top: float  # largest self-loop weight of a row
+    plan: _Plan  # the node's plan (its pattern: the model's structure)
+
+
+#: a solved model: (policy [n], sweeps, converged, (real values [n], objective [n], exit kernel or None))
+_Solved = tuple[np.ndarray, int, bool, tuple[np.ndarray, np.ndarray, sp.csr_matrix | None]]
 
 
 def _finish_node(
@@ -816,22 +1085,12 @@ def _finish_node(
     policy: np.ndarray,
     iterations: int,
     converged: bool,
-    need_kernel: bool,
-    evaluated: tuple[np.ndarray, np.ndarray, sp.csr_matrix | None] | None = None,
+    evaluated: tuple[np.ndarray, np.ndarray, sp.csr_matrix | None],
 ) -> SubtaskSolution:
-    """Exact evaluation of the chosen policy (unless given), its Q / C tables and exit kernel."""
+    """Wrap a solved node as its :class:`SubtaskSolution` (the Q / C tables follow on first use)."""
     node, smdp, n = b.node, b.smdp, b.n
     task = node.task
-    C = len(task.children)
-    R, avail = b.rewards, b.available
-    tvals = smdp.terminal_values
-    if evaluated is None:
-        evaluated = _evaluate(smdp, n, C, policy, need_kernel, task.name)
     real, objective, kernel = evaluated
-    v_full = np.concatenate([objective, tvals[n:]])
-    q = (R.reshape(-1) + (smdp.weight_matrix() @ v_full)[: n * C]).reshape(n, C)
-    q[~avail] = -np.inf
-    cvals = np.where(avail, q - R, -np.inf)
     logger.debug(
         "subtask %s: %d abstract states, %d exits, %d sweeps", task.name, n, smdp.n_states - n, iterations
     )
@@ -850,9 +1109,7 @@ def _finish_node(
         exit_keys=b.exit_keys,
         values=real,
         objective=objective,
-        q=q,
-        child_values=R,
-        c=cvals,
+        child_values=b.rewards,
         policy=policy,
         exit_kernel=kernel,
         interrupted=node.interrupted,
@@ -865,10 +1122,11 @@ def _finish_node(
 class _Batch:
     """Block-diagonal union of sibling SMDPs: every block's active states first, then every exit."""
 
-    smdp: SMDP
+    smdp: SMDP  # its weights, rewards and terminal values are those of the models combined first
     act: np.ndarray  # [B + 1] offsets of each block's active states
     ex: np.ndarray  # [B + 1] offsets of each block's exits (after all active states)
     n_actions: int
+    order: np.ndarray  # Gauss-Seidel order of the batch's active states (its structure only)
 
 
 def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
@@ -878,27 +1136,42 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
     ex = np.cumsum([0, *(m.n_states - n for m, n in zip(smdps, ns, strict=True))]).astype(np.int64)
     n_act = int(act[-1])
     N = n_act + int(ex[-1])
-    rows, cols, data = [], [], []
     rewards = np.zeros((N, Cm))
     available = np.zeros((N, Cm), dtype=bool)
     terminal = np.zeros(N, dtype=bool)
     tvals = np.zeros(N)
+    counts = np.zeros(N * Cm + 1, dtype=np.int64)
     for i, (m, n) in enumerate(zip(smdps, ns, strict=True)):
         C = m.n_actions
-        perm = np.concatenate(
-            [act[i] + np.arange(n, dtype=np.int64), n_act + ex[i] + np.arange(m.n_states - n, dtype=np.int64)]
+        _hk.block_counts(m.indptr, n, m.n_states, C, int(act[i]), int(ex[i]), n_act, Cm, counts)
+        a0, a1, e0, e1 = int(act[i]), int(act[i + 1]), n_act + int(ex[i]), n_act + int(ex[i + 1])
+        rewards[a0:a1, :C] = m.rewards[:n]
+        rewards[e0:e1, :C] = m.rewards[n:]
+        available[a0:a1, :C] = m.available[:n]
+        available[e0:e1, :C] = m.available[n:]
+        terminal[a0:a1] = m.terminal[:n]
+        terminal[e0:e1] = m.terminal[n:]
+        tvals[a0:a1] = m.terminal_values[:n]
+        tvals[e0:e1] = m.terminal_values[n:]
+    indptr = np.cumsum(counts, out=counts)
+    indices = np.empty(int(indptr[-1]), dtype=np.int32)
+    weights = np.empty(int(indptr[-1]), dtype=np.float64)
+    for i, (m, n) in enumerate(zip(smdps, ns, strict=True)):
+        _hk.block_fill(
+            m.indptr,
+            m.indices,
+            m.weights,
+            n,
+            m.n_states,
+            m.n_actions,
+            int(act[i]),
+            int(ex[i]),
+            n_act,
+            Cm,
+            indptr,
+            indices,
+            weights,
         )
-        r = np.repeat(np.arange(m.n_states * C, dtype=np.int64), np.diff(m.indptr))
-        rows.append(perm[r // C] * Cm + r % C)
-        cols.append(perm[m.indices])
-        data.append(m.weights)
-        rewards[perm, :C] = m.rewards
-        available[perm, :C] = m.available
-        terminal[perm] = m.terminal
-        tvals[perm] = m.terminal_values
-    indptr, indices, weights = _hk.rows_to_csr(
-        np.concatenate(rows), np.concatenate(cols), np.concatenate(data), N * Cm
-    )
     smdp = SMDP(
         indptr=indptr,
         indices=indices,
@@ -908,57 +1181,91 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
         terminal_values=tvals,
         available=available,
     )
-    return _Batch(smdp=smdp, act=act, ex=ex, n_actions=Cm)
+    order = _hk.bfs_order(indptr, indices, weights, available, n_act, N, Cm)
+    return _Batch(smdp=smdp, act=act, ex=ex, n_actions=Cm, order=order)
 
 
-def _optimal_batch(
-    smdps: Sequence[SMDP], tol: float, max_iter: int
-) -> tuple[list[np.ndarray], list[int], list[bool], _Batch | None]:
-    """Greedy-optimal policies of independent SMDPs, solved together as one block-diagonal SMDP.
+def _batch_of(built: Sequence[_Built]) -> tuple[_Batch, SMDP]:
+    """Return the block-diagonal batch of sibling models and its SMDP with these models' numbers.
 
-    Small SMDPs (the Nav bindings) share one solve (the returned batch, reused for their
-    exact evaluation); large ones are solved one by one, where copying them into one
-    block-diagonal SMDP would cost more than it saves.
+    The batch's structure is cached with the first model's plan while the models' patterns
+    stay the same. Its entries are the blocks' entries in block order (their exit rows are
+    empty), so its weights are the blocks' weights concatenated.
     """
-    ns = [int((~m.terminal).sum()) for m in smdps]
-    if len(smdps) == 1 or sum(m.n_states for m in smdps) > _COMBINE_STATES:
-        pols, its, convs = [], [], []
-        for m, n in zip(smdps, ns, strict=True):
-            pol, it, conv = _optimal(m, tol, max_iter)
-            pols.append(pol[:n].astype(np.int64))
-            its.append(it)
-            convs.append(conv)
-        return pols, its, convs, None
-    batch = _combine(smdps, ns)
-    policy, it, conv = _optimal(batch.smdp, tol, max_iter)
-    out = [policy[batch.act[i] : batch.act[i + 1]].astype(np.int64) for i in range(len(smdps))]
-    return out, [it] * len(smdps), [conv] * len(smdps), batch
-
-
-def _evaluate_batch(
-    batch: _Batch, policies: Sequence[np.ndarray], need_kernel: bool, names: Sequence[str]
-) -> list[tuple[np.ndarray, np.ndarray, sp.csr_matrix | None]]:
-    """:func:`_evaluate` of every block of a batch at once (one factorization), split per block."""
-    n = int(batch.act[-1])
-    real, objective, kernel = _evaluate(
-        batch.smdp, n, batch.n_actions, np.concatenate(policies), need_kernel, ", ".join(names)
+    pats = tuple(b.plan.pattern for b in built)
+    plan0 = built[0].plan
+    hit = plan0.batch
+    if (
+        hit is not None
+        and len(hit[0]) == len(pats)
+        and all(a is b for a, b in zip(hit[0], pats, strict=True))
+    ):
+        batch = hit[1]
+    else:
+        batch = _combine([b.smdp for b in built], [b.n for b in built])
+        if all(p is not None for p in pats):
+            plan0.batch = (pats, batch)
+        return batch, batch.smdp
+    N, Cm = batch.smdp.n_states, batch.n_actions
+    n_act = int(batch.act[-1])
+    rewards = np.zeros((N, Cm))
+    tvals = np.zeros(N)
+    for i, b in enumerate(built):
+        a0, a1, e0 = int(batch.act[i]), int(batch.act[i + 1]), n_act + int(batch.ex[i])
+        m = b.smdp
+        rewards[a0:a1, : m.n_actions] = m.rewards[: b.n]
+        tvals[e0 : e0 + m.n_states - b.n] = m.terminal_values[b.n :]
+    smdp = SMDP(
+        indptr=batch.smdp.indptr,
+        indices=batch.smdp.indices,
+        weights=np.concatenate([b.smdp.weights for b in built]),
+        rewards=rewards,
+        terminal=batch.smdp.terminal,
+        terminal_values=tvals,
+        available=batch.smdp.available,
     )
-    out = []
-    for i in range(len(policies)):
+    return batch, smdp
+
+
+def _solve_level(built: Sequence[_Built], needs: Sequence[bool], tol: float, max_iter: int) -> list[_Solved]:
+    """Greedy-optimal policies of independent subtask models and their exact evaluation.
+
+    Small models (the Nav bindings) share one solve as one block-diagonal SMDP; large ones
+    are solved one by one, where copying them into one block-diagonal SMDP would cost more
+    than it saves. ``needs[b]``: whether model ``b``'s exit kernel is wanted (a caller reads it).
+    """
+    if len(built) == 1 or sum(b.smdp.n_states for b in built) > _COMBINE_STATES:
+        return [
+            _solve_model(b.smdp, b.n, need, tol, max_iter, b.node.task.name, b.zidx, b.top)
+            for b, need in zip(built, needs, strict=True)
+        ]
+    batch, smdp = _batch_of(built)
+    names = ", ".join(b.node.task.name for b in built)
+    zidx = np.concatenate([b.zidx + batch.act[i] for i, b in enumerate(built)])
+    policy, it, conv, (real, objective, kernel) = _solve_model(
+        smdp,
+        int(batch.act[-1]),
+        any(needs),
+        tol,
+        max_iter,
+        names,
+        zidx,
+        max(b.top for b in built),
+        batch.order,
+    )
+    out: list[_Solved] = []
+    for i, need in enumerate(needs):
         a0, a1, e0, e1 = int(batch.act[i]), int(batch.act[i + 1]), int(batch.ex[i]), int(batch.ex[i + 1])
         k = None
-        if kernel is not None:
-            k = sp.csr_matrix(kernel[a0:a1][:, e0:e1])
-            k.sort_indices()
-        out.append((real[a0:a1], objective[a0:a1], k))
+        if kernel is not None and need:
+            # block-diagonal: the block's rows are contiguous and lead to the block's exits only
+            p0, p1 = int(kernel.indptr[a0]), int(kernel.indptr[a1])
+            k = sp.csr_matrix(
+                (kernel.data[p0:p1], kernel.indices[p0:p1] - np.int32(e0), kernel.indptr[a0 : a1 + 1] - p0),
+                shape=(a1 - a0, e1 - e0),
+            )
+        out.append((policy[a0:a1], it, conv, (real[a0:a1], objective[a0:a1], k)))
     return out
-
-
-def _members(idx: np.ndarray, size: int) -> np.ndarray:
-    """Sorted distinct values of ``idx`` (all in [0, size)), by a mask: O(size + len(idx))."""
-    m = np.zeros(size, dtype=bool)
-    m[idx] = True
-    return np.flatnonzero(m)
 
 
 def _threads(n_states: int) -> int | None:
@@ -966,144 +1273,343 @@ def _threads(n_states: int) -> int | None:
     return 1 if n_states < _PARALLEL_STATES else None
 
 
-def _split_self(W: sp.csr_matrix, C: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-entry mask of self-loops (row's state == column) and per-row self weight."""
-    rows = np.repeat(np.arange(W.shape[0], dtype=np.int64), np.diff(W.indptr))
-    is_self = W.indices == rows // C
-    wself = np.bincount(rows[is_self], weights=W.data[is_self], minlength=W.shape[0])
-    return is_self, wself
+def _solve_model(
+    smdp: SMDP,
+    n: int,
+    need_kernel: bool,
+    tol: float,
+    max_iter: int,
+    name: str,
+    zidx: np.ndarray,
+    top: float,
+    order: np.ndarray | None = None,
+) -> _Solved:
+    """Greedy-optimal policy of a model whose first ``n`` states are the active ones, evaluated exactly.
 
-
-def _optimal(smdp: SMDP, tol: float, max_iter: int) -> tuple[np.ndarray, int, bool]:
-    """Greedy-optimal action of every state (terminal states: 0).
-
-    Value iteration runs on the states that are successors of *other* states (plus the
-    terminal ones); every other state follows in closed form from them (module docstring).
+    Value iteration runs on ``Z``, the states that are successors of *other* states (plus
+    the exits); every other state's action, value and exit-kernel row follow in closed form
+    from them, in one pass (module docstring). Without such a split (``Z`` is most states),
+    value iteration on the whole model, then :func:`_evaluate`. ``zidx`` / ``top``: ``Z``
+    and the largest self-loop weight (found by the build); ``order``: the Gauss-Seidel order
+    (:func:`_hk.bfs_order`) when known.
     """
     N, C = smdp.n_states, smdp.n_actions
-    W = smdp.weight_matrix()
-    active = ~smdp.terminal
-    is_self, wself = _split_self(W, C)
-    others = W.indices[~is_self]
-    Z = _members(others[active[others]], N)
-    n_active = int(active.sum())
-    use_split = n_active > 256 and Z.size < 0.5 * n_active and (wself < 1.0 - 1e-12).all()
+    use_split = n > 256 and zidx.size < 0.5 * n and top < 1.0 - 1e-12
     if not use_split:
+        policy, _, iterations, converged = _gauss_seidel(smdp, n, tol, max_iter, order)
+        real, extra, kernel = _evaluate(smdp, n, C, policy, need_kernel, name)
+        return policy, iterations, converged, (real, real + extra, kernel)
+    m = int(zidx.size)
+    ne = N - n
+    real = np.empty(n)  # written at Z here, elsewhere by the pass
+    extra = np.empty(n)
+    zmark = np.zeros(n, dtype=bool)
+    zpos = np.empty(n, dtype=np.int64)  # read at Z only
+    iterations, converged = 0, True
+    if m:
+        ids = np.concatenate([zidx, np.arange(n, N, dtype=np.int64)])
+        s_ptr, s_idx, s_w = _hk.sub_model(smdp.indptr, smdp.indices, smdp.weights, zidx, n, N, C)
+        sub = SMDP(
+            indptr=s_ptr,
+            indices=s_idx,
+            weights=s_w,
+            rewards=np.ascontiguousarray(smdp.rewards[ids]),
+            terminal=smdp.terminal[ids],
+            terminal_values=smdp.terminal_values[ids],
+            available=smdp.available[ids],
+        )
+        _, vz, iterations, converged = _gauss_seidel(sub, m, tol, max_iter)
+        v = np.empty(N)  # read at Z and the exits only
+        v[ids] = vz
+        pz = _hk.closed_form_policy(s_ptr, s_idx, s_w, sub.rewards, sub.available, m, C, vz)
+        rz, ez, kz = _evaluate(sub, m, C, pz, need_kernel, name, rows=zidx)
+        real[zidx] = rz
+        extra[zidx] = ez
+        zmark[zidx] = True
+        zpos[zidx] = np.arange(m, dtype=np.int64)
+        zk = kz if kz is not None else sp.csr_matrix((m, ne))
+    else:
+        v = smdp.terminal_values
+        pz = np.zeros(0, dtype=np.int64)
+        zk = sp.csr_matrix((0, ne))
+    tv = np.ascontiguousarray(smdp.terminal_values[n:])
+    # no exit value (Taxi's Root and Get: no pseudo-reward): the objective is the real value
+    with_extra = bool(tv.any()) or bool(extra[zidx].any())
+    zk_ptr = zk.indptr.astype(np.int64, copy=False)
+    policy, kp, ki, kv = _hk.split_pass(
+        smdp.indptr,
+        smdp.indices,
+        smdp.weights,
+        smdp.rewards,
+        smdp.available,
+        n,
+        C,
+        v,
+        zmark,
+        zpos,
+        pz,
+        real,
+        extra,
+        zk_ptr,
+        zk.indices,
+        zk.data,
+        tv,
+        with_extra,
+        need_kernel,
+        _KERNEL_EPS,
+    )
+    kernel = sp.csr_matrix((kv, ki, kp), shape=(n, ne)) if need_kernel else None
+    return policy, iterations, converged, (real, real + extra if with_extra else real, kernel)
+
+
+def _gauss_seidel(
+    smdp: SMDP, n: int, tol: float, max_iter: int, order: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """Optimal values of a model (first ``n`` states active) by Gauss-Seidel, and its greedy policy.
+
+    The sweeps, start values and stopping rule of ``value_iteration(method="gauss-seidel")``
+    (states by distance to the exits, from a lower bound of V*, until the contraction bound
+    meets ``tol``) without its per-model set-up; models it treats specially (undiscounted
+    rows, ``tol = 0``, a state with no available action) go to it. Returns ``(policy [n],
+    values [N], sweeps, converged)``.
+    """
+    N, C = smdp.n_states, smdp.n_actions
+    ind, idx, w, R, avail = smdp.indptr, smdp.indices, smdp.weights, smdp.rewards, smdp.available
+    rho, r_min, stuck = _hk.discount_bounds(ind, idx, w, R, avail, n, C)
+    if stuck >= 0 or rho >= UNDISCOUNTED or not tol > 0 or n == 0:
         res = value_iteration(smdp, tol=tol, max_iter=max_iter, method=_VI_METHOD, n_threads=_threads(N))
-        return np.where(active, res.policy, 0).astype(np.int64), res.iterations, res.converged
-    keep = np.zeros(N, dtype=bool)
-    keep[Z] = True
-    keep |= smdp.terminal
-    ids = np.flatnonzero(keep)
-    Wns = sp.csr_matrix((np.where(is_self, 0.0, W.data), W.indices, W.indptr), shape=W.shape)
-    if not Z.size:  # no state is another's successor: every value is in closed form
-        v = np.where(smdp.terminal, smdp.terminal_values, 0.0)
-        q = ((smdp.rewards.reshape(-1) + Wns @ v) / (1.0 - wself)).reshape(N, C)
-        q[~smdp.available] = -np.inf
-        return np.where(active, np.argmax(q, axis=1), 0).astype(np.int64), 0, True
-    pos = np.full(N, -1, dtype=np.int64)
-    pos[ids] = np.arange(ids.size)
-    rows = (ids[:, None] * C + np.arange(C)[None, :]).reshape(-1)
-    sub = W[rows]
-    subW = sp.csr_matrix((sub.data, pos[sub.indices], sub.indptr), shape=(ids.size * C, ids.size))
-    subW.sort_indices()
-    sub_smdp = SMDP(
-        indptr=np.ascontiguousarray(subW.indptr, dtype=np.int64),
-        indices=np.ascontiguousarray(subW.indices, dtype=np.int32),
-        weights=np.ascontiguousarray(subW.data),
-        rewards=np.ascontiguousarray(smdp.rewards[ids]),
-        terminal=smdp.terminal[ids],
-        terminal_values=smdp.terminal_values[ids],
-        available=smdp.available[ids],
-    )
-    res = value_iteration(
-        sub_smdp, tol=tol, max_iter=max_iter, method=_VI_METHOD, n_threads=_threads(ids.size)
-    )
-    v = np.zeros(N)
-    v[ids] = res.values
-    q = ((smdp.rewards.reshape(-1) + Wns @ v) / (1.0 - wself)).reshape(N, C)
-    q[~smdp.available] = -np.inf
-    return np.where(active, np.argmax(q, axis=1), 0).astype(np.int64), res.iterations, res.converged
+        return np.ascontiguousarray(res.policy[:n], dtype=np.int64), res.values, res.iterations, res.converged
+    if order is None:
+        order = _hk.bfs_order(ind, idx, w, avail, n, N, C)
+    v = smdp.terminal_values.copy()
+    v[:n] = r_min / (1.0 - rho) + min(0.0, float(v.min()))
+    coef = rho / (1.0 - rho)
+    it, res_, conv = _hk.gs_solve(ind, idx, w, R, avail, C, order, v, coef, float(tol), int(max_iter))
+    if not conv:
+        not_converged("value_iteration", int(it), coef * float(res_), tol, False)
+    return _hk.greedy_policy(ind, idx, w, R, avail, n, C, v), v, int(it), bool(conv)
 
 
 def _evaluate(
-    smdp: SMDP, n: int, C: int, policy: np.ndarray, need_kernel: bool, name: str
+    smdp: SMDP,
+    n: int,
+    C: int,
+    policy: np.ndarray,
+    need_kernel: bool,
+    name: str,
+    rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix | None]:
-    """Exact real value, objective value and exit kernel of a deterministic policy."""
+    """Exact real value, the exits' share of the objective and the exit kernel of a deterministic policy.
+
+    Returns ``(real, extra, kernel)``: the objective value is ``real + extra``. The policy's
+    chain is split like the optimal solve's: ``Z``, the states some other state's row leads
+    to (all states when that is most of them), and the rest, which follow from ``Z`` in closed
+    form. ``Z`` is evaluated in one pass successors first when the chain on it is acyclic
+    (navigation: shortest paths), else by a sparse LU factorization. ``rows``: the abstract
+    state row of each state, for messages (default: the state itself).
+    """
     N = smdp.n_states
     ne = N - n
-    r = smdp.rewards[np.arange(n), policy]
-    tv = smdp.terminal_values[n:]
-    in_ptr, in_cols, in_data, ex_ptr, ex_cols, ex_data, pself = _hk.policy_rows(
-        smdp.indptr, smdp.indices, smdp.weights, n, C, np.ascontiguousarray(policy, dtype=np.int64)
+    pol = np.ascontiguousarray(policy, dtype=np.int64)
+    r = np.ascontiguousarray(smdp.rewards[np.arange(n), pol])
+    tv = np.ascontiguousarray(smdp.terminal_values[n:])
+    in_ptr, in_cols, in_data, ex_ptr, ex_cols, ex_data, pself, ex_tv, zmark, n_z = _hk.policy_rows(
+        smdp.indptr, smdp.indices, smdp.weights, n, C, pol, tv
     )
-    Pin = sp.csr_matrix((in_data, in_cols, in_ptr), shape=(n, n))
-    Pex = sp.csr_matrix((ex_data, ex_cols, ex_ptr), shape=(n, ne))
-    Z = _members(in_cols.astype(np.int64), n)
-    if Z.size >= 0.5 * n:
-        Z = np.arange(n, dtype=np.int64)
-    outside = np.ones(n, dtype=bool)
-    outside[Z] = False
-    if (pself >= 1.0 - 1e-12).any():
+    if n and float(pself.max()) >= 1.0 - 1e-12:
         s = int(np.flatnonzero(pself >= 1.0 - 1e-12)[0])
+        s = s if rows is None else int(rows[s])
         raise ModelError(
             f"subtask {name!r}: its policy stays forever in abstract state row {s} (undiscounted self-loop); "
             f"its value is undefined"
         )
-    ex_tv = Pex @ tv if ne else np.zeros(n)
+    everything = n_z >= 0.5 * n
+    Z = np.arange(n, dtype=np.int64) if everything else np.flatnonzero(zmark)
+    ev = (in_ptr, in_cols, in_data, ex_ptr, ex_cols, ex_data, pself, r, ex_tv)
     real = np.zeros(n)
     extra = np.zeros(n)
-    KZ: sp.csr_matrix | None = None
+    k_start = np.zeros(n if need_kernel else 0, dtype=np.int64)
+    k_len = np.zeros(n if need_kernel else 0, dtype=np.int64)
+    k_cols = np.empty(max(16, ex_cols.size) if need_kernel else 0, dtype=np.int64)
+    k_vals = np.empty(k_cols.size)
+    used = 0
     if Z.size:
-        M = sp.csc_matrix(sp.diags(1.0 - pself[Z]) - Pin[Z][:, Z])
+        order, count = _hk.peel(in_ptr, in_cols, Z, everything)
+        if count == Z.size:  # acyclic on Z: one pass, each state after its successors
+            k_cols, k_vals, used = _eval_rows(
+                order, ev, real, extra, need_kernel, k_start, k_len, k_cols, k_vals, 0, ne
+            )
+        else:
+            k_cols, k_vals, used = _lu_on_z(
+                Z,
+                everything,
+                in_ptr,
+                in_cols,
+                in_data,
+                ex_ptr,
+                ex_cols,
+                ex_data,
+                pself,
+                r,
+                ex_tv,
+                real,
+                extra,
+                need_kernel,
+                k_start,
+                k_len,
+                ne,
+                name,
+            )
+    if not everything:  # the states outside Z, from Z in closed form
+        rest = np.flatnonzero(~zmark)
+        k_cols, k_vals, used = _eval_rows(
+            rest, ev, real, extra, need_kernel, k_start, k_len, k_cols, k_vals, used, ne
+        )
+    kernel: sp.csr_matrix | None = None
+    if need_kernel:
+        kp, ki, kd = _hk.compact_rows(k_start, k_len, k_cols, k_vals)
+        kernel = sp.csr_matrix((kd, ki, kp), shape=(n, ne))
+    return real, extra, kernel
+
+
+def _eval_rows(
+    order: np.ndarray,
+    ev: tuple[np.ndarray, ...],
+    real: np.ndarray,
+    extra: np.ndarray,
+    need_kernel: bool,
+    k_start: np.ndarray,
+    k_len: np.ndarray,
+    k_cols: np.ndarray,
+    k_vals: np.ndarray,
+    used: int,
+    ne: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`_hk.eval_rows` over all of ``order``, growing the kernel buffers when they fill up."""
+    start = 0
+    while True:
+        in_ptr, in_cols, in_data, ex_ptr, ex_cols, ex_data, pself, r, ex_tv = ev
+        start, used = _hk.eval_rows(
+            order,
+            start,
+            in_ptr,
+            in_cols,
+            in_data,
+            ex_ptr,
+            ex_cols,
+            ex_data,
+            pself,
+            r,
+            ex_tv,
+            real,
+            extra,
+            need_kernel,
+            k_start,
+            k_len,
+            k_cols,
+            k_vals,
+            used,
+            ne,
+            _KERNEL_EPS,
+        )
+        if start >= order.size:
+            return k_cols, k_vals, used
+        grow = max(k_cols.size, ne, 16)
+        k_cols = np.concatenate([k_cols, np.empty(grow, dtype=np.int64)])
+        k_vals = np.concatenate([k_vals, np.empty(grow)])
+
+
+def _lu_on_z(
+    Z: np.ndarray,
+    everything: bool,
+    in_ptr: np.ndarray,
+    in_cols: np.ndarray,
+    in_data: np.ndarray,
+    ex_ptr: np.ndarray,
+    ex_cols: np.ndarray,
+    ex_data: np.ndarray,
+    pself: np.ndarray,
+    r: np.ndarray,
+    ex_tv: np.ndarray,
+    real: np.ndarray,
+    extra: np.ndarray,
+    need_kernel: bool,
+    k_start: np.ndarray,
+    k_len: np.ndarray,
+    ne: int,
+    name: str,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Evaluate the states ``Z`` (closed under the policy's successors) by sparse LU factorizations.
+
+    One factorization per group of the chain's connected components (the Nav bindings of a
+    batch are separate systems): each right-hand side, an exit-kernel column above all, is
+    then solved only on the states that can reach it. Fills ``real`` / ``extra`` at ``Z``
+    and, with ``need_kernel``, returns the exit-kernel rows of ``Z`` as buffers for
+    :func:`_hk.eval_rows` (``k_start`` / ``k_len`` filled).
+    """
+    label, nc = _hk.components(in_ptr, in_cols, Z, everything)
+    if nc == 1:
+        groups = [Z]
+    else:
+        by_comp = Z[np.argsort(label, kind="stable")]
+        ends = np.cumsum(np.bincount(label, minlength=nc))
+        # close a group once it holds _LU_GROUP states: few factorizations, short solves
+        cuts = [0]
+        for e in ends:
+            if e - cuts[-1] >= _LU_GROUP:
+                cuts.append(int(e))
+        if cuts[-1] != Z.size:
+            cuts.append(int(Z.size))
+        groups = [by_comp[a:b] for a, b in itertools.pairwise(cuts)]
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+    used = 0
+    for zg in groups:
+        mp, mi, md = _hk.z_system(in_ptr, in_cols, in_data, pself, zg, everything and nc == 1)
+        m = int(zg.size)
+        M = sp.csr_matrix((md, mi, mp), shape=(m, m)).tocsc()
         try:
             lu = spla.splu(M)
         except RuntimeError as exc:
             raise ModelError(
                 f"subtask {name!r}: its policy never leaves some states (singular evaluation system): {exc}"
             ) from exc
-        real[Z] = lu.solve(np.ascontiguousarray(r[Z]))
-        extra[Z] = lu.solve(np.ascontiguousarray(ex_tv[Z])) if ne else 0.0
-        if need_kernel and ne:
+        real[zg] = lu.solve(np.ascontiguousarray(r[zg]))
+        extra[zg] = lu.solve(np.ascontiguousarray(ex_tv[zg])) if ne else 0.0
+        if not need_kernel:
+            continue
+        kr: list[np.ndarray] = []
+        kc: list[np.ndarray] = []
+        kv: list[np.ndarray] = []
+        if ne:
+            bp, bi, bd = _hk.gather_rows(ex_ptr, ex_cols, ex_data, zg)
+            B = sp.csr_matrix((bd, bi, bp), shape=(m, ne)).tocsc()
             # one right-hand side at a time: multi-column triangular solves go through threaded BLAS,
             # which on a busy machine costs far more than the arithmetic
-            B = Pex[Z].tocsc()
-            kr: list[np.ndarray] = []
-            kc: list[np.ndarray] = []
-            kv: list[np.ndarray] = []
             for j in np.flatnonzero(np.diff(B.indptr)):
-                x = lu.solve(B[:, [j]].toarray().ravel())
+                rhs = np.zeros(m)
+                rhs[B.indices[B.indptr[j] : B.indptr[j + 1]]] = B.data[B.indptr[j] : B.indptr[j + 1]]
+                x = lu.solve(rhs)
                 keep = np.flatnonzero(np.abs(x) >= _KERNEL_EPS)
                 kr.append(keep)
                 kc.append(np.full(keep.size, j, dtype=np.int64))
                 kv.append(x[keep])
-            if kr:
-                KZ = sp.csr_matrix(
-                    (np.concatenate(kv), (np.concatenate(kr), np.concatenate(kc))), shape=(Z.size, ne)
-                )
-            else:
-                KZ = sp.csr_matrix((Z.size, ne))
-        elif need_kernel:
-            KZ = sp.csr_matrix((Z.size, 0))
-    out_idx = np.flatnonzero(outside)
-    if out_idx.size:
-        d = 1.0 - pself[out_idx]
-        real[out_idx] = (r[out_idx] + (Pin @ real)[out_idx]) / d
-        extra[out_idx] = (ex_tv[out_idx] + (Pin @ extra)[out_idx]) / d
-    kernel: sp.csr_matrix | None = None
-    if need_kernel:
-        stacked = []
-        if Z.size:
-            stacked.append(KZ if KZ is not None else sp.csr_matrix((Z.size, ne)))
-        if out_idx.size:
-            Ko = Pex[out_idx]
-            if Z.size and KZ is not None:
-                Ko = Ko + (Pin[out_idx][:, Z] @ KZ)
-            stacked.append(sp.diags(1.0 / (1.0 - pself[out_idx])) @ Ko)
-        perm = np.concatenate([Z, out_idx])
-        if not stacked:  # no active state (a subtask idle on the states solved)
-            return real, real + extra, sp.csr_matrix((0, ne))
-        kernel = sp.csr_matrix(sp.vstack(stacked, format="csr")[np.argsort(perm)])
-        kernel.eliminate_zeros()
-        kernel.sort_indices()
-    return real, real + extra, kernel
+        if kr:
+            KZ = sp.csr_matrix((np.concatenate(kv), (np.concatenate(kr), np.concatenate(kc))), shape=(m, ne))
+        else:
+            KZ = sp.csr_matrix((m, ne))
+        KZ.sort_indices()
+        k_start[zg] = used + KZ.indptr[:-1]
+        k_len[zg] = np.diff(KZ.indptr)
+        cols.append(KZ.indices.astype(np.int64))
+        vals.append(KZ.data.astype(np.float64))
+        used += int(KZ.nnz)
+    if not need_kernel:
+        return np.empty(0, dtype=np.int64), np.empty(0), 0
+    # room for the closed-form rows after them
+    cap = used + max(16, ex_cols.size)
+    k_cols = np.empty(cap, dtype=np.int64)
+    k_vals = np.empty(cap)
+    k_cols[:used] = np.concatenate(cols) if cols else 0
+    k_vals[:used] = np.concatenate(vals) if vals else 0.0
+    return k_cols, k_vals, used

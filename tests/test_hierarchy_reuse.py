@@ -1,0 +1,149 @@
+"""solve_hierarchy's fast paths: structure reused across solves, its Gauss-Seidel, its exact evaluation.
+
+Every check is against an independent answer: a solve on a freshly built graph (nothing cached),
+``value_iteration`` itself, or a dense linear solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import hmdp.solvers._hierarchy as H
+from hmdp import SMDP
+from hmdp.domains import taxi
+from hmdp.solvers import solve_hierarchy, value_iteration
+
+
+def _assert_same_solution(a, b) -> None:
+    """Two solve_hierarchy results agree in every table (same model, same overrides)."""
+    np.testing.assert_allclose(a.values, b.values, rtol=0, atol=1e-12)
+    assert set(a.solutions) == set(b.solutions)
+    for path, x in a.solutions.items():
+        y = b.solutions[path]
+        for f in ("indptr", "indices", "available", "terminal"):
+            np.testing.assert_array_equal(getattr(x.smdp, f), getattr(y.smdp, f), err_msg=f"{path} {f}")
+        for f in ("weights", "rewards", "terminal_values"):
+            np.testing.assert_allclose(getattr(x.smdp, f), getattr(y.smdp, f), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(x.exit_keys, y.exit_keys)
+        np.testing.assert_array_equal(x.policy, y.policy)
+        for f in ("values", "objective", "q", "c", "child_values"):
+            np.testing.assert_allclose(
+                getattr(x, f), getattr(y, f), rtol=0, atol=1e-12, err_msg=f"{path} {f}"
+            )
+        assert (x.exit_kernel is None) == (y.exit_kernel is None)
+        if x.exit_kernel is not None:
+            np.testing.assert_allclose(x.exit_kernel.toarray(), y.exit_kernel.toarray(), rtol=0, atol=1e-12)
+        assert x.stored_values == y.stored_values and x.iterations == y.iterations
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+def test_resolves_reuse_structure_and_equal_fresh_solves(slip):
+    d = taxi.make(10, 4, slip=slip)
+    live = ~d.mdp.terminal
+    flat = value_iteration(d.mdp, tol=1e-11).values
+    # +1 a step: every Nav wanders forever (empty exit kernels: the callers' patterns change);
+    # -2 a step: new weights and values on the same patterns; then the model's own rewards again
+    overrides = [
+        None,
+        {f"Nav({t})": np.ones(100) for t in "RGYB"},
+        {f"Nav({t})": -2 * np.ones(100) for t in "RGYB"},
+        None,
+        {"Nav(R)": -3 * np.ones(100), ("Root", "Put", "Nav(G)"): -0.5 * np.ones(100)},
+        None,
+    ]
+    kept = []
+    for rewards in overrides:
+        again = solve_hierarchy(d.graph, rewards=rewards)
+        fresh = solve_hierarchy(taxi.make(10, 4, slip=slip).graph, rewards=rewards)
+        _assert_same_solution(again, fresh)
+        if rewards is None:
+            np.testing.assert_allclose(again.values[live], flat[live], atol=1e-6)
+        kept.append(again)
+    # solutions of different solves share no writable array: a model with subtask children shares its
+    # read-only structure, a leaf's model nothing
+    a, b = kept[0].solution("Get"), kept[3].solution("Get")
+    for f in ("weights", "rewards", "available", "terminal_values"):
+        assert not np.shares_memory(getattr(a.smdp, f), getattr(b.smdp, f))
+    for f in ("indptr", "indices"):
+        assert not getattr(a.smdp, f).flags.writeable and not getattr(b.smdp, f).flags.writeable
+    assert not np.shares_memory(a.exit_keys, b.exit_keys)
+    a, b = kept[0].solution("Nav(R)"), kept[3].solution("Nav(R)")
+    for f in ("indptr", "indices", "weights", "rewards", "available"):
+        assert not np.shares_memory(getattr(a.smdp, f), getattr(b.smdp, f))
+        assert getattr(b.smdp, f).flags.writeable
+    # the first solves' tables are unchanged by the later ones
+    _assert_same_solution(kept[0], solve_hierarchy(taxi.make(10, 4, slip=slip).graph))
+
+
+def test_structure_is_reused_only_for_the_same_children_patterns():
+    d = taxi.make(10, 4)
+    an = H._analysis(d.graph, True, True)[0]
+    solve_hierarchy(d.graph)
+    get = an.nodes[an.path_key[("Root", "Get")]]
+    nav = an.nodes[an.path_key[("Root", "Get", "Nav(R)")]]
+    p_get, p_nav = H._PLANS[get].pattern, H._PLANS[nav].pattern
+    solve_hierarchy(d.graph, rewards={"Nav(R)": -2 * np.ones(100)})  # same exits, new weights
+    assert H._PLANS[get].pattern is p_get and H._PLANS[nav].pattern is p_nav
+    solve_hierarchy(d.graph, rewards={"Nav(R)": np.ones(100)})  # Nav(R) never exits: Get's entries change
+    assert H._PLANS[get].pattern is not p_get and H._PLANS[nav].pattern is p_nav
+
+
+def _random_model(rng: np.random.Generator, n: int, ne: int, C: int, gamma: float) -> SMDP:
+    """A random subtask-shaped SMDP: ``n`` active states, then ``ne`` exits with values."""
+    N = n + ne
+    rows, cols, vals = [], [], []
+    for s in range(n):
+        for a in range(C):
+            k = int(rng.integers(1, 4))
+            succ = rng.choice(N, size=k, replace=False)
+            p = rng.dirichlet(np.ones(k)) * gamma * rng.uniform(0.5, 1.0)
+            rows += [s * C + a] * k
+            cols += succ.tolist()
+            vals += p.tolist()
+    W = sp.csr_matrix((vals, (rows, cols)), shape=(N * C, N))
+    R = rng.normal(size=(N, C))
+    avail = rng.random((N, C)) < 0.8
+    avail[np.arange(N), rng.integers(0, C, size=N)] = True
+    term = np.zeros(N, dtype=bool)
+    term[n:] = True
+    tv = np.where(term, rng.normal(size=N), 0.0)
+    R[n:] = 0.0
+    return SMDP.from_arrays(W, R, terminal=term, terminal_values=tv, available=avail)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_gauss_seidel_matches_value_iteration(seed):
+    rng = np.random.default_rng(seed)
+    m = _random_model(rng, n=int(rng.integers(5, 60)), ne=int(rng.integers(0, 5)), C=3, gamma=0.9)
+    n = int((~m.terminal).sum())
+    policy, values, sweeps, converged = H._gauss_seidel(m, n, 1e-10, 10_000)
+    ref = value_iteration(m, tol=1e-10, method="gauss-seidel")
+    np.testing.assert_allclose(values, ref.values, rtol=0, atol=1e-12)
+    assert sweeps == ref.iterations and converged == ref.converged
+    np.testing.assert_array_equal(policy, ref.policy[:n])
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("acyclic", [True, False])
+def test_exact_evaluation_against_a_dense_solve(seed, acyclic):
+    rng = np.random.default_rng(seed)
+    n, ne, C = 40, 3, 2
+    m = _random_model(rng, n, ne, C, gamma=0.95)
+    if acyclic:  # keep only the entries to later states (and exits) and self-loops: a DAG with loops
+        W = m.weight_matrix().tocoo()
+        keep = (W.col >= W.row // C) | (W.col >= n)
+        W = sp.csr_matrix((W.data[keep], (W.row[keep], W.col[keep])), shape=W.shape)
+        m = SMDP.from_arrays(
+            W, m.rewards, terminal=m.terminal, terminal_values=m.terminal_values, available=m.available
+        )
+    policy = np.asarray([int(np.flatnonzero(m.available[s])[0]) for s in range(n)])
+    real, extra, kernel = H._evaluate(m, n, C, policy, True, "test")
+    P = m.weight_matrix().toarray()[np.arange(n) * C + policy]
+    A = np.eye(n) - P[:, :n]
+    r = m.rewards[np.arange(n), policy]
+    np.testing.assert_allclose(real, np.linalg.solve(A, r), rtol=1e-10, atol=1e-10)
+    K = np.linalg.solve(A, P[:, n:])
+    np.testing.assert_allclose(kernel.toarray(), K, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(extra, K @ m.terminal_values[n:], rtol=1e-10, atol=1e-10)
