@@ -77,6 +77,37 @@ def test_resolves_reuse_structure_and_equal_fresh_solves(slip):
     _assert_same_solution(kept[0], solve_hierarchy(taxi.make(10, 4, slip=slip).graph))
 
 
+def test_models_built_on_first_use_are_the_models_solved():
+    # a solve works in arrays the next solve of the graph overwrites; its SMDP is built on first use,
+    # here only after two more solves with other rewards: value iteration on it must give the
+    # solution's objective and policy, and a solve on a fresh graph the same tables
+    d = taxi.make(10, 4)
+    overrides = [{"Nav(R)": -2 * np.ones(100)}, None, {"Nav(G)": -3 * np.ones(100)}]
+    sols = [solve_hierarchy(d.graph, rewards=r) for r in overrides]
+    working = [
+        buf
+        for plan in list(H._PLANS.values())
+        if plan.scratch is not None
+        for buf in plan.scratch.bufs.values()
+    ]
+    assert working  # the plans kept their working arrays
+    for hs in sols[:2]:
+        for sol in hs.solutions.values():
+            kernel = () if sol.exit_kernel is None else (sol.exit_kernel.data,)
+            for arr in (sol.values, sol.objective, sol.policy, *kernel):
+                assert not any(np.shares_memory(arr, buf) for buf in working)
+    for hs, rewards in zip(sols, overrides, strict=True):
+        for path, sol in hs.solutions.items():
+            m = sol.smdp
+            assert sol.smdp is m  # built once
+            n = sol.n_states
+            ref = value_iteration(m, tol=1e-12)
+            np.testing.assert_allclose(ref.values[:n], sol.objective, rtol=0, atol=1e-8, err_msg=str(path))
+            np.testing.assert_array_equal(sol.child_values, m.rewards[:n])
+            assert sol.stored_values == int(m.available[:n].sum())
+        _assert_same_solution(hs, solve_hierarchy(taxi.make(10, 4).graph, rewards=rewards))
+
+
 def test_structure_is_reused_only_for_the_same_children_patterns():
     d = taxi.make(10, 4)
     an = H._analysis(d.graph, True, True)[0]

@@ -64,9 +64,12 @@ rewards is kept per calling context with the graph's analysis: each representati
 in each child, the exit-key shifts, and the model's CSR pattern, which depends on the
 children's kernels only through their sparsity patterns and exit keys. A later solve whose
 children have the same patterns (the same model with other rewards, when every policy
-still reaches the same exits) copies that pattern and only gathers the new weights and
-rewards; otherwise it builds afresh. The Q and C tables of a :class:`SubtaskSolution` are
-computed on first use.
+still reaches the same exits) reuses that pattern and only gathers the new weights and
+rewards; otherwise it builds afresh. Either way the model is built and solved in working
+arrays kept with the pattern for the next solve (fresh memory costs a page fault per 4 KiB,
+which on a busy machine outweighed the solve), and a :class:`SubtaskSolution` keeps only
+what builds its model again: its :attr:`~SubtaskSolution.smdp` (and ``child_values``), Q
+and C tables are computed on first use, with the same numbers.
 
 Exactness: every value is exact, with or without abstraction. With abstraction, the
 conditions are checked on the states reachable from ``mdp.initial``; the active states
@@ -156,17 +159,38 @@ class SubtaskSolution:
     representatives: np.ndarray  # [n] int64 full state the abstract model was read from
     lookup: np.ndarray  # [projection.size] int64 SMDP row of each abstract id, -1 if not active
     invariant: tuple[str, ...]  # dropped variables the subtask never changes
-    smdp: SMDP  # [n + n_exit states, C actions] the abstract SMDP, macro rows = child exit kernels
+    _model: SMDP | _Recipe = field(repr=False)  # the SMDP, or how to build it (:attr:`smdp`)
     exit_keys: np.ndarray  # [n_exit] int64 full index of each exit with the invariant variables zeroed
     values: np.ndarray  # [n] float64 real value of the policy (no pseudo-reward): what callers see
     objective: np.ndarray  # [n] float64 value including pseudo-rewards (what the subtask maximises)
-    child_values: np.ndarray  # [n, C] float64 V(a, s): expected reward of a primitive, V(child) of a macro
     policy: np.ndarray  # [n] int64 chosen child column
     exit_kernel: sp.csr_matrix | None  # [n, n_exit] E[gamma^N 1{exit}] under policy (None for the root)
     interrupted: bool  # True when a caller's termination can end this subtask's calls
     iterations: int  # value-iteration sweeps
     converged: bool
-    _tables: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # q and c, once computed
+    _stored: int = field(repr=False)  # stored_values, counted by the solve
+    _tables: dict[str, Any] = field(default_factory=dict, repr=False)  # smdp, q and c, once computed
+
+    @property
+    def smdp(self) -> SMDP:
+        """The abstract SMDP, ``[n + n_exit states, C actions]``; macro rows are the children's exit kernels.
+
+        A re-solve that reuses a model's structure solves it in working arrays and builds this on
+        first use (the same numbers: callers rarely read it, and at 680,000 states it is tens of
+        MB a solve). Its ``indptr`` / ``indices`` are read-only and shared with the other solves'
+        models where the subtask has subtask children; everything else is its own.
+        """
+        if isinstance(self._model, SMDP):
+            return self._model
+        hit = self._tables.get("smdp")
+        if hit is None:
+            hit = self._tables["smdp"] = self._model.build()
+        return hit
+
+    @property
+    def child_values(self) -> np.ndarray:
+        """``V(a, s)``, float64 [n, C]: a primitive's reward, a macro's ``V(child)``; 0 where not callable."""
+        return self.smdp.rewards[: self.n_states]
 
     @property
     def q(self) -> np.ndarray:
@@ -198,7 +222,7 @@ class SubtaskSolution:
     @property
     def stored_values(self) -> int:
         """Number of stored completion values C(i, s, a): active abstract states x callable children."""
-        return int(self.smdp.available[: self.n_states].sum())
+        return self._stored
 
     def index(self, states: np.ndarray | Sequence[int] | int) -> np.ndarray:
         """SMDP row of full flat states (-1 where the subtask is not active in this solution)."""
@@ -439,7 +463,7 @@ def solve_hierarchy(
     S = graph.mdp.n_states
     # states outside the checked scope (not reachable from mdp.initial) where the root is active: the
     # abstraction may be unsafe there; a full-state pass solves them (now or on first use)
-    outside_mask = ~an.scope & ~graph.root.terminal if abstraction else np.zeros(S, dtype=bool)
+    outside_mask = _outside_mask(graph, an) if abstraction else np.zeros(S, dtype=bool)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -581,6 +605,20 @@ def _analysis(graph: TaskGraph, abstraction: bool, checked: bool) -> tuple[Analy
     return hit
 
 
+#: per Analyzer, its outside mask (read-only): the same for every solve
+_OUTSIDE: weakref.WeakKeyDictionary[Analyzer, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def _outside_mask(graph: TaskGraph, an: Analyzer) -> np.ndarray:
+    """Bool (S,), read-only: active states of the root outside the abstraction's checked scope."""
+    hit = _OUTSIDE.get(an)
+    if hit is None:
+        hit = ~an.scope & ~graph.root.terminal
+        hit.flags.writeable = False
+        _OUTSIDE[an] = hit
+    return hit
+
+
 def _count_jobs(
     an: Analyzer, overrides: Mapping[Any, np.ndarray], t_overrides: Mapping[Any, np.ndarray]
 ) -> int:
@@ -663,6 +701,9 @@ def _solve_all(
             solved[mkey] = _finish_node(b, job, *res)
             if bar is not None:
                 bar.update(1)
+        for b in built:  # nothing solved keeps a working array: the next solve may have them
+            if b.scratch is not None:
+                b.plan.give_scratch(b.scratch)
         te = time.perf_counter()
         timing["build"] += ts - tb
         timing["solve"] += te - ts
@@ -755,6 +796,47 @@ class _Plan:
     pattern: _Pattern | None = None
     #: the structure of the block-diagonal batch this node's model led, for its siblings' patterns
     batch: tuple[tuple[_Pattern | None, ...], _Batch] | None = None
+    #: working arrays of the last solve that reused :attr:`pattern`, for the next one (None while in use)
+    scratch: _Scratch | None = None
+    #: [n, n_prim] float64 read-only: the primitive columns' rewards of the model's own reward
+    prim_R: np.ndarray | None = None
+
+    def take_scratch(self) -> _Scratch:
+        """Take the plan's working arrays until :meth:`give_scratch` (fresh ones if in use)."""
+        scr, self.scratch = self.scratch, None
+        return _Scratch() if scr is None else scr
+
+    def give_scratch(self, scr: _Scratch) -> None:
+        """Keep working arrays for the next solve."""
+        self.scratch = scr
+
+
+class _Scratch:
+    """Named working arrays of a model's solve, kept for the next solve of the same model.
+
+    A solve's big arrays (a 680,000-state model's rewards, weights, terminal values, value
+    iteration's values) are only needed while it runs; fresh memory costs a page fault per
+    4 KiB page, which on a busy VM outweighs the solve. Nothing a solution keeps may be one
+    of these (their contents are overwritten by the next solve).
+    """
+
+    def __init__(self) -> None:
+        self.bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
+        """Return an uninitialised array of this shape and dtype (the last one of that name if it fits)."""
+        dt = np.dtype(dtype)
+        size = int(np.prod(shape))
+        buf = self.bufs.get(name)
+        if buf is None or buf.dtype != dt or buf.size < size:
+            buf = self.bufs[name] = np.empty(size, dtype=dt)
+        return buf[:size].reshape(shape)
+
+    def adopt(self, name: str, arr: np.ndarray) -> None:
+        """Keep ``arr`` (C-contiguous, no longer needed by its maker) as the working array ``name``."""
+        flat = arr.reshape(-1)
+        if np.shares_memory(flat, arr):
+            self.bufs[name] = flat
 
 
 @dataclass(frozen=True, eq=False)
@@ -770,10 +852,8 @@ class _Pattern:
     kid_ptrs: tuple[np.ndarray, ...]  # each macro child's kernel indptr, indices, exit keys: the key
     kid_idx: tuple[np.ndarray, ...]
     kid_keys: tuple[np.ndarray, ...]
-    indptr: (
-        np.ndarray
-    )  # [N * C + 1] int64 read-only, shared by the models (a leaf's: int32 where it fits, copied)
-    indices: np.ndarray  # [nnz] int32 (read-only, shared; a leaf's copied)
+    indptr: np.ndarray  # [N * C + 1] int64 read-only, shared by the models (a leaf's model: copied)
+    indices: np.ndarray  # [nnz] int32 (read-only, shared; a leaf's model: copied)
     ksrc: np.ndarray  # [nnz] int32 each entry's entry in the children's kernels (concatenated), or
     #: -1 - its number among the primitive entries
     prim_w: np.ndarray  # [n_prim_entries] float64 gamma * T of each primitive entry
@@ -859,14 +939,24 @@ def _plan(graph: TaskGraph, an: Analyzer, node: Node, kids: Mapping[str, Subtask
     return plan
 
 
-def _concat(parts: Sequence[np.ndarray], dtype: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenation of arrays and the offset of each, int64 (len + 1,)."""
+def _concat(
+    parts: Sequence[np.ndarray], dtype: Any, scratch: _Scratch | None = None, name: str = ""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenation of arrays (in ``scratch``'s working array ``name`` if given) and the offset of each.
+
+    The offsets are int64 (len + 1,).
+    """
     off = np.zeros(len(parts) + 1, dtype=np.int64)
     for i, a in enumerate(parts):
         off[i + 1] = off[i] + a.size
-    if not parts:
-        return np.zeros(0, dtype=dtype), off
-    return np.ascontiguousarray(np.concatenate(parts), dtype=dtype), off
+    if scratch is None:
+        if not parts:
+            return np.zeros(0, dtype=dtype), off
+        return np.ascontiguousarray(np.concatenate(parts), dtype=dtype), off
+    out = scratch.get(name, (int(off[-1]),), dtype)
+    for i, a in enumerate(parts):
+        out[off[i] : off[i + 1]] = a.ravel()
+    return out, off
 
 
 def _build_node(
@@ -889,43 +979,44 @@ def _build_node(
     n = int(reps.size)
     C = len(task.children)
     T = mdp.transitions
-    prim_R = np.empty((n, plan.prim_act.size))
-    r_override = None if reward is None else reward[states]
-    for jp, a in enumerate(plan.prim_act):
-        prim_R[:, jp] = mdp.rewards[plan.reps, a] if r_override is None else r_override
+    if reward is None:
+        # the model's own rewards: kept (read-only) while they stay the same, so that a solution
+        # that builds its model later needs no copy of its own
+        own = mdp.rewards[plan.reps[:, None], plan.prim_act[None, :]]
+        if plan.prim_R is None or not np.array_equal(own, plan.prim_R):
+            plan.prim_R = np.ascontiguousarray(own)
+            plan.prim_R.flags.writeable = False
+        prim_R = plan.prim_R
+    else:
+        prim_R = np.empty((n, plan.prim_act.size))
+        prim_R[:] = reward[states][:, None]
     macro = [kids[k] for k in task.children if not graph.is_primitive(k)]
     kernels = [sol.exit_kernel for sol in macro]
     if any(K is None for K in kernels):  # pragma: no cover - only the root has no kernel
         raise HMDPError(f"internal: a child of {task.name!r} has no exit kernel")
     ks = [K for K in kernels if K is not None]
-    m_values, m_voff = _concat([sol.values for sol in macro], np.float64)
-    entry_off = np.cumsum([0, *(int(K.nnz) for K in ks)])
-    m_kptr, m_kpoff = _concat(
-        [K.indptr.astype(np.int64) + off for K, off in zip(ks, entry_off, strict=False)], np.int64
-    )
-    m_kidx, _ = _concat([K.indices for K in ks], np.int32)
-    m_kdat, _ = _concat([K.data for K in ks], np.float64)
-    m_keys, m_koff = _concat([sol.exit_keys for sol in macro], np.int64)
+    v_parts = tuple(sol.values for sol in macro)
+    k_parts = tuple(K.data for K in ks)
     identity = proj.is_identity
     phi = lookup if identity else an.phi(proj)
     keys_in = [sol.exit_keys for sol in macro]
     pat = plan.pattern
+    reuse = pat is not None and pat.matches(ks, keys_in)
+    scratch = plan.take_scratch() if reuse else None
+    m_values, m_voff = _concat(v_parts, np.float64, scratch, "m_values")
+    m_kdat, _ = _concat(k_parts, np.float64, scratch, "m_kdat")
     # a model with subtask children shares its structure (indptr, indices: read-only) with every
     # solve that reuses it: at N = 50, k = 16 that is 30 MB a solve not to allocate and fill. A leaf's
     # is copied (CHIRL hands the leaves' models on to other solvers)
     shared = bool(macro)
-    if pat is not None and pat.matches(ks, keys_in):
-        # the same structure as the last build: gather the new weights and rewards
-        N = n + int(pat.exit_keys.size)
-        if shared:
-            indptr, indices = pat.indptr, pat.indices
-        else:
-            indptr, indices = pat.indptr.astype(np.int64), pat.indices.copy()
-        R = np.empty((N, C))
-        R[n:] = 0.0
-        avail = np.empty((N, C), dtype=bool)
-        avail[n:] = False
-        weights = np.empty(indices.size)
+    recipe: _Recipe | None = None
+    if pat is not None and scratch is not None:
+        # the same structure as the last build: gather the new weights and rewards, into the plan's
+        # working arrays (the solution builds its own SMDP from the same inputs if it is asked for it)
+        ne = int(pat.exit_keys.size)
+        N = n + ne
+        indptr, indices = pat.indptr, pat.indices
+        R, avail, weights = _refill(scratch, pat, n, C)
         top = _hk.refill(
             plan.G,
             plan.colkind,
@@ -942,10 +1033,16 @@ def _build_node(
             pat.self_pos,
             pat.self_row,
         )
-        exit_keys, exit_full, zidx = pat.exit_keys.copy(), pat.exit_full, pat.zidx.copy()
+        exit_keys, exit_full, zidx = pat.exit_keys.copy(), pat.exit_full, pat.zidx
     else:
         # room for as many exits as the last build had: their rows come after the active ones, and
         # growing these arrays later would copy them
+        entry_off = np.cumsum([0, *(int(K.nnz) for K in ks)])
+        m_kptr, m_kpoff = _concat(
+            [K.indptr.astype(np.int64) + off for K, off in zip(ks, entry_off, strict=False)], np.int64
+        )
+        m_kidx, _ = _concat([K.indices for K in ks], np.int32)
+        m_keys, m_koff = _concat(keys_in, np.int64)
         room = n + plan.n_exits
         R = np.empty((room, C))  # the active rows are all written by the build
         avail = np.empty((room, C), dtype=bool)
@@ -1005,9 +1102,10 @@ def _build_node(
             indptr.flags.writeable = False
             indices.flags.writeable = False
             p_indptr, p_indices = indptr, indices
-        else:  # (int32 where it fits: half the memory; the copy back to int64 costs the same)
-            p_indptr = indptr.astype(np.int32) if indices.size < 2**31 else indptr.copy()
-            p_indices = indices.copy()
+        else:
+            p_indptr, p_indices = indptr.copy(), indices.copy()
+            p_indptr.flags.writeable = False
+            p_indices.flags.writeable = False
         plan.pattern = _Pattern(
             kid_ptrs=tuple(K.indptr.copy() for K in ks),
             kid_idx=tuple(K.indices.copy() for K in ks),
@@ -1022,13 +1120,40 @@ def _build_node(
             exit_full=exit_full,
             zidx=zidx.copy(),
         )
+        # this model's arrays become the plan's working arrays: the next solve on the same pattern
+        # reuses them (touched memory), and this solution builds its SMDP from its inputs if asked
+        pat = plan.pattern
+        scratch = plan.take_scratch()
+        scratch.adopt("rewards", R)
+        scratch.adopt("available", avail)
+        scratch.adopt("weights", weights)
     if terminal_reward is not None:
         tv = terminal_reward[exit_full if identity else phi[exit_full]]
     else:
         tv = np.where(task.terminal[exit_full], task.pseudo_rewards[exit_full], 0.0)
-    term = np.zeros(N, dtype=bool)
+    tv = np.ascontiguousarray(tv, dtype=np.float64)
+    if scratch is not None and pat is not None:
+        term = scratch.get("terminal", (N,), np.bool_)
+        tvals = scratch.get("terminal_values", (N,))
+        recipe = _Recipe(
+            G=plan.G,
+            colkind=plan.colkind,
+            prim_avail=plan.prim_avail,
+            pattern=pat,
+            n=n,
+            n_actions=C,
+            prim_R=prim_R,
+            values=v_parts,
+            kernel_data=k_parts,
+            exit_values=tv,
+            shared=shared,
+        )
+    else:
+        term = np.empty(N, dtype=bool)
+        tvals = np.empty(N)
+    term[:n] = False
     term[n:] = True
-    tvals = np.zeros(N)
+    tvals[:n] = 0.0
     tvals[n:] = tv
     smdp = SMDP(
         indptr=indptr,
@@ -1049,7 +1174,97 @@ def _build_node(
         zidx=zidx,
         top=float(top),
         plan=plan,
+        scratch=scratch,
+        recipe=recipe,
     )
+
+
+def _refill(
+    scratch: _Scratch | None,
+    pat: _Pattern,
+    n: int,
+    C: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rewards [N, C], availability [N, C] and weights [nnz] of a model on a known pattern (not yet filled).
+
+    In ``scratch``'s working arrays, or fresh ones (``None``); the exits' rows are set here.
+    """
+    N = n + int(pat.exit_keys.size)
+    nnz = int(pat.indices.size)
+    if scratch is None:
+        R, avail, weights = np.empty((N, C)), np.empty((N, C), dtype=bool), np.empty(nnz)
+    else:
+        R = scratch.get("rewards", (N, C))
+        avail = scratch.get("available", (N, C), np.bool_)
+        weights = scratch.get("weights", (nnz,))
+    R[n:] = 0.0
+    avail[n:] = False
+    return R, avail, weights
+
+
+@dataclass(frozen=True, eq=False)
+class _Recipe:
+    """What builds a re-solved model's SMDP again (:attr:`SubtaskSolution.smdp`, on first use).
+
+    The solve ran on working arrays (:class:`_Scratch`) that the next solve overwrites; these
+    inputs are this solve's own (the plan's arrays and the pattern are never modified; the
+    children's values and kernels are their solutions' arrays, which like every solution
+    array are results, not to be modified: the lazy Q tables read them too), and
+    :func:`_hk.refill` on them gives the same numbers again. (It holds no :class:`_Plan`: a
+    solution would keep the plan's working arrays alive.)
+    """
+
+    G: np.ndarray  # the plan's arrays (_Plan)
+    colkind: np.ndarray
+    prim_avail: np.ndarray
+    pattern: _Pattern
+    n: int
+    n_actions: int
+    prim_R: np.ndarray  # [n, n_prim] float64
+    values: tuple[np.ndarray, ...]  # each macro child's values (its solution's own array)
+    kernel_data: tuple[np.ndarray, ...]  # each macro child's exit-kernel entries (its solution's own)
+    exit_values: np.ndarray  # [n_exit] float64 the exits' values
+    shared: bool  # the structure is shared (subtask children) or copied (a leaf)
+
+    def build(self) -> SMDP:
+        """Build the model's SMDP in new arrays (``indptr`` / ``indices`` read-only, shared if ``shared``)."""
+        pat, n, C = self.pattern, self.n, self.n_actions
+        R, avail, weights = _refill(None, pat, n, C)
+        m_values, m_voff = _concat(self.values, np.float64)
+        m_kdat, _ = _concat(self.kernel_data, np.float64)
+        _hk.refill(
+            self.G,
+            self.colkind,
+            self.prim_R,
+            self.prim_avail,
+            m_values,
+            m_voff,
+            R,
+            avail,
+            pat.ksrc,
+            m_kdat,
+            pat.prim_w,
+            weights,
+            pat.self_pos,
+            pat.self_row,
+        )
+        N = R.shape[0]
+        term = np.zeros(N, dtype=bool)
+        term[n:] = True
+        tvals = np.zeros(N)
+        tvals[n:] = self.exit_values
+        indptr, indices = pat.indptr, pat.indices
+        if not self.shared:  # a leaf's model is its own (CHIRL hands it on to other solvers)
+            indptr, indices = indptr.copy(), indices.copy()
+        return SMDP(
+            indptr=indptr,
+            indices=indices,
+            weights=weights,
+            rewards=R,
+            terminal=term,
+            terminal_values=tvals,
+            available=avail,
+        )
 
 
 @dataclass(eq=False)
@@ -1073,6 +1288,8 @@ class _Built:
     zidx: np.ndarray  # sorted active states that are another state's successor (Z)
     top: float  # largest self-loop weight of a row
     plan: _Plan  # the node's plan (its pattern: the model's structure)
+    scratch: _Scratch | None  # the plan's working arrays ``smdp`` lives in (None: its own arrays)
+    recipe: _Recipe | None  # how to build ``smdp`` again after the scratch is reused (with ``scratch``)
 
 
 #: a solved model: (policy [n], sweeps, converged, (real values [n], objective [n], exit kernel or None))
@@ -1105,16 +1322,16 @@ def _finish_node(
         representatives=node.reps,
         lookup=node.lookup,
         invariant=node.invariant,
-        smdp=smdp,
+        _model=smdp if b.recipe is None else b.recipe,
         exit_keys=b.exit_keys,
         values=real,
         objective=objective,
-        child_values=b.rewards,
         policy=policy,
         exit_kernel=kernel,
         interrupted=node.interrupted,
         iterations=iterations,
         converged=converged,
+        _stored=int(np.count_nonzero(b.available)),
     )
 
 
@@ -1208,8 +1425,18 @@ def _batch_of(built: Sequence[_Built]) -> tuple[_Batch, SMDP]:
         return batch, batch.smdp
     N, Cm = batch.smdp.n_states, batch.n_actions
     n_act = int(batch.act[-1])
-    rewards = np.zeros((N, Cm))
-    tvals = np.zeros(N)
+    # in the first model's working arrays when it has them (nothing solved keeps these)
+    scr = built[0].scratch if built[0].scratch is not None else _Scratch()
+    rewards = scr.get("batch_rewards", (N, Cm))
+    rewards[:] = 0.0
+    tvals = scr.get("batch_terminal_values", (N,))
+    tvals[:] = 0.0
+    weights = scr.get("batch_weights", (int(batch.smdp.indices.size),))
+    off = 0
+    for b in built:
+        w = b.smdp.weights
+        weights[off : off + w.size] = w
+        off += w.size
     for i, b in enumerate(built):
         a0, a1, e0 = int(batch.act[i]), int(batch.act[i + 1]), n_act + int(batch.ex[i])
         m = b.smdp
@@ -1218,7 +1445,7 @@ def _batch_of(built: Sequence[_Built]) -> tuple[_Batch, SMDP]:
     smdp = SMDP(
         indptr=batch.smdp.indptr,
         indices=batch.smdp.indices,
-        weights=np.concatenate([b.smdp.weights for b in built]),
+        weights=weights,
         rewards=rewards,
         terminal=batch.smdp.terminal,
         terminal_values=tvals,
@@ -1236,7 +1463,7 @@ def _solve_level(built: Sequence[_Built], needs: Sequence[bool], tol: float, max
     """
     if len(built) == 1 or sum(b.smdp.n_states for b in built) > _COMBINE_STATES:
         return [
-            _solve_model(b.smdp, b.n, need, tol, max_iter, b.node.task.name, b.zidx, b.top)
+            _solve_model(b.smdp, b.n, need, tol, max_iter, b.node.task.name, b.zidx, b.top, scratch=b.scratch)
             for b, need in zip(built, needs, strict=True)
         ]
     batch, smdp = _batch_of(built)
@@ -1283,6 +1510,7 @@ def _solve_model(
     zidx: np.ndarray,
     top: float,
     order: np.ndarray | None = None,
+    scratch: _Scratch | None = None,
 ) -> _Solved:
     """Greedy-optimal policy of a model whose first ``n`` states are the active ones, evaluated exactly.
 
@@ -1291,7 +1519,7 @@ def _solve_model(
     from them, in one pass (module docstring). Without such a split (``Z`` is most states),
     value iteration on the whole model, then :func:`_evaluate`. ``zidx`` / ``top``: ``Z``
     and the largest self-loop weight (found by the build); ``order``: the Gauss-Seidel order
-    (:func:`_hk.bfs_order`) when known.
+    (:func:`_hk.bfs_order`) when known; ``scratch``: working arrays to use (else new ones).
     """
     N, C = smdp.n_states, smdp.n_actions
     use_split = n > 256 and zidx.size < 0.5 * n and top < 1.0 - 1e-12
@@ -1301,10 +1529,12 @@ def _solve_model(
         return policy, iterations, converged, (real, real + extra, kernel)
     m = int(zidx.size)
     ne = N - n
+    scr = _Scratch() if scratch is None else scratch
     real = np.empty(n)  # written at Z here, elsewhere by the pass
-    extra = np.empty(n)
-    zmark = np.zeros(n, dtype=bool)
-    zpos = np.empty(n, dtype=np.int64)  # read at Z only
+    extra = scr.get("extra", (n,))
+    zmark = scr.get("zmark", (n,), np.bool_)
+    zmark[:] = False
+    zpos = scr.get("zpos", (n,), np.int32 if n < 2**31 else np.int64)  # read at Z only
     iterations, converged = 0, True
     if m:
         ids = np.concatenate([zidx, np.arange(n, N, dtype=np.int64)])
@@ -1319,14 +1549,14 @@ def _solve_model(
             available=smdp.available[ids],
         )
         _, vz, iterations, converged = _gauss_seidel(sub, m, tol, max_iter)
-        v = np.empty(N)  # read at Z and the exits only
+        v = scr.get("v", (N,))  # read at Z and the exits only
         v[ids] = vz
         pz = _hk.closed_form_policy(s_ptr, s_idx, s_w, sub.rewards, sub.available, m, C, vz)
         rz, ez, kz = _evaluate(sub, m, C, pz, need_kernel, name, rows=zidx)
         real[zidx] = rz
         extra[zidx] = ez
         zmark[zidx] = True
-        zpos[zidx] = np.arange(m, dtype=np.int64)
+        zpos[zidx] = np.arange(m, dtype=zpos.dtype)
         zk = kz if kz is not None else sp.csr_matrix((m, ne))
     else:
         v = smdp.terminal_values
