@@ -1010,16 +1010,7 @@ def gs_solve(indptr, indices, weights, R, avail, n_cols, order, v, coef, tol, ma
         res = 0.0
         for t in range(order.shape[0]):
             s = order[t]
-            best = -np.inf
-            for a in range(n_cols):
-                if not avail[s, a]:
-                    continue
-                row = s * n_cols + a
-                acc = R[s, a]
-                for k in range(indptr[row], indptr[row + 1]):
-                    acc += weights[k] * v[indices[k]]
-                if acc > best:
-                    best = acc
+            best, _ = _best_action(indptr, indices, weights, R, avail, s, n_cols, v)
             d = abs(best - v[s])
             if d > res:
                 res = d
@@ -1034,20 +1025,26 @@ def greedy_policy(indptr, indices, weights, R, avail, n, n_cols, v):  # pragma: 
     """First action maximising ``R(s, a) + sum W(s, a, .) v`` at each active state (unavailable: skipped)."""
     policy = np.zeros(n, dtype=np.int64)
     for s in range(n):
-        best = -np.inf
-        arg = 0
-        for a in range(n_cols):
-            if not avail[s, a]:
-                continue
-            row = s * n_cols + a
-            acc = R[s, a]
-            for k in range(indptr[row], indptr[row + 1]):
-                acc += weights[k] * v[indices[k]]
-            if acc > best:
-                best = acc
-                arg = a
-        policy[s] = arg
+        policy[s] = _best_action(indptr, indices, weights, R, avail, s, n_cols, v)[1]
     return policy
+
+
+@njit(cache=True)
+def _best_action(indptr, indices, weights, R, avail, s, n_cols, v):  # pragma: no cover - jitted
+    """``(max_a Q, first argmax)`` of ``Q(s, a) = R(s, a) + sum W(s, a, .) v`` over available ``a``."""
+    best = -np.inf
+    arg = 0
+    for a in range(n_cols):
+        if not avail[s, a]:
+            continue
+        row = s * n_cols + a
+        acc = R[s, a]
+        for k in range(indptr[row], indptr[row + 1]):
+            acc += weights[k] * v[indices[k]]
+        if acc > best:
+            best = acc
+            arg = a
+    return best, arg
 
 
 @njit(cache=True)
