@@ -39,6 +39,7 @@ from chirl._hierarchy import Context, ContextHierarchy
 from chirl._maxent import DemoStatistics, MaxEntStep, maxent_step
 from chirl._problems import LeafProblem, problems_by_context
 from chirl._reward import ModularReward, RewardModel
+from hmdp.solvers import SolverCache
 
 __all__ = ["CHIRL", "EpochRecord", "TrainingResult"]
 
@@ -229,6 +230,8 @@ class CHIRL:
         self.epoch = 0
         self.last_steps: dict[Context, MaxEntStep] = {}
         self._warm: dict[Context, np.ndarray] = {}  # last soft values per context (warm starts)
+        # per context: the solver's memory between epochs (Newton switch, last factorization)
+        self._caches: dict[Context, SolverCache] = {}
 
     # ---- the reward network's view ---------------------------------------------------------
     def _feature_tensor(self, group: Sequence[Context]) -> torch.Tensor:
@@ -307,8 +310,12 @@ class CHIRL:
             r_np = r.detach().cpu().numpy().astype(np.float64)
             grads = np.empty_like(r_np)
             for b, c in enumerate(group):
-                warm = self._warm.get(c) if self.config["warm_start"] else None
-                res = maxent_step(self.problems[c].model, r_np[b], self.stats[c], values0=warm, **opts)
+                warm, cache = None, None
+                if self.config["warm_start"]:
+                    warm, cache = self._warm.get(c), self._caches.setdefault(c, SolverCache())
+                res = maxent_step(
+                    self.problems[c].model, r_np[b], self.stats[c], values0=warm, cache=cache, **opts
+                )
                 self._warm[c] = res.values
                 self.last_steps[c] = res
                 grads[b] = res.gradient
@@ -418,8 +425,17 @@ class CHIRL:
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
         warm = {c.label: torch.from_numpy(np.ascontiguousarray(v)) for c, v in self._warm.items()}
+        solver = {
+            c.label: {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in cache.state_dict().items()}
+            for c, cache in self._caches.items()
+        }
         torch.save(
-            {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "warm": warm},
+            {
+                "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "warm": warm,
+                "solver": solver,
+            },
             d / "state.pt.tmp",
         )
         os.replace(d / "state.pt.tmp", d / "state.pt")
@@ -488,6 +504,9 @@ class CHIRL:
         learner._warm = {
             hierarchy.context(k): v.numpy().astype(np.float64) for k, v in state.get("warm", {}).items()
         }
+        for k, st in state.get("solver", {}).items():
+            learner._caches[hierarchy.context(k)] = cache = SolverCache()
+            cache.load_state_dict({name: t.numpy() for name, t in st.items()})
         learner._rng.bit_generator.state = meta["rng"]
         learner.epoch = int(meta["epoch"])
         learner.history = [

@@ -132,6 +132,7 @@ def maxent_step(
     tol: float = 1e-8,
     max_iter: int = 100_000,
     values0: np.ndarray | None = None,
+    cache: Any = None,
     **solver_options: Any,
 ) -> MaxEntStep:
     """One MaxEnt IRL evaluation: soft VI, occupancy from ``nu_D``, NLL and its gradient.
@@ -149,6 +150,10 @@ def maxent_step(
     values0 : float array, shape (S,), optional
         Warm start of the soft solve (the previous epoch's values); the result is the same
         fixed point to ``tol``.
+    cache : hmdp.solvers.SolverCache, optional
+        Memory of this context's earlier steps on the same model (one cache per context):
+        the soft solve's switch to Newton steps and the occupancy's factorization, reused as
+        the next soft solve's Jacobian. Changes the cost only; the same fixed point to ``tol``.
     **solver_options
         Further keyword arguments of :func:`hmdp.solvers.soft_value_iteration`; ``n_threads``
         defaults to 1 on models with fewer than 50,000 state-action pairs, ``method`` to
@@ -176,6 +181,8 @@ def maxent_step(
         # soft policy iteration (a few sparse LU solves) when the warm start is far from the fixed
         # point, sweeps when it is near: see hmdp.solvers.soft_value_iteration's method="auto"
         solver_options = {**solver_options, "method": "auto"}
+    if cache is not None and solver_options["method"] == "auto":
+        solver_options = {**solver_options, "cache": cache}
     soft = soft_value_iteration(m, rewards=r, tol=tol, max_iter=max_iter, **solver_options)
     policy = np.asarray(soft.policy, dtype=np.float64)
     q = np.asarray(soft.q, dtype=np.float64)
@@ -184,7 +191,7 @@ def maxent_step(
     logp = q[mask] - v[np.nonzero(mask)[0]]
     nll = float(-(stats.counts[mask] * logp).sum())
     # exact (one sparse LU) unless the leaf's LU would fill in, then the iterative tail-bounded sum
-    mu_r = np.asarray(occupancy(m, policy, stats.nu, method="auto", tol=1e-10), dtype=np.float64)
+    mu_r = np.asarray(occupancy(m, policy, stats.nu, method="auto", tol=1e-10, cache=cache), dtype=np.float64)
     return MaxEntStep(
         nll=nll,
         gradient=mu_r - stats.mu,

@@ -128,7 +128,10 @@ def test_every_method_decreases_its_nll(goalnav, trajectories, method):
     for c, r in rs.items():
         p = learner.problems[c]
         assert r.shape == (p.n_states,)
-        assert final[c] == pytest.approx(maxent_step(p.model, r, learner.stats[c], tol=1e-8).nll, rel=1e-9)
+        # both solves guarantee ||V - V*|| <= 1e-8 (by whichever route auto takes), hence
+        # |log pi - log pi*| <= 2e-8 per demonstrated pair (log pi = Q - V, Q = r + W V)
+        again = maxent_step(p.model, r, learner.stats[c], tol=1e-8).nll
+        assert abs(final[c] - again) <= 4e-8 * float(learner.stats[c].counts.sum())
 
 
 def test_models_of_each_method(goalnav, trajectories):

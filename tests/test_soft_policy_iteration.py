@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hmdp import SMDP, ModelError, TabularMDP
-from hmdp.solvers import occupancy, policy_evaluation, soft_value_iteration
+from hmdp.solvers import SolverCache, occupancy, policy_evaluation, soft_value_iteration
 from hmdp.solvers._common import DENSE_ALWAYS_STATES, prepare, use_dense
 from tests import reference as ref
 from tests.strategies import mdps, proper_mdps, smdps
@@ -141,6 +141,21 @@ def test_policy_iteration_never_terminating_model_is_an_error(S):
         soft_value_iteration(model, method="policy-iteration")
 
 
+def _count_factors(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the factorizations ``soft_value_iteration`` runs (chord steps run none)."""
+    from hmdp.solvers import _soft
+
+    calls = [0]
+    real = _soft.policy_factor
+
+    def counted(*a, **k):
+        calls[0] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(_soft, "policy_factor", counted)
+    return calls
+
+
 def test_auto_sweeps_near_the_fixed_point_and_newton_far_from_it():
     model = _sparse_mdp(400, seed=5, gamma=0.99)
     rng = np.random.default_rng(6)
@@ -148,13 +163,33 @@ def test_auto_sweeps_near_the_fixed_point_and_newton_far_from_it():
     _, V, _, _ = _reference(model, r)
     cold_vi = soft_value_iteration(model, rewards=r, tol=1e-10)
     assert cold_vi.iterations > 50  # far: value iteration alone would need many sweeps
-    auto = soft_value_iteration(model, rewards=r, tol=1e-10, method="auto")
-    assert auto.converged and auto.iterations <= 8  # switched to Newton steps after 50 sweeps
+    seen: list[int] = []
+    cache = SolverCache()
+    auto = soft_value_iteration(
+        model, rewards=r, tol=1e-10, method="auto", callback=lambda i, b: seen.append(i), cache=cache
+    )
+    assert auto.converged and auto.iterations <= 15  # switched to Newton / chord steps after 50 sweeps
+    assert len(seen) == 50 + auto.iterations  # the callback count restarts at the switch
     np.testing.assert_allclose(auto.values, V, rtol=0, atol=1e-10 * _scale(V))
-    # near (a warm start from a slightly different reward): the sweeps finish, bit for bit value iteration
-    r2 = r + 1e-12 * rng.normal(size=400)
-    near_vi = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=auto.values)
-    near_auto = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=auto.values, method="auto")
+    # without a cache the next solve probes with sweeps again; with it, it starts with Newton steps
+    assert cache.newton
+    r_far = rng.normal(size=400)
+    _, V_far, _, _ = _reference(model, r_far)
+    seen.clear()
+    far = soft_value_iteration(
+        model, rewards=r_far, tol=1e-10, method="auto", callback=lambda i, b: seen.append(i), cache=cache
+    )
+    assert far.converged and len(seen) == far.iterations <= 15
+    np.testing.assert_allclose(far.values, V_far, rtol=0, atol=1e-10 * _scale(V_far))
+    # a start at the fixed point converges at its first check, and the cache forgets the switch:
+    # from then on a near start (a slightly different reward) is bit for bit value iteration
+    at = soft_value_iteration(model, rewards=r_far, tol=1e-10, values0=far.values, method="auto", cache=cache)
+    assert at.converged and at.iterations == 1 and not cache.newton
+    r2 = r_far + 1e-12 * rng.normal(size=400)
+    near_vi = soft_value_iteration(model, rewards=r2, tol=1e-10, values0=far.values)
+    near_auto = soft_value_iteration(
+        model, rewards=r2, tol=1e-10, values0=far.values, method="auto", cache=cache
+    )
     assert near_vi.iterations <= 50
     np.testing.assert_array_equal(near_auto.values, near_vi.values)
     assert near_auto.iterations == near_vi.iterations
@@ -164,6 +199,103 @@ def test_auto_sweeps_near_the_fixed_point_and_newton_far_from_it():
     a = soft_value_iteration(m1, method="auto")
     b = soft_value_iteration(m1)
     np.testing.assert_array_equal(a.values, b.values)
+
+
+@pytest.mark.parametrize("S", [60, 400])  # the dense and the sparse factor
+def test_auto_chord_steps_reuse_the_last_factor(monkeypatch, S):
+    # a sequence of nearby rewards, as CHIRL's epochs give: after the first solve, the occupancy's
+    # factor of the last policy serves as the Jacobian and most solves refactor nothing
+    model = _sparse_mdp(S, seed=12, gamma=0.99)
+    factors = _count_factors(monkeypatch)
+    rng = np.random.default_rng(13)
+    r = rng.normal(size=S)
+    v = None
+    per_solve = []
+    cache = SolverCache()
+    for _ in range(6):
+        before = factors[0]
+        res = soft_value_iteration(model, rewards=r, tol=1e-10, method="auto", values0=v, cache=cache)
+        per_solve.append(factors[0] - before)
+        _, V, _, _ = _reference(model, r)
+        assert res.converged and res.error_bound <= 1e-10
+        np.testing.assert_allclose(res.values, V, rtol=0, atol=1e-10 * _scale(V))
+        occupancy(model, res.policy, np.ones(S), method="auto", cache=cache)  # keeps its factor
+        v = res.values
+        r = r + 0.01 * rng.normal(size=S)
+    assert per_solve[0] >= 1
+    assert sum(per_solve[1:]) <= 2, per_solve
+
+
+def test_auto_recovers_from_a_poor_stale_factor(monkeypatch):
+    # the cached factor belongs to an unrelated policy: the chord step does not contract, the next
+    # step refactors, and the result still meets the bound
+    from hmdp.solvers._common import policy_factor
+
+    model = _sparse_mdp(400, seed=14, gamma=0.99)
+    prep = prepare(model)
+    rng = np.random.default_rng(15)
+    junk = rng.random((400, 4)) * prep.available
+    junk /= junk.sum(axis=1, keepdims=True)
+    cache = SolverCache()
+    cache.keep(policy_factor(prep, junk, what="test"))
+    cache.newton = True  # straight to Newton / chord steps
+    factors = _count_factors(monkeypatch)
+    r = 5 * rng.normal(size=400)
+    res = soft_value_iteration(model, rewards=r, tol=1e-10, method="auto", cache=cache)
+    _, V, _, _ = _reference(model, r)
+    assert res.converged and res.error_bound <= 1e-10
+    np.testing.assert_allclose(res.values, V, rtol=0, atol=1e-10 * _scale(V))
+    assert factors[0] >= 1
+
+
+def test_solver_cache_state_round_trip_and_errors():
+    # a cache rebuilt from its state_dict gives the next solve bit for bit (what a checkpoint needs)
+    model = _sparse_mdp(300, seed=18, gamma=0.99)
+    rng = np.random.default_rng(19)
+    r = rng.normal(size=300)
+    a = SolverCache()
+    first = soft_value_iteration(model, rewards=r, method="auto", cache=a)
+    occupancy(model, first.policy, np.ones(300), cache=a)
+    b = SolverCache()
+    b.load_state_dict({k: v.copy() for k, v in a.state_dict().items()})
+    assert b.newton == a.newton and "policy" in repr(b)
+    r2 = r + 0.01 * rng.normal(size=300)
+    x = soft_value_iteration(model, rewards=r2, method="auto", values0=first.values, cache=a)
+    y = soft_value_iteration(model, rewards=r2, method="auto", values0=first.values, cache=b)
+    np.testing.assert_array_equal(x.values, y.values)
+    assert x.iterations == y.iterations
+    # one cache per model: a factor of another model is refused by name
+    other = _sparse_mdp(200, seed=20, gamma=0.99)
+    with pytest.raises(ModelError, match="SolverCache: it holds a factor of another model"):
+        soft_value_iteration(other, method="auto", cache=a)
+    c = SolverCache()
+    c.load_state_dict(a.state_dict())
+    with pytest.raises(ModelError, match=r"SolverCache: the loaded policy has shape \(300, 4\)"):
+        soft_value_iteration(other, method="auto", cache=c)
+    with pytest.raises(TypeError, match=r"cache must be a hmdp\.solvers\.SolverCache"):
+        soft_value_iteration(model, method="auto", cache={})
+    with pytest.raises(TypeError, match=r"cache must be a hmdp\.solvers\.SolverCache"):
+        occupancy(model, first.policy, np.ones(300), cache="x")
+    with pytest.raises(TypeError, match="needs 'newton' and 'policy'"):
+        SolverCache().load_state_dict({"newton": True})
+    with pytest.raises(ModelError, match="'policy' must be 2-D"):
+        SolverCache().load_state_dict({"newton": True, "policy": np.ones(3)})
+
+
+def test_policy_factor_solves_both_systems():
+    from hmdp.solvers._common import dense_policy_matrix, policy_factor
+
+    for S in (50, 500):  # dense and sparse
+        model = _sparse_mdp(S, seed=16)
+        prep = prepare(model)
+        pol = soft_value_iteration(model, tol=1e-10).policy
+        M = np.eye(S) - dense_policy_matrix(prep, pol)
+        b = np.random.default_rng(17).normal(size=S)
+        for _ in range(2):  # the second sparse factor runs in the stored order
+            f = policy_factor(prep, pol, what="test")
+            np.testing.assert_allclose(M @ f.solve(b), b, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(M.T @ f.solve(b, transpose=True), b, rtol=0, atol=1e-10)
+        assert use_dense(prep) == (S <= DENSE_ALWAYS_STATES)
 
 
 def test_auto_keeps_sweeping_where_a_sparse_lu_would_fill_in():

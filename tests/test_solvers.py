@@ -587,15 +587,14 @@ def test_callback_reports_decreasing_bounds():
 
 
 def test_exact_solves_dense_and_sparse_paths_agree(monkeypatch):
-    from hmdp.solvers import _occupancy
+    from hmdp.solvers import _common
 
     model = _random_mdp(80, seed=5).replace(terminal=np.arange(80) % 9 == 0)
     soft = soft_value_iteration(model, tol=1e-10)
     start = np.random.default_rng(0).normal(size=80)
     dense_mu = occupancy(model, soft.policy, start)
     dense_v = policy_evaluation(model, soft.policy)
-    monkeypatch.setattr(_occupancy, "DENSE_MAX_STATES", 0)
-    monkeypatch.setattr(_flat, "DENSE_MAX_STATES", 0)
+    monkeypatch.setattr(_common, "use_dense", lambda prep: False)  # the sparse SuperLU path
     np.testing.assert_allclose(occupancy(model, soft.policy, start), dense_mu, rtol=0, atol=1e-10)
     np.testing.assert_allclose(policy_evaluation(model, soft.policy), dense_v, rtol=0, atol=1e-10)
     np.testing.assert_allclose(dense_mu, ref.occupancy(model, soft.policy, start), rtol=0, atol=1e-10)

@@ -9,6 +9,7 @@ summing to less than 1, terminal states held at ``terminal_values``).
 - :func:`policy_evaluation` (exact sparse solve or iterative)
 - :func:`soft_value_iteration` (log-sum-exp, temperature, reward override, finite horizon)
 - :func:`occupancy` (discounted expected visits from a possibly signed start vector)
+- :class:`SolverCache` (memory carried between the solves of one model in a sequence)
 
 The maths and the stopping rules are in the module docstrings of
 ``hmdp.solvers._common`` (bounds), ``_flat``, ``_soft`` and ``_occupancy``.
@@ -16,6 +17,7 @@ The maths and the stopping rules are in the module docstrings of
 
 from typing import TYPE_CHECKING, Any
 
+from hmdp.solvers._cache import SolverCache
 from hmdp.solvers._flat import policy_evaluation, policy_iteration, value_iteration
 from hmdp.solvers._occupancy import occupancy
 from hmdp.solvers._results import PolicyIterationResult, SoftValueIterationResult, ValueIterationResult
@@ -43,6 +45,7 @@ __all__ = [
     "PolicyIterationResult",
     "SoftValueIterationResult",
     "SolvedPolicy",
+    "SolverCache",
     "SubtaskSolution",
     "ValueIterationResult",
     "occupancy",

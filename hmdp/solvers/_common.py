@@ -51,7 +51,7 @@ import contextlib
 import logging
 import warnings
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -474,25 +474,57 @@ def cheap_lu(prep: Prepared) -> bool:
     return ok
 
 
-def policy_solve(
-    prep: Prepared, probs: np.ndarray, rhs: np.ndarray, *, transpose: bool, what: str
-) -> np.ndarray:
-    """Solve ``(I - P_pi) x = rhs`` (``transpose``: ``(I - P_pi)^T x = rhs``) exactly.
+@dataclass(frozen=True, eq=False)
+class PolicyFactor:
+    """An LU factorization of ``I - P_pi`` for one policy of one model (:func:`policy_factor`).
+
+    ``solve(rhs)`` solves ``(I - P_pi) x = rhs``, ``solve(rhs, transpose=True)`` the
+    transposed system. Dense (``scipy.linalg.lu_factor``) or sparse (SuperLU in the model's
+    cached fill-reducing order); ``probs`` is the policy it was built from.
+    """
+
+    prep: Prepared  # the model it factors
+    probs: np.ndarray  # [S, A]
+    lu: Any  # SuperLU, or the (lu, piv) pair of scipy.linalg.lu_factor
+    perm: np.ndarray | None  # [S] new-to-old order of the sparse factor (None: dense)
+    what: str
+
+    def solve(self, rhs: np.ndarray, *, transpose: bool = False) -> np.ndarray:
+        b = np.ascontiguousarray(rhs, dtype=np.float64)
+        if self.perm is None:
+            import scipy.linalg as sla  # lazy (import time)
+
+            x = sla.lu_solve(self.lu, b, trans=1 if transpose else 0, check_finite=False)
+        else:
+            # the factor is of M^T (see policy_factor): trans="N" solves M^T y = b
+            y = self.lu.solve(b[self.perm], trans="N" if transpose else "T")
+            x = np.empty_like(y)
+            x[self.perm] = y
+        if not np.isfinite(x).all():
+            raise ModelError(f"{self.what} is singular")
+        return x
+
+
+def policy_factor(prep: Prepared, probs: np.ndarray, *, what: str) -> PolicyFactor:
+    """Factor ``I - P_pi`` for a checked stochastic policy ``probs`` [S, A] of ``prep``.
 
     Dense LU for small or dense models (:func:`use_dense`), else SuperLU on ``I - P_pi``
     assembled in CSR by a numba kernel (minimum-degree ordering on ``A^T + A``, which suits
     the near-symmetric sparsity of grid models: 1.3 ms against COLAMD's 6 ms at 1024 states).
-    Raises :class:`ModelError` naming ``what`` when the system is singular.
-
-    Parameters
-    ----------
-    prep : Prepared
-    probs : float array, shape (S, A)
-        A checked stochastic policy (rows at terminal states are ignored).
-    rhs : float array, shape (S,)
+    A :class:`~hmdp.solvers.SolverCache` keeps factors between solves. Raises
+    :class:`ModelError` naming ``what`` when the system is singular.
     """
     if use_dense(prep):
-        return solve_policy_system(dense_policy_matrix(prep, probs), rhs, transpose=transpose, what=what)
+        import scipy.linalg as sla  # lazy (import time)
+
+        M = -dense_policy_matrix(prep, probs)
+        M[np.diag_indices(prep.n_states)] += 1.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", sla.LinAlgWarning)  # exactly singular: caught below
+            lu = sla.lu_factor(M, check_finite=False)
+        if not (np.isfinite(lu[0]).all() and np.all(np.diag(lu[0]) != 0)):
+            raise ModelError(f"{what} is singular")
+        return PolicyFactor(prep=prep, probs=probs, lu=lu, perm=None, what=what)
     import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
 
     S = prep.n_states
@@ -504,49 +536,46 @@ def policy_solve(
     # the CSR arrays of M read as CSC are M^T: factor M^T and solve M x = b with trans="T"
     mt = sp.csc_matrix((vals, cols, ptr), shape=(S, S))
     mt.sort_indices()
-    b = np.ascontiguousarray(rhs, dtype=np.float64)[perm]
     try:
         # Every policy of a model has the pattern of the model's rows (over its available
         # actions), so the fill-reducing order is found once (minimum degree on A^T + A:
         # 1.3 ms against COLAMD's 6 ms at JctNav's 1024 states, but 4 ms of ordering alone
         # on Taxi's Get) and later factorizations run in that order, at 0.3 ms.
         lu = spla.splu(mt, permc_spec="NATURAL" if order is not None else "MMD_AT_PLUS_A")
-        y = lu.solve(b, trans="N" if transpose else "T")
     except RuntimeError:  # SuperLU: "Factor is exactly singular"
-        y = np.full(S, np.nan)
-    if not np.isfinite(y).all():
-        raise ModelError(f"{what} is singular")
-    if order is None:
+        raise ModelError(f"{what} is singular") from None
+    if order is None:  # this factor applies SuperLU's own order; later ones are assembled in it
         new_to_old = np.argsort(lu.perm_c)
         prep.lazy["lu_order"] = (new_to_old, np.argsort(new_to_old))
-    x = np.empty(S)
-    x[perm] = y
-    return x
+    return PolicyFactor(prep=prep, probs=probs, lu=lu, perm=perm, what=what)
 
 
-def solve_policy_system(P: Any, rhs: np.ndarray, *, transpose: bool, what: str) -> np.ndarray:
-    """Solve ``(I - P) x = rhs`` (or ``(I - P)^T x = rhs``) for a dense array or sparse ``P``.
+def policy_solve(
+    prep: Prepared,
+    probs: np.ndarray,
+    rhs: np.ndarray,
+    *,
+    transpose: bool,
+    what: str,
+    keep: Callable[[PolicyFactor], None] | None = None,
+) -> np.ndarray:
+    """Solve ``(I - P_pi) x = rhs`` (``transpose``: ``(I - P_pi)^T x = rhs``) exactly.
 
-    Raises :class:`ModelError` naming ``what`` when the system is singular.
+    One :func:`policy_factor` and its solve; ``keep`` receives the factor (a cache's
+    :meth:`~hmdp.solvers.SolverCache.keep`). Raises :class:`ModelError` naming ``what``
+    when the system is singular.
+
+    Parameters
+    ----------
+    prep : Prepared
+    probs : float array, shape (S, A)
+        A checked stochastic policy (rows at terminal states are ignored).
+    rhs : float array, shape (S,)
     """
-    S = P.shape[0]
-    if isinstance(P, np.ndarray):
-        M = -P.T if transpose else -P
-        M[np.diag_indices(S)] += 1.0
-        try:
-            x = np.linalg.solve(M, rhs)
-        except np.linalg.LinAlgError:
-            x = np.full(S, np.nan)
-    else:
-        import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
-
-        M = sp.eye(S, format="csr") - P
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", spla.MatrixRankWarning)
-            x = np.atleast_1d(spla.spsolve(sp.csc_matrix(M.T if transpose else M), rhs))
-    if not np.isfinite(x).all():
-        raise ModelError(f"{what} is singular")
-    return np.asarray(x, dtype=np.float64)
+    factor = policy_factor(prep, probs, what=what)
+    if keep is not None:
+        keep(factor)
+    return factor.solve(rhs, transpose=transpose)
 
 
 def policy_rho(prep: Prepared, probs: np.ndarray) -> tuple[float, float]:

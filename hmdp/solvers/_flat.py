@@ -26,7 +26,6 @@ import scipy.sparse as sp
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp.solvers import _kernels
 from hmdp.solvers._common import (
-    DENSE_MAX_STATES,
     UNDISCOUNTED,
     Prepared,
     check_choice,
@@ -43,7 +42,6 @@ from hmdp.solvers._common import (
     policy_rho,
     policy_solve,
     prepare,
-    solve_policy_system,
     threads,
     use_parallel,
 )
@@ -360,9 +358,7 @@ def _evaluate_exact(prep: Prepared, probs: np.ndarray) -> np.ndarray:
     r = np.einsum("sa,sa->s", np.where(prep.active, prep.rewards, 0.0), probs)
     r[prep.terminal] = prep.terminal_values[prep.terminal]
     what = "policy evaluation: the linear system (I - P_pi) v = r_pi"
-    if prep.n_states <= DENSE_MAX_STATES:
-        return policy_solve(prep, probs, r, transpose=False, what=what)
-    return solve_policy_system(policy_matrix(prep, probs), r, transpose=False, what=what)
+    return policy_solve(prep, probs, r, transpose=False, what=what)
 
 
 def _evaluate_iterative(

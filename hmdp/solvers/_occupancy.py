@@ -23,8 +23,8 @@ import scipy.sparse as sp
 from hmdp._errors import ModelError
 from hmdp.solvers import _horizon_kernels as HK
 from hmdp.solvers import _kernels as K
+from hmdp.solvers._cache import SolverCache, check_cache
 from hmdp.solvers._common import (
-    DENSE_MAX_STATES,
     UNDISCOUNTED,
     Prepared,
     cheap_lu,
@@ -37,7 +37,6 @@ from hmdp.solvers._common import (
     policy_matrix,
     policy_solve,
     prepare,
-    solve_policy_system,
 )
 
 __all__ = ["occupancy"]
@@ -53,6 +52,7 @@ def occupancy(
     max_iter: int = 100_000,
     strict: bool = False,
     per_step: bool = False,
+    cache: SolverCache | None = None,
 ) -> np.ndarray:
     """Discounted expected visits ``mu = start (I - P_pi)^{-1}``.
 
@@ -76,6 +76,10 @@ def occupancy(
         Iterative mode: tolerance, iteration limit, raise instead of warn at the limit.
     per_step : bool
         Finite horizon only: return the distributions ``D`` [H+1, S] instead of their sum.
+    cache : SolverCache, optional
+        An exact solve keeps its factor of ``I - P_pi`` there, for the next
+        ``soft_value_iteration(method="auto", cache=...)`` on this model to start its chord
+        steps from (:class:`~hmdp.solvers.SolverCache`).
 
     Returns
     -------
@@ -83,6 +87,7 @@ def occupancy(
     """
     prep = prepare(model)
     method = check_choice("method", method, ("exact", "iterative", "auto"))
+    cache = check_cache(cache)
     tol, max_iter = check_tol(tol, max_iter)
     S = prep.n_states
     x0 = check_vector(start, S, "start")
@@ -95,17 +100,18 @@ def occupancy(
     if method == "auto":
         method = "exact" if cheap_lu(prep) else "iterative"
     what = "occupancy: the linear system (I - P_pi)^T mu = start"
-    if method == "exact" and S <= DENSE_MAX_STATES:  # small: no scipy policy matrix unless needed
+    if method == "exact":
+        # no scipy policy matrix unless the properness check needs one; the solve assembles
+        # I - P_pi itself and reuses the model's fill-reducing order (policy_solve)
         row_sums = np.einsum("sa,sa->s", np.where(prep.active, prep.total, 0.0), probs)
         if float(row_sums.max(initial=0.0)) >= UNDISCOUNTED:
             check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
-        return policy_solve(prep, probs, x0, transpose=True, what=what)
+        keep = None if cache is None else cache.keep
+        return policy_solve(prep, probs, x0, transpose=True, what=what, keep=keep)
     P = policy_matrix(prep, probs)
     rho = float(np.asarray(P.sum(axis=1)).max()) if P.nnz else 0.0
     if rho >= UNDISCOUNTED:
         check_proper(P, prep.terminal, "the policy")
-    if method == "exact":
-        return solve_policy_system(P, x0, transpose=True, what=what)
     return _iterative(prep, P, det, probs, x0, rho, tol, max_iter, strict)
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from hmdp._errors import ConvergenceWarning, ModelError, ModelTypeError
 from hmdp.solvers import _horizon_kernels as HK
 from hmdp.solvers import _kernels as K
+from hmdp.solvers._cache import SolverCache, check_cache
 from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
@@ -39,6 +40,7 @@ from hmdp.solvers._common import (
     future_steps,
     macqueen,
     not_converged,
+    policy_factor,
     policy_solve,
     prepare,
     threads,
@@ -87,6 +89,7 @@ def soft_value_iteration(
     values0: np.ndarray | None = None,
     callback: Callable[[int, float], object] | None = None,
     method: str = "value-iteration",
+    cache: SolverCache | None = None,
 ) -> SoftValueIterationResult:
     """Soft values, soft Q and the maximum-entropy policy.
 
@@ -138,7 +141,15 @@ def soft_value_iteration(
         would need 150 to 400 sweeps); value iteration only for undiscounted models, above
         200,000 states and where a sparse LU would fill in badly (random graphs; decided
         from the sparsity pattern, ``hmdp.solvers._common.cheap_lu``). ``iterations`` (and the
-        callback's count) restart at the switch.
+        callback's count) restart at the switch. Auto's Newton steps reuse their last
+        factorization as the Jacobian (chord steps, one triangular solve each) while that
+        shrinks ``||T V - V||`` tenfold a step, and refactor otherwise.
+    cache : SolverCache, optional
+        ``method="auto"``: memory carried between the solves of one model in a sequence (an IRL
+        learner's epochs): after an auto solve that needed Newton steps the next skips the
+        sweeps, and the chord steps start from the most recent factor (this solve's or the
+        occupancy's that followed it: pass the same cache to :func:`occupancy`). It changes
+        the cost only, never the guarantee; see :class:`~hmdp.solvers.SolverCache`.
 
     Returns
     -------
@@ -169,6 +180,7 @@ def soft_value_iteration(
     prep = prepare(model)
     tol, max_iter = check_tol(tol, max_iter)
     method = check_choice("method", method, ("value-iteration", "policy-iteration", "auto"))
+    cache = check_cache(cache)
     if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.integer, np.floating)):
         raise ModelTypeError(f"temperature must be a number; got {type(temperature).__name__}")
     temp = float(temperature)
@@ -216,7 +228,8 @@ def soft_value_iteration(
     else:
         v = check_vector(values0, S, "values0")
         v[prep.terminal] = tv[prep.terminal]
-    if method == "auto":
+    auto = method == "auto"
+    if auto:
         if (
             prep.rho_hi >= UNDISCOUNTED
             or S > AUTO_MAX_STATES
@@ -225,6 +238,10 @@ def soft_value_iteration(
             or not cheap_lu(prep)
         ):
             method = "value-iteration"
+        elif cache is not None and cache.newton:
+            # the last auto solve on this model needed Newton steps after its sweeps: the sweeps
+            # were wasted (50 of them cost 2 to 4 LU solves), so go straight to Newton steps
+            method = "policy-iteration"
         else:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
@@ -240,10 +257,17 @@ def soft_value_iteration(
                 )
             if first.converged:
                 return first
+            if cache is not None:
+                cache.newton = True
             v, max_iter, method = np.array(first.values), max_iter - first.iterations, "policy-iteration"
     if method == "policy-iteration":
         with threads(n_threads):
-            return _policy_iteration(prep, args, v, temp, tol, max_iter, strict, callback)
+            out_pi = _policy_iteration(prep, args, v, temp, tol, max_iter, strict, callback, auto, cache)
+        if cache is not None and out_pi.converged and out_pi.iterations == 1:
+            # converged at the first bound check: the start was already at the fixed point, so
+            # the next auto solve tries cheap sweeps first again
+            cache.newton = False
+        return out_pi
     out = np.empty(S)
     q = np.empty((S, A))
     pi = np.empty((S, A))
@@ -327,6 +351,9 @@ def soft_value_iteration(
 AUTO_SWEEPS = 50
 #: ... and policy iteration only up to this many states (the LU's fill grows faster beyond)
 AUTO_MAX_STATES = 200_000
+#: ``method="auto"``: a chord step (an earlier factor as the Jacobian) is taken while the last step
+#: shrank the residual at least this much (a refactorization costs some 10 chord steps)
+CHORD_RATE = 0.1
 
 
 def _policy_iteration(
@@ -338,27 +365,40 @@ def _policy_iteration(
     max_iter: int,
     strict: bool,
     callback: Callable[[int, float], object] | None,
+    reuse: bool = False,
+    cache: SolverCache | None = None,
 ) -> SoftValueIterationResult:
     """Soft policy iteration (Newton on ``V = T V``) from ``v``; see :func:`soft_value_iteration`.
 
     Each step: ``T v``, ``Q`` and the soft policy ``pi`` of ``v`` (one soft backup); the
     two-sided bound on ``T v - v`` (the value-iteration stopping rule, valid from any ``v``);
-    then ``v <- (I - P_pi)^{-1} (T v - P_pi v)``, the exact soft value of ``pi``
-    (``T v - P_pi v = sum_a pi (r - t log pi)``: reward plus entropy bonus). Soft policy
-    iteration improves monotonically, as hard policy iteration does, and is Newton's method
-    on the convex map ``T`` (Jacobian ``P_pi``), hence quadratic near the fixed point.
+    then ``v <- v + (I - P_pi)^{-1} (T v - v)``, i.e. the exact soft value of ``pi``
+    (``(I - P_pi) v' = T v - P_pi v = sum_a pi (r - t log pi)``: reward plus entropy bonus).
+    Soft policy iteration improves monotonically, as hard policy iteration does, and is
+    Newton's method on the convex map ``T`` (Jacobian ``P_pi``), hence quadratic near the
+    fixed point.
+
+    ``reuse`` (``method="auto"``): steps may instead reuse the last factor of some
+    ``I - P_pi_old`` (this call's last Newton step, or the ``cache``'s, i.e. an earlier
+    solve's or occupancy's) as the Jacobian: a chord step, one triangular solve instead of a
+    factorization. A chord step is taken while the previous step shrank ``||T v - v||_inf``
+    at least ``CHORD_RATE``-fold (and first, if the cache holds a factor); otherwise the step
+    refactors at the current policy, an exact Newton step, from whose result soft policy
+    iteration is monotone again. The stopping rule does not depend on how
+    ``v`` was reached, so the guarantee is the same.
     """
     S, A = prep.n_states, prep.n_actions
-    rewards = args[3]
     nonterm = ~prep.terminal
     undiscounted = prep.rho_hi >= UNDISCOUNTED
     q = np.empty((S, A))
     pi = np.empty((S, A))
     tv_ = np.empty(S)
     what = "soft policy iteration: the linear system (I - P_pi) v = T v - P_pi v"
+    factor = cache.factor(prep, what) if (reuse and cache is not None) else None
     conv = False
     bound = np.inf
     shift = res = 0.0
+    prev_res = np.inf
     steps_est = 1.0
     it = 0
     for it in range(1, max_iter + 1):
@@ -385,10 +425,17 @@ def _policy_iteration(
             v = tv_.copy()
             v[nonterm] += shift
             break
-        # P_pi v = sum_a pi (Q - r) on non-terminal states (pi is 0 where Q is -inf)
-        pv = (pi * np.where(pi > 0, q - rewards, 0.0)).sum(axis=1)
-        rhs = np.where(nonterm, tv_ - pv, tv_)
-        v = policy_solve(prep, pi, rhs, transpose=False, what=what)
+        step = np.where(nonterm, tv_ - v, 0.0)
+        if factor is None or not res <= CHORD_RATE * prev_res:
+            factor = policy_factor(prep, pi, what=what) if reuse else None
+            if factor is not None and cache is not None:
+                cache.keep(factor)
+            if factor is None:  # plain Newton: one factor-and-solve
+                v = v + policy_solve(prep, pi, step, transpose=False, what=what)
+                prev_res = res
+                continue
+        v = v + factor.solve(step)
+        prev_res = res
     vv = np.empty(S)
     chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
     if not conv:  # the bound of the returned (last solved) values, unshifted
