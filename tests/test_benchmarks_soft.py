@@ -130,3 +130,19 @@ def test_main_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert len(data["load_start"]) == 3 and data["versions"]["numpy"] == np.__version__
     printed = capsys.readouterr().out
     assert sn.HEADER in printed and "| random-1e3 | 1000 |" in printed
+
+
+def test_irl_epochs_strategies_train_alike() -> None:
+    # benchmarks/irl_epochs.py: the four solver strategies give the same training run to the
+    # solver tolerance (value iteration is the independent reference), and its table has a row each
+    import irl_epochs as ie
+
+    row = ie.run("taxi5", "chirl", threads=1, epochs=2, warmup=1, trajectories=4, seed=0)
+    assert row["ratio_mean_to_auto"]["auto"] == 1.0
+    nll = row["final_nll"]
+    assert set(nll) == set(ie.STRATEGIES)
+    assert max(nll.values()) - min(nll.values()) <= 1e-6 * (1 + abs(nll["vi"]))
+    lines = ie.table([row]).splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| taxi5 | chirl | 1 |")
+    with pytest.raises(SystemExit):
+        ie.main(["--cases", "nope"])
