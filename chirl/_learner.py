@@ -421,7 +421,11 @@ class CHIRL:
 
     # ---- checkpoints -----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write a checkpoint directory: ``state.pt`` (state dicts) and ``meta.json``."""
+        """Write a checkpoint directory: ``state.pt`` and ``meta.json``.
+
+        ``state.pt`` holds the reward model's and optimizer's state dicts, each context's warm-start
+        values and its :class:`hmdp.solvers.SolverCache` state (so a resumed run continues exactly).
+        """
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
         warm = {c.label: torch.from_numpy(np.ascontiguousarray(v)) for c, v in self._warm.items()}
