@@ -41,7 +41,6 @@ from hmdp.solvers._common import (
     macqueen,
     not_converged,
     policy_factor,
-    policy_solve,
     prepare,
     threads,
     use_parallel,
@@ -425,17 +424,14 @@ def _policy_iteration(
             v = tv_.copy()
             v[nonterm] += shift
             break
-        step = np.where(nonterm, tv_ - v, 0.0)
         if factor is None or not res <= CHORD_RATE * prev_res:
-            factor = policy_factor(prep, pi, what=what) if reuse else None
-            if factor is not None and cache is not None:
+            factor = policy_factor(prep, pi, what=what)  # an exact Newton step
+            if cache is not None:
                 cache.keep(factor)
-            if factor is None:  # plain Newton: one factor-and-solve
-                v = v + policy_solve(prep, pi, step, transpose=False, what=what)
-                prev_res = res
-                continue
-        v = v + factor.solve(step)
+        v = v + factor.solve(np.where(nonterm, tv_ - v, 0.0))
         prev_res = res
+        if not reuse:  # plain soft policy iteration: every step refactors
+            factor = None
     vv = np.empty(S)
     chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
     if not conv:  # the bound of the returned (last solved) values, unshifted
