@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import hmdp.solvers._hierarchy as H
 from hmdp import SMDP
@@ -178,3 +180,35 @@ def test_exact_evaluation_against_a_dense_solve(seed, acyclic):
     K = np.linalg.solve(A, P[:, n:])
     np.testing.assert_allclose(kernel.toarray(), K, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(extra, K @ m.terminal_values[n:], rtol=1e-10, atol=1e-10)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**16), st.integers(1, 12), st.integers(1, 4), st.integers(1, 3))
+def test_bfs_order_against_scipy_shortest_paths(seed, n, n_exits, n_cols):
+    # the Gauss-Seidel order of a subtask model: active states by BFS distance to the exits along
+    # reversed available entries of positive weight, index order within a distance, unreachable last
+    from scipy.sparse.csgraph import shortest_path
+
+    from hmdp.solvers import _hkernels as hk
+
+    rng = np.random.default_rng(seed)
+    n_states = n + n_exits
+    rows, cols, vals = [], [], []
+    for row in range(n * n_cols):
+        for j in rng.choice(n_states, size=int(rng.integers(0, 3)), replace=False):
+            rows.append(row)
+            cols.append(int(j))
+            vals.append(float(rng.choice([0.0, 0.3])))  # zero weights must not count as edges
+    W = sp.csr_matrix((vals, (rows, cols)), shape=(n * n_cols, n_states))
+    W.sort_indices()
+    avail = rng.random((n, n_cols)) < 0.7
+    order = hk.bfs_order(
+        W.indptr.astype(np.int64), W.indices.astype(np.int32), W.data, avail, n, n_states, n_cols
+    )
+    adj = np.zeros((n_states, n_states))
+    for row, j, w in zip(rows, cols, vals, strict=True):
+        if w > 0 and avail[row // n_cols, row % n_cols]:
+            adj[j, row // n_cols] = 1.0  # reversed: from a successor back to its predecessor
+    dist = shortest_path(sp.csr_matrix(adj), unweighted=True, indices=np.arange(n, n_states)).min(axis=0)
+    expect = np.argsort(dist[:n], kind="stable")
+    np.testing.assert_array_equal(order, expect)

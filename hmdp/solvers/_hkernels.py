@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hmdp.solvers._kernels import bfs_levels
+
 # ---- building a subtask's model ---------------------------------------------------------------------
 # One pass over the model's rows in CSR order (representative i, child column j): each column is a
 # primitive action (the flat rows of T) or a child subtask (its exit-kernel row at the child row
@@ -931,23 +933,7 @@ def bfs_order(indptr, indices, weights, avail, n, n_states, n_cols):  # pragma: 
                     j = indices[k]
                     pred[cur[j]] = s
                     cur[j] += 1
-    dist = np.full(n_states, n_states + 1, dtype=np.int64)
-    queue = np.empty(n_states, dtype=np.int64)
-    tail = 0
-    for j in range(n, n_states):
-        dist[j] = 0
-        queue[tail] = j
-        tail += 1
-    head = 0
-    while head < tail:
-        j = queue[head]
-        head += 1
-        for k in range(pred_ptr[j], pred_ptr[j + 1]):
-            s = pred[k]
-            if dist[s] > dist[j] + 1:
-                dist[s] = dist[j] + 1
-                queue[tail] = s
-                tail += 1
+    dist = bfs_levels(pred_ptr, pred, np.arange(n, n_states), n_states)  # from the exits, backwards
     # stable counting sort of the active states by distance
     top = n_states + 2
     count = np.zeros(top + 1, dtype=np.int64)
