@@ -321,3 +321,92 @@ def test_occupancy_auto_is_exact_or_iterative_by_fill():
         exact = occupancy(model, pol, start)
         auto = occupancy(model, pol, start, method="auto", tol=1e-10)
         assert np.abs(auto - exact).sum() <= 1e-9 * _scale(exact)
+
+
+def _count_occupancy_factors(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the factorizations ``occupancy`` runs (a refinement on a kept factor runs none)."""
+    from hmdp.solvers import _occupancy
+
+    calls = [0]
+    real = _occupancy.policy_solve
+
+    def counted(*a, **k):
+        calls[0] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(_occupancy, "policy_solve", counted)
+    return calls
+
+
+def _near_policy(prep, pol: np.ndarray, rng: np.random.Generator, eps: float) -> np.ndarray:
+    """``pol`` mixed with a random policy over the available actions (weight ``eps``)."""
+    junk = rng.random(pol.shape) * prep.available
+    junk /= np.maximum(junk.sum(axis=1, keepdims=True), 1e-300)
+    out = (1 - eps) * pol + eps * junk
+    return out / out.sum(axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("S", [60, 400])  # the dense and the sparse factor
+def test_occupancy_refines_on_the_soft_solves_factor(monkeypatch, S):
+    # after a soft solve with a cache, the occupancy of its policy reuses the solve's last factor
+    # (of a nearby policy) by iterative refinement: no factorization, the dense answer to rounding
+    model = _sparse_mdp(S, seed=21, gamma=0.99)
+    rng = np.random.default_rng(22)
+    r = rng.normal(size=S)
+    cache = SolverCache()
+    soft_value_iteration(model, rewards=r, method="policy-iteration", tol=1e-10)  # (no cache: no effect)
+    cache.newton = True
+    res = soft_value_iteration(model, rewards=r, method="auto", tol=1e-10, cache=cache)
+    start = rng.normal(size=S)  # signed, as CHIRL's nu_D
+    want = ref.occupancy(model, res.policy, start)
+    factors = _count_occupancy_factors(monkeypatch)
+    got = occupancy(model, res.policy, start, method="exact", cache=cache)
+    assert factors[0] == 0
+    assert np.abs(got - want).sum() <= 1e-11 * np.abs(want).sum()
+    # without a cache the same call factors, and agrees to rounding
+    plain = occupancy(model, res.policy, start, method="exact")
+    assert factors[0] == 1
+    assert np.abs(got - plain).sum() <= 1e-11 * np.abs(want).sum()
+
+
+def test_occupancy_refinement_gives_up_on_a_far_factor(monkeypatch):
+    # the kept factor is of an unrelated policy: refinement does not contract, so the occupancy
+    # factors afresh, keeps that factor, and the answer is exact
+    from hmdp.solvers._common import policy_factor
+
+    model = _sparse_mdp(400, seed=23, gamma=0.99)
+    prep = prepare(model)
+    rng = np.random.default_rng(24)
+    pol = soft_value_iteration(model, rewards=5 * rng.normal(size=400), tol=1e-10).policy
+    far = _near_policy(prep, np.eye(4)[np.argmin(pol, axis=1)] * prep.available, rng, 0.5)
+    cache = SolverCache()
+    cache.keep(policy_factor(prep, far, what="test"))
+    factors = _count_occupancy_factors(monkeypatch)
+    start = rng.random(400)
+    got = occupancy(model, pol, start, cache=cache)
+    assert factors[0] == 1
+    assert cache.factor(prep, "test").probs is not far  # the new factor is kept
+    want = ref.occupancy(model, pol, start)
+    assert np.abs(got - want).sum() <= 1e-11 * np.abs(want).sum()
+    # a factor of another model is refused by name, as by the soft solve
+    other = _sparse_mdp(200, seed=25, gamma=0.99)
+    with pytest.raises(ModelError, match="SolverCache: it holds a factor of another model"):
+        occupancy(other, soft_value_iteration(other).policy, np.ones(200), cache=cache)
+
+
+@SETTINGS
+@given(data=st.data(), model=st.one_of(mdps(), smdps()), eps=st.sampled_from([1e-6, 1e-3, 0.05, 0.5]))
+def test_occupancy_with_a_cache_meets_the_exact_answer(data, model, eps):
+    # whatever the kept factor (a policy at distance eps), refinement either meets its guaranteed
+    # bound or gives way to a fresh factorization: the answer is the dense one to rounding
+    from hmdp.solvers._common import policy_factor
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**16)))
+    prep = prepare(model)
+    pol = soft_value_iteration(model, rewards=rng.normal(size=model.n_states), tol=1e-10).policy
+    cache = SolverCache()
+    cache.keep(policy_factor(prep, _near_policy(prep, pol, rng, eps), what="test"))
+    start = rng.normal(size=model.n_states)
+    want = ref.occupancy(model, pol, start)
+    got = occupancy(model, pol, start, cache=cache)
+    assert np.abs(got - want).sum() <= 1e-10 * (np.abs(want).sum() + np.abs(start).sum())

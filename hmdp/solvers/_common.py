@@ -484,7 +484,7 @@ class PolicyFactor:
     """
 
     prep: Prepared  # the model it factors
-    probs: np.ndarray  # [S, A]
+    probs: np.ndarray  # [S, A], a copy (callers reuse their policy buffers)
     lu: Any  # SuperLU, or the (lu, piv) pair of scipy.linalg.lu_factor
     perm: np.ndarray | None  # [S] new-to-old order of the sparse factor (None: dense)
     what: str
@@ -524,7 +524,7 @@ def policy_factor(prep: Prepared, probs: np.ndarray, *, what: str) -> PolicyFact
             lu = sla.lu_factor(M, check_finite=False)
         if not (np.isfinite(lu[0]).all() and np.all(np.diag(lu[0]) != 0)):
             raise ModelError(f"{what} is singular")
-        return PolicyFactor(prep=prep, probs=probs, lu=lu, perm=None, what=what)
+        return PolicyFactor(prep=prep, probs=probs.copy(), lu=lu, perm=None, what=what)
     import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
 
     S = prep.n_states
@@ -547,7 +547,7 @@ def policy_factor(prep: Prepared, probs: np.ndarray, *, what: str) -> PolicyFact
     if order is None:  # this factor applies SuperLU's own order; later ones are assembled in it
         new_to_old = np.argsort(lu.perm_c)
         prep.lazy["lu_order"] = (new_to_old, np.argsort(new_to_old))
-    return PolicyFactor(prep=prep, probs=probs, lu=lu, perm=perm, what=what)
+    return PolicyFactor(prep=prep, probs=probs.copy(), lu=lu, perm=perm, what=what)
 
 
 def policy_solve(
@@ -576,6 +576,56 @@ def policy_solve(
     if keep is not None:
         keep(factor)
     return factor.solve(rhs, transpose=transpose)
+
+
+#: refinement on a kept factor (:func:`refine_transposed`): at most this many steps, each of
+#: which must shrink the residual at least this much (else a fresh factorization is cheaper)
+REFINE_STEPS = 8
+REFINE_RATE = 0.25
+#: ... until the guaranteed 1-norm error is this small relative to the solution (a direct
+#: LU solve's own error is about ``cond * eps``, ~1e-13 at gamma = 0.99)
+REFINE_RTOL = 1e-12
+
+
+def refine_transposed(
+    factor: PolicyFactor, probs: np.ndarray, rhs: np.ndarray, rho: float
+) -> np.ndarray | None:
+    """Solve ``(I - P_pi)^T x = rhs`` by iterative refinement on a factor of a nearby policy.
+
+    ``factor`` holds ``I - P_pi_old``; each step adds ``F^{-T} r`` for the residual
+    ``r = rhs - (I - P_pi)^T x`` (one sparse product, one triangular solve), which contracts
+    by about ``||P_pi - P_pi_old||``. Stops once ``||x - x*||_1 <= ||r||_1 / (1 - rho)``
+    (``rho < 1`` the policy's largest row sum, so ``||(I - P_pi)^{-1}||_inf <= 1 / (1 - rho)``)
+    is at most ``REFINE_RTOL`` times ``max(||x||_1, ||rhs||_1)``. Returns ``None`` (factor afresh) when the
+    policies are too far apart: a step shrinks ``||r||_1`` less than ``REFINE_RATE``-fold, or
+    ``REFINE_STEPS`` steps do not reach the bound.
+
+    Parameters
+    ----------
+    factor : PolicyFactor
+    probs : float array, shape (S, A)
+        The checked stochastic policy of the system to solve.
+    rhs : float array, shape (S,)
+    rho : float
+        ``max_s sum_a pi(a|s) sum_s' W(s, a, s')`` of ``probs``; must be below 1.
+    """
+    prep = factor.prep
+    b = np.ascontiguousarray(rhs, dtype=np.float64)
+    scale = 1.0 / (1.0 - rho)
+    x = factor.solve(b, transpose=True)
+    px = np.empty_like(x)
+    prev = np.inf
+    for _ in range(REFINE_STEPS):
+        K.push_forward(prep.indptr, prep.indices, prep.weights, prep.terminal, probs, x, px)
+        r = b - x + px  # rhs - (I - P_pi)^T x, with (P_pi^T x) = x @ P_pi
+        err = float(np.abs(r).sum())
+        if err * scale <= REFINE_RTOL * max(float(np.abs(x).sum()), float(np.abs(b).sum())):
+            return x
+        if not err <= REFINE_RATE * prev:
+            return None
+        prev = err
+        x = x + factor.solve(r, transpose=True)
+    return None
 
 
 def policy_rho(prep: Prepared, probs: np.ndarray) -> tuple[float, float]:

@@ -548,17 +548,20 @@ def soft_step_range(
                 acc += weights[k] * v_next[np.uint32(indices[k])]
             q_out[s, a] = acc
             m = max(m, acc * inv_t)
+        # one exp per pair: pi = exp(q / t - m) / sum (the exps dominate this kernel's cost)
         tot = 0.0
         for a in range(n_actions):
             if available[s, a]:
-                tot += np.exp(q_out[s, a] * inv_t - m)
-        val = temperature * (m + np.log(tot))
-        v_out[s] = val
-        for a in range(n_actions):
-            if available[s, a]:
-                pi_out[s, a] = np.exp((q_out[s, a] - val) * inv_t)
+                e = np.exp(q_out[s, a] * inv_t - m)
+                pi_out[s, a] = e
+                tot += e
             else:
                 pi_out[s, a] = 0.0
+        v_out[s] = temperature * (m + np.log(tot))
+        if tot > 0.0:  # (no available action: pi stays 0, as the model checks forbid anyway)
+            inv_tot = 1.0 / tot
+            for a in range(n_actions):
+                pi_out[s, a] *= inv_tot
 
 
 @njit(cache=True, parallel=True)

@@ -37,6 +37,7 @@ from hmdp.solvers._common import (
     policy_matrix,
     policy_solve,
     prepare,
+    refine_transposed,
 )
 
 __all__ = ["occupancy"]
@@ -77,9 +78,14 @@ def occupancy(
     per_step : bool
         Finite horizon only: return the distributions ``D`` [H+1, S] instead of their sum.
     cache : SolverCache, optional
-        An exact solve keeps its factor of ``I - P_pi`` there, for the next
-        ``soft_value_iteration(method="auto", cache=...)`` on this model to start its chord
-        steps from (:class:`~hmdp.solvers.SolverCache`).
+        An exact solve first tries iterative refinement on the factor the cache holds (the
+        last one of a soft solve or occupancy on this model, of a nearby policy): one sparse
+        product and one triangular solve per step, until ``||mu - mu*||_1`` is guaranteed
+        below ``1e-12 max(||mu||_1, ||start||_1)`` (:func:`hmdp.solvers._common.refine_transposed`). When the
+        policies are too far apart for that to pay, it factors ``I - P_pi`` and keeps the
+        factor there, for the next ``soft_value_iteration(method="auto", cache=...)`` to start
+        its chord steps from (:class:`~hmdp.solvers.SolverCache`). Either way the answer is
+        the exact one to rounding.
 
     Returns
     -------
@@ -106,6 +112,15 @@ def occupancy(
         row_sums = np.einsum("sa,sa->s", np.where(prep.active, prep.total, 0.0), probs)
         if float(row_sums.max(initial=0.0)) >= UNDISCOUNTED:
             check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
+        rho = float(row_sums.max(initial=0.0))
+        if cache is not None and rho < UNDISCOUNTED:
+            # the soft solve just before (same cache) factored a policy close to this one:
+            # refine on its factor instead of factoring again, when that converges quickly
+            kept = cache.factor(prep, what)
+            if kept is not None:
+                x = refine_transposed(kept, probs, x0, rho)
+                if x is not None:
+                    return x
         keep = None if cache is None else cache.keep
         return policy_solve(prep, probs, x0, transpose=True, what=what, keep=keep)
     P = policy_matrix(prep, probs)
