@@ -45,7 +45,11 @@ STRATEGIES = ("vi", "pi", "auto-nomem", "auto")
 CASES = {"taxi5": ("taxi", {"size": 5}), "taxi10": ("taxi", {"size": 10}), "taxi20": ("taxi", {"size": 20})}
 CASES["jctnav"] = ("jctnav", {})
 DEFAULT_CASES = ("taxi10", "taxi20", "jctnav")
-NLL_RTOL = 1e-6  # the strategies' NLLs after the same epochs: equal to the solver tolerance
+#: the strategies' NLLs at the first epoch (same parameters): equal to the solver tolerance ...
+FIRST_NLL_RTOL = 1e-8
+#: ... and after all epochs: the float32 reward network amplifies those 1e-10 differences about
+#: tenfold every five epochs (1e-6 after 22 on Taxi 20x20, for every pair of strategies alike)
+FINAL_NLL_RTOL = 1e-4
 
 
 def _solver_options(strategy: str) -> dict[str, Any]:
@@ -96,10 +100,15 @@ def run(case: str, method: str, threads: int, epochs: int, warmup: int, trajecto
             if e >= warmup:
                 times[s].append(t)
     nll = {s: lr.history[-1].nll for s, lr in learners.items()}
-    ref = nll["auto"]
-    for s, v in nll.items():  # same fixed points to tol: the training runs stay together
-        if not abs(v - ref) <= NLL_RTOL * (1.0 + abs(ref)):
-            raise AssertionError(f"{case}/{method}: NLL under {s} is {v!r}, under auto {ref!r}")
+    for which, rtol in ((0, FIRST_NLL_RTOL), (warmup + epochs - 1, FINAL_NLL_RTOL)):
+        got = {s: lr.history[which].nll for s, lr in learners.items()}
+        ref = got["auto"]
+        for s, v in got.items():  # same fixed points to tol: the training runs stay together
+            if not abs(v - ref) <= rtol * (1.0 + abs(ref)):
+                raise AssertionError(
+                    f"{case}/{method}: NLL of epoch {which + 1} under {s} "
+                    f"is {v!r}, under auto {ref!r}"
+                )
     mean = {s: statistics.fmean(t) for s, t in times.items()}
     med = {s: statistics.median(t) for s, t in times.items()}
     return {
