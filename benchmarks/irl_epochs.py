@@ -106,8 +106,7 @@ def run(case: str, method: str, threads: int, epochs: int, warmup: int, trajecto
         for s, v in got.items():  # same fixed points to tol: the training runs stay together
             if not abs(v - ref) <= rtol * (1.0 + abs(ref)):
                 raise AssertionError(
-                    f"{case}/{method}: NLL of epoch {which + 1} under {s} "
-                    f"is {v!r}, under auto {ref!r}"
+                    f"{case}/{method}: NLL of epoch {which + 1} under {s} is {v!r}, under auto {ref!r}"
                 )
     mean = {s: statistics.fmean(t) for s, t in times.items()}
     med = {s: statistics.median(t) for s, t in times.items()}
