@@ -521,3 +521,26 @@ def test_quick_sweep_of_the_real_code_then_plot(tmp_path: Path, capsys: pytest.C
     assert json.loads(capsys.readouterr().out)["completed"] == 0
     assert main(["plot", str(out), "--out", str(tmp_path / "fig")]) == 0
     assert (tmp_path / "fig" / "figure4.png").stat().st_size > 10_000
+
+
+def test_real_cell_warms_up_once_per_method_and_task(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the first cell of a (domain, options, method) in a process trains one untimed epoch first, so
+    # that no cell's seconds per epoch include kernel loading; later cells go straight to work
+    import chirl.cli
+    from chirl.bench import _train
+
+    calls: list[tuple[str, int, int]] = []
+
+    def fake_train(domain: str, **kw: Any) -> dict[str, Any]:
+        calls.append((kw["method"], kw["trajectories"], kw["epochs"]))
+        return {"evd": 0.0, "seconds_per_epoch": 0.01, "epochs": kw["epochs"], "final_nll": 1.0}
+
+    monkeypatch.setattr(chirl.cli, "train", fake_train)
+    monkeypatch.setattr(_train, "_WARMED", set())
+    cells = plan_cells("goalnav", ["chirl", "hirl"], [4], 2, 3, options={"lr": 0.02})
+    for c in cells:
+        _train.train_cell(c)
+    warm = [c for c in calls if c[1:] == (1, 1)]
+    assert sorted(warm) == [("chirl", 1, 1), ("hirl", 1, 1)]
+    assert [c for c in calls if c[1:] != (1, 1)] == [(c.method, 4, 3) for c in cells]
+    assert calls.index(("hirl", 1, 1)) == calls.index(("hirl", 4, 3)) - 1

@@ -6,6 +6,13 @@ learner's hyper-parameters (``lr``, ``l1``, ``l2``; default the paper's for the 
 evaluation (``episodes``, default 200) and further learner keyword arguments
 (``learner_options``, a mapping). The task of a (domain, options) pair is built once per worker
 process and reused by every cell that worker runs.
+
+Before the first cell of each (domain, options, method) in a process, one untimed epoch is trained
+on one trajectory: otherwise that cell's seconds per epoch would include numba loading its compiled
+kernels and torch's first-call set-up (measured: 15 to 17 ms against 9 to 10 ms per epoch for the first
+CHIRL cell of a Taxi 5x5 sweep, 0.30 s where the kernels had to be compiled), and a sweep's timings
+would depend on which cells a worker happened to run first. The cell's wall time (``seconds``)
+includes that warm-up; its results do not depend on it (every random draw is seeded per run).
 """
 
 from __future__ import annotations
@@ -76,6 +83,7 @@ def train_cell(cell: Cell) -> CellResult | Mapping[str, Any]:
     from chirl.cli import train
 
     domain_opts, train_opts = _split(cell)
+    _warm_up(cell, domain_opts, train_opts)
     out = train(
         cell.domain,
         method=cell.method,
@@ -88,3 +96,28 @@ def train_cell(cell: Cell) -> CellResult | Mapping[str, Any]:
         **train_opts,
     )
     return CellResult.from_mapping({**out, "nll": out.get("final_nll")})
+
+
+_WARMED: set[tuple[str, str, str]] = set()
+
+
+def _warm_up(cell: Cell, domain_opts: dict[str, Any], train_opts: dict[str, Any]) -> None:
+    """Train one untimed epoch on one trajectory, once per process and (domain, options, method)."""
+    from chirl.cli import train
+
+    key = (cell.domain, cell.method, repr(sorted(domain_opts.items())))
+    if key in _WARMED:
+        return
+    opts = {k: v for k, v in train_opts.items() if k != "episodes"}
+    train(
+        cell.domain,
+        method=cell.method,
+        trajectories=1,
+        epochs=1,
+        seed=0,
+        episodes=0,
+        domain_options=domain_opts,
+        progress=False,
+        **opts,
+    )
+    _WARMED.add(key)
