@@ -479,22 +479,24 @@ class PolicyFactor:
     """An LU factorization of ``I - P_pi`` for one policy of one model (:func:`policy_factor`).
 
     ``solve(rhs)`` solves ``(I - P_pi) x = rhs``, ``solve(rhs, transpose=True)`` the
-    transposed system. Dense (``scipy.linalg.lu_factor``) or sparse (SuperLU in the model's
+    transposed system. Dense (LAPACK getrf, as ``scipy.linalg.lu_factor``) or sparse (SuperLU in the model's
     cached fill-reducing order); ``probs`` is the policy it was built from.
     """
 
     prep: Prepared  # the model it factors
     probs: np.ndarray  # [S, A], a copy (callers reuse their policy buffers)
-    lu: Any  # SuperLU, or the (lu, piv) pair of scipy.linalg.lu_factor
+    lu: Any  # SuperLU, or the (lu, piv) pair of LAPACK getrf
     perm: np.ndarray | None  # [S] new-to-old order of the sparse factor (None: dense)
     what: str
 
     def solve(self, rhs: np.ndarray, *, transpose: bool = False) -> np.ndarray:
         b = np.ascontiguousarray(rhs, dtype=np.float64)
         if self.perm is None:
-            import scipy.linalg as sla  # lazy (import time)
+            from scipy.linalg import lapack  # lazy (import time)
 
-            x = sla.lu_solve(self.lu, b, trans=1 if transpose else 0, check_finite=False)
+            # LAPACK's getrs directly: scipy.linalg.lu_solve's argument handling costs 5 to 7 us a
+            # call, as much as the solve itself on a leaf of 25 states (the same numbers result)
+            x, _ = lapack.dgetrs(self.lu[0], self.lu[1], b, trans=1 if transpose else 0)
         else:
             # the factor is of M^T (see policy_factor): trans="N" solves M^T y = b
             y = self.lu.solve(b[self.perm], trans="N" if transpose else "T")
@@ -515,16 +517,14 @@ def policy_factor(prep: Prepared, probs: np.ndarray, *, what: str) -> PolicyFact
     :class:`ModelError` naming ``what`` when the system is singular.
     """
     if use_dense(prep):
-        import scipy.linalg as sla  # lazy (import time)
+        from scipy.linalg import lapack  # lazy (import time)
 
         M = -dense_policy_matrix(prep, probs)
         M[np.diag_indices(prep.n_states)] += 1.0
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", sla.LinAlgWarning)  # exactly singular: caught below
-            lu = sla.lu_factor(M, check_finite=False)
-        if not (np.isfinite(lu[0]).all() and np.all(np.diag(lu[0]) != 0)):
+        lu, piv, info = lapack.dgetrf(M)  # as scipy.linalg.lu_factor, without its per-call overhead
+        if info != 0 or not (np.isfinite(lu).all() and np.all(np.diag(lu) != 0)):
             raise ModelError(f"{what} is singular")
-        return PolicyFactor(prep=prep, probs=probs.copy(), lu=lu, perm=None, what=what)
+        return PolicyFactor(prep=prep, probs=probs.copy(), lu=(lu, piv), perm=None, what=what)
     import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
 
     S = prep.n_states
