@@ -479,8 +479,8 @@ class PolicyFactor:
     """An LU factorization of ``I - P_pi`` for one policy of one model (:func:`policy_factor`).
 
     ``solve(rhs)`` solves ``(I - P_pi) x = rhs``, ``solve(rhs, transpose=True)`` the
-    transposed system. Dense (LAPACK getrf, as ``scipy.linalg.lu_factor``) or sparse (SuperLU in the model's
-    cached fill-reducing order); ``probs`` is the policy it was built from.
+    transposed system. Dense (LAPACK getrf, as ``scipy.linalg.lu_factor``) or sparse (SuperLU
+    in the model's cached fill-reducing order); ``probs`` is the policy it was built from.
     """
 
     prep: Prepared  # the model it factors
@@ -596,9 +596,9 @@ def refine_transposed(
     ``r = rhs - (I - P_pi)^T x`` (one sparse product, one triangular solve), which contracts
     by about ``||P_pi - P_pi_old||``. Stops once ``||x - x*||_1 <= ||r||_1 / (1 - rho)``
     (``rho < 1`` the policy's largest row sum, so ``||(I - P_pi)^{-1}||_inf <= 1 / (1 - rho)``)
-    is at most ``REFINE_RTOL`` times ``max(||x||_1, ||rhs||_1)``. Returns ``None`` (factor afresh) when the
-    policies are too far apart: a step shrinks ``||r||_1`` less than ``REFINE_RATE``-fold, or
-    ``REFINE_STEPS`` steps do not reach the bound.
+    is at most ``REFINE_RTOL`` times ``max(||x||_1, ||rhs||_1)``. Returns ``None`` (factor
+    afresh) when the policies are too far apart: a step shrinks ``||r||_1`` less than
+    ``REFINE_RATE``-fold, or ``REFINE_STEPS`` steps do not reach the bound.
 
     Parameters
     ----------

@@ -81,7 +81,8 @@ def occupancy(
         An exact solve first tries iterative refinement on the factor the cache holds (the
         last one of a soft solve or occupancy on this model, of a nearby policy): one sparse
         product and one triangular solve per step, until ``||mu - mu*||_1`` is guaranteed
-        below ``1e-12 max(||mu||_1, ||start||_1)`` (:func:`hmdp.solvers._common.refine_transposed`). When the
+        below ``1e-12 max(||mu||_1, ||start||_1)``
+        (:func:`hmdp.solvers._common.refine_transposed`; discounted policies only). When the
         policies are too far apart for that to pay, it factors ``I - P_pi`` and keeps the
         factor there, for the next ``soft_value_iteration(method="auto", cache=...)`` to start
         its chord steps from (:class:`~hmdp.solvers.SolverCache`). Either way the answer is
@@ -110,10 +111,10 @@ def occupancy(
         # no scipy policy matrix unless the properness check needs one; the solve assembles
         # I - P_pi itself and reuses the model's fill-reducing order (policy_solve)
         row_sums = np.einsum("sa,sa->s", np.where(prep.active, prep.total, 0.0), probs)
-        if float(row_sums.max(initial=0.0)) >= UNDISCOUNTED:
-            check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
         rho = float(row_sums.max(initial=0.0))
-        if cache is not None and rho < UNDISCOUNTED:
+        if rho >= UNDISCOUNTED:
+            check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
+        elif cache is not None:
             # the soft solve just before (same cache) factored a policy close to this one:
             # refine on its factor instead of factoring again, when that converges quickly
             kept = cache.factor(prep, what)
