@@ -201,7 +201,7 @@ class CHIRL:
         if not isinstance(reward_model, torch.nn.Module):
             raise TypeError(f"reward_model must be a torch nn.Module; got {type(reward_model).__name__}")
         self.model = reward_model
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(lr), foreach=True)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(lr))
         self._rng = np.random.default_rng(int(seed))
         self._evaluate = evaluate
         # demonstration statistics per context (validated against the leaf models)

@@ -151,14 +151,8 @@ class BatchedMLP(nn.Module):
         """Apply the parameter set ``value[b]`` to ``x[b]``: ``(B, n, in) -> (B, n, out)``."""
         act = _ACTIVATIONS[self.activation]
         last = len(self.weights) - 1
-        # one parameter set (the root, the leaves, one-valued nodes): a broadcast matmul, whose
-        # backward is a plain sum, instead of a per-context gather whose backward scatters
-        single = self.n_values == 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            if single:
-                x = torch.matmul(x, w[0]) + b[0]
-            else:
-                x = torch.baddbmm(b[value].unsqueeze(1), x, w[value])
+            x = torch.baddbmm(b[value].unsqueeze(1), x, w[value])
             if i < last or not self.final:
                 x = act(x)
         return x

@@ -348,8 +348,9 @@ def _near_policy(prep, pol: np.ndarray, rng: np.random.Generator, eps: float) ->
 
 @pytest.mark.parametrize("S", [60, 400])  # the dense and the sparse factor
 def test_occupancy_refines_on_the_soft_solves_factor(monkeypatch, S):
-    # after a soft solve with a cache, the occupancy of its policy reuses the solve's last factor
-    # (of a nearby policy) by iterative refinement: no factorization, the dense answer to rounding
+    # after a soft solve with a cache, the occupancy of its policy reuses the solve's last sparse
+    # factor (of a nearby policy) by iterative refinement: no factorization, the dense answer to
+    # rounding; a dense factor is cheaper to rebuild than to refine on
     model = _sparse_mdp(S, seed=21, gamma=0.99)
     rng = np.random.default_rng(22)
     r = rng.normal(size=S)
@@ -361,11 +362,12 @@ def test_occupancy_refines_on_the_soft_solves_factor(monkeypatch, S):
     want = ref.occupancy(model, res.policy, start)
     factors = _count_occupancy_factors(monkeypatch)
     got = occupancy(model, res.policy, start, method="exact", cache=cache)
-    assert factors[0] == 0
+    refactored = int(use_dense(prepare(model)))
+    assert factors[0] == refactored
     assert np.abs(got - want).sum() <= 1e-11 * np.abs(want).sum()
     # without a cache the same call factors, and agrees to rounding
     plain = occupancy(model, res.policy, start, method="exact")
-    assert factors[0] == 1
+    assert factors[0] == refactored + 1
     assert np.abs(got - plain).sum() <= 1e-11 * np.abs(want).sum()
 
 
@@ -394,8 +396,23 @@ def test_occupancy_refinement_gives_up_on_a_far_factor(monkeypatch):
         occupancy(other, soft_value_iteration(other).policy, np.ones(200), cache=cache)
 
 
-@SETTINGS
-@given(data=st.data(), model=st.one_of(mdps(), smdps()), eps=st.sampled_from([1e-6, 1e-3, 0.05, 0.5]))
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    data=st.data(),
+    model=st.one_of(
+        mdps(),
+        smdps(),
+        # above the dense threshold: the sparse factors that refinement works on
+        st.builds(
+            _sparse_mdp,
+            st.integers(DENSE_ALWAYS_STATES + 1, 260),
+            seed=st.integers(0, 2**16),
+            gamma=st.sampled_from([0.5, 0.9, 0.99]),
+            terminal=st.booleans(),
+        ),
+    ),
+    eps=st.sampled_from([1e-6, 1e-3, 0.05, 0.5]),
+)
 def test_occupancy_with_a_cache_meets_the_exact_answer(data, model, eps):
     # whatever the kept factor (a policy at distance eps), refinement either meets its guaranteed
     # bound or gives way to a fresh factorization: the answer is the dense one to rounding

@@ -7,8 +7,9 @@ epoch. :class:`SolverCache` carries two things from one solve to the next:
   sweeps (then the next one skips the sweeps);
 - the most recent factorization of ``I - P_pi`` (from the soft solve's last Newton step or
   from the occupancy solve that followed it), which the next auto solve uses as the Jacobian
-  of chord steps (one triangular solve instead of a factorization per step), and which an
-  exact occupancy solve refines on (a few triangular solves) before it factors afresh.
+  of chord steps (one triangular solve instead of a factorization per step), and on which,
+  when sparse, an exact occupancy solve refines (a few triangular solves) before it factors
+  afresh.
 
 The cache changes the cost of a solve, never its guarantee: every solve still stops on the
 two-sided bound, which holds from any start. It is owned by the caller (one per model and

@@ -78,8 +78,8 @@ def occupancy(
     per_step : bool
         Finite horizon only: return the distributions ``D`` [H+1, S] instead of their sum.
     cache : SolverCache, optional
-        An exact solve first tries iterative refinement on the factor the cache holds (the
-        last one of a soft solve or occupancy on this model, of a nearby policy): one sparse
+        An exact solve first tries iterative refinement on the sparse factor the cache holds
+        (the last one of a soft solve or occupancy on this model, of a nearby policy): one sparse
         product and one triangular solve per step, until ``||mu - mu*||_1`` is guaranteed
         below ``1e-12 max(||mu||_1, ||start||_1)``
         (:func:`hmdp.solvers._common.refine_transposed`; discounted policies only). When the
@@ -116,9 +116,11 @@ def occupancy(
             check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
         elif cache is not None:
             # the soft solve just before (same cache) factored a policy close to this one:
-            # refine on its factor instead of factoring again, when that converges quickly
+            # refine on its factor instead of factoring again, when that converges quickly; a
+            # dense factor (at most 128 states, or dense rows) costs less to rebuild than the
+            # refinement steps' overhead (GoalNav's 25-state CHIRL epochs: 10 % slower refining)
             kept = cache.factor(prep, what)
-            if kept is not None:
+            if kept is not None and kept.perm is not None:
                 x = refine_transposed(kept, probs, x0, rho)
                 if x is not None:
                     return x
