@@ -141,19 +141,24 @@ def test_policy_iteration_never_terminating_model_is_an_error(S):
         soft_value_iteration(model, method="policy-iteration")
 
 
-def _count_factors(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Count the factorizations ``soft_value_iteration`` runs (chord steps run none)."""
-    from hmdp.solvers import _soft
-
+def _count_calls(monkeypatch: pytest.MonkeyPatch, module, name: str) -> list[int]:
+    """Count the calls of ``module.name`` (``[n]``, updated in place)."""
     calls = [0]
-    real = _soft.policy_factor
+    real = getattr(module, name)
 
     def counted(*a, **k):
         calls[0] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(_soft, "policy_factor", counted)
+    monkeypatch.setattr(module, name, counted)
     return calls
+
+
+def _count_factors(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the factorizations ``soft_value_iteration`` runs (chord steps run none)."""
+    from hmdp.solvers import _soft
+
+    return _count_calls(monkeypatch, _soft, "policy_factor")
 
 
 def test_auto_sweeps_near_the_fixed_point_and_newton_far_from_it():
@@ -327,15 +332,7 @@ def _count_occupancy_factors(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Count the factorizations ``occupancy`` runs (a refinement on a kept factor runs none)."""
     from hmdp.solvers import _occupancy
 
-    calls = [0]
-    real = _occupancy.policy_solve
-
-    def counted(*a, **k):
-        calls[0] += 1
-        return real(*a, **k)
-
-    monkeypatch.setattr(_occupancy, "policy_solve", counted)
-    return calls
+    return _count_calls(monkeypatch, _occupancy, "policy_solve")
 
 
 def _near_policy(prep, pol: np.ndarray, rng: np.random.Generator, eps: float) -> np.ndarray:
