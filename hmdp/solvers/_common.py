@@ -612,6 +612,7 @@ def refine_transposed(
     prep = factor.prep
     b = np.ascontiguousarray(rhs, dtype=np.float64)
     scale = 1.0 / (1.0 - rho)
+    b_norm = float(np.abs(b).sum())
     x = factor.solve(b, transpose=True)
     px = np.empty_like(x)
     prev = np.inf
@@ -619,7 +620,7 @@ def refine_transposed(
         K.push_forward(prep.indptr, prep.indices, prep.weights, prep.terminal, probs, x, px)
         r = b - x + px  # rhs - (I - P_pi)^T x, with (P_pi^T x) = x @ P_pi
         err = float(np.abs(r).sum())
-        if err * scale <= REFINE_RTOL * max(float(np.abs(x).sum()), float(np.abs(b).sum())):
+        if err * scale <= REFINE_RTOL * max(float(np.abs(x).sum()), b_norm):
             return x
         if not err <= REFINE_RATE * prev:
             return None
