@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol, cast, runtime_checkable
 
 import torch
@@ -78,6 +79,30 @@ def _feature_batch(features: torch.Tensor, n_contexts: int, in_features: int) ->
             f"got {tuple(features.shape)}"
         )
     return x
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One module call of :meth:`ModularReward.forward_groups`.
+
+    ``parents``: positions of its inputs among the outputs so far; ``values`` (B,) for a batched
+    call on stacked inputs of equal row counts, or None with ``value0`` (1,) for one parameter
+    set on inputs concatenated by rows (``rows``: each input's row count, to split the output).
+    """
+
+    module: str
+    parents: tuple[int, ...]
+    values: torch.Tensor | None
+    value0: torch.Tensor | None
+    rows: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The calls of one :meth:`ModularReward.forward_groups` signature; per group, each context's output."""
+
+    steps: tuple[_Step, ...]
+    finals: tuple[tuple[int, ...], ...]
 
 
 @runtime_checkable
@@ -195,6 +220,15 @@ class RewardModel(nn.Module):
         """Rewards of ``B`` contexts on a shared feature matrix: ``(n, d)`` or ``(B, n, d)`` -> ``(B, n)``."""
         raise NotImplementedError
 
+    def forward_groups(self, groups: Sequence[tuple[torch.Tensor, Sequence[Context]]]) -> list[torch.Tensor]:
+        """Rewards of several groups of contexts, each on its own feature matrix, in one call.
+
+        ``groups[g] = (features_g, contexts_g)`` as for :meth:`forward`; returns the list of
+        ``(B_g, n_g)`` rewards. The default calls :meth:`forward` per group; a model may share
+        work between groups (:class:`ModularReward` evaluates each module once for all of them).
+        """
+        return [self(features, list(contexts)) for features, contexts in groups]
+
     def penalty(self, contexts: Sequence[Context], l1: float, l2: float) -> torch.Tensor:
         """``sum_kappa l1 |theta_kappa|_1 + l2/2 |theta_kappa|^2`` over the given contexts.
 
@@ -287,9 +321,9 @@ class ModularReward(RewardModel):
                         f"leaf:{n}", n_values=1, in_features=self.width, out_features=1, final=True
                     )
         self.blocks = nn.ModuleDict(mods)
-        self._plans: dict[Any, list[tuple[tuple[str, ...], list[torch.Tensor]]]] = {}
-        self._plan_rows: dict[Any, list[tuple[torch.Tensor, None]]] = {}
+        self._plans: dict[Any, _Plan] = {}
         self._counts: dict[Any, dict[str, torch.Tensor]] = {}
+        self._weights: dict[Any, torch.Tensor] = {}
         _place(self, device, dtype)
 
     def path_modules(self, context: Context | str | Sequence[Any]) -> list[str]:
@@ -311,80 +345,174 @@ class ModularReward(RewardModel):
         Tensor, shape (B, n) (or (n,) for a single context)
         """
         ctxs, single = _context_batch(self.hierarchy, contexts)
-        x = _feature_batch(features, len(ctxs), self.in_features)
-        plan = self._forward_plan(tuple(ctxs), x.device)
-        # the root module has one parameter set: on a feature matrix shared by the batch its
-        # output is the same for every context, so it is computed once and broadcast
-        zero1 = torch.zeros(1, dtype=torch.long, device=x.device)
-        h = self.blocks["root"](x[:1], zero1).expand(x.shape[0], -1, -1) if features.dim() == 2 else None
-        if len(plan) == 1:  # one path: no gather / scatter
-            _, values = plan[0]
-            return self._path(plan[0][0], x, values, h).squeeze(-1)[0 if single else slice(None)]
-        out = torch.empty(x.shape[0], x.shape[1], device=x.device, dtype=x.dtype)
-        for (path, values), (idx, _) in zip(plan, self._plan_rows[(tuple(ctxs), x.device)], strict=True):
-            out[idx] = self._path(path, x[idx], values, None if h is None else h[idx]).squeeze(-1)
+        out = self.forward_groups([(features, ctxs)])[0]
         return out[0] if single else out
 
-    def _path(
-        self, path: tuple[str, ...], x: torch.Tensor, values: list[torch.Tensor], h: torch.Tensor | None
-    ) -> torch.Tensor:
-        """One path's modules on features ``x`` (B, n, d); ``h``: the root's output, when known."""
-        zero = values[-1]  # zeros (B,) for the root and the leaf
-        if h is None:
-            h = self.blocks["root"](x, zero)
-        for node, v in zip(path, values[:-1], strict=True):
-            h = self.blocks[node](h, v)
-        return self.blocks[f"leaf:{path[-1]}"](h, zero)
+    def forward_groups(self, groups: Sequence[tuple[torch.Tensor, Sequence[Context]]]) -> list[torch.Tensor]:
+        """Rewards of several groups of contexts in one pass over the modules.
 
-    def _forward_plan(
-        self, ctxs: tuple[Context, ...], device: torch.device
-    ) -> list[tuple[tuple[str, ...], list[torch.Tensor]]]:
-        """Per distinct path: value-index tensors of its contexts (cached per context tuple)."""
-        key = (ctxs, device)
-        hit = self._plans.get(key)
-        if hit is not None:
-            return hit
-        groups: dict[tuple[str, ...], list[int]] = {}
-        for i, c in enumerate(ctxs):
-            groups.setdefault(c.path, []).append(i)
-        plan, rows_out = [], []
-        for path, rows in groups.items():
-            vals = [
-                torch.as_tensor(
-                    [self.hierarchy.value_index(node, ctxs[r].values[d]) for r in rows],
-                    dtype=torch.long,
-                    device=device,
-                )
-                for d, node in enumerate(path)
-            ]
-            vals.append(torch.zeros(len(rows), dtype=torch.long, device=device))
-            plan.append((path, vals))
-            rows_out.append((torch.as_tensor(rows, device=device), None))
-        if len(self._plans) > 256:
-            self._plans.clear()
-            self._plan_rows.clear()
-        self._plans[key] = plan
-        self._plan_rows[key] = rows_out
-        return plan
+        ``groups[g] = (features_g, contexts_g)``, features ``(n_g, d)`` shared by the group's
+        contexts or ``(B_g, n_g, d)``; returns the ``(B_g, n_g)`` rewards. Each module runs once
+        per depth on everything that goes through it: inputs that share a feature matrix and a
+        path prefix (module and value) are computed once (the ``Get`` module on the features of
+        all four ``Get/Nav(t)`` contexts), rows of one parameter set are concatenated into one
+        product, and per-value sets of equal row counts are batched into one ``bmm``. The same
+        composition as eq. 4, in a few dozen operations instead of some ten per context and
+        module (a small model's epoch is bound by operation count, not arithmetic).
+        """
+        resolved = []
+        for features, contexts in groups:
+            ctxs, _ = _context_batch(self.hierarchy, contexts)
+            x = _feature_batch(features, len(ctxs), self.in_features)
+            resolved.append((features, x, tuple(ctxs)))
+        if not resolved:
+            return []
+        device = resolved[0][1].device
+        key = (
+            tuple((ctxs, f.dim(), tuple(x.shape)) for f, x, ctxs in resolved),
+            device,
+        )
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plan(resolved, device)
+            if len(self._plans) > 256:
+                self._plans.clear()
+            self._plans[key] = plan
+        # sources: each shared matrix once, each row of a stacked batch on its own
+        outs: list[torch.Tensor] = []
+        for f, x, _ in resolved:
+            outs.extend([f] if f.dim() == 2 else list(x.unbind(0)))
+        for step in plan.steps:
+            module = self.blocks[step.module]
+            if step.values is None:  # one parameter set: rows concatenated into one product
+                parts = [outs[p] for p in step.parents]
+                xin = (parts[0] if len(parts) == 1 else torch.cat(parts, 0)).unsqueeze(0)
+                y = module(xin, step.value0).squeeze(0)
+                outs.extend(y.split(step.rows, 0) if len(parts) > 1 else [y])
+            else:  # per-value sets, equal row counts: one batched product
+                xin = torch.stack([outs[p] for p in step.parents], 0)
+                outs.extend(module(xin, step.values).unbind(0))
+        results = []
+        for finals in plan.finals:
+            results.append(torch.stack([outs[i].squeeze(-1) for i in finals], 0))
+        return results
+
+    def _plan(
+        self, resolved: list[tuple[torch.Tensor, torch.Tensor, tuple[Context, ...]]], device: torch.device
+    ) -> _Plan:
+        """Plan the module calls of :meth:`forward_groups`: a trie over (feature source, path prefix)."""
+        n_sources = sum(1 if f.dim() == 2 else x.shape[0] for f, x, _ in resolved)
+        rows: list[int] = []  # row count of every output, sources first
+        for f, x, _ in resolved:
+            rows.extend([x.shape[1]] * (1 if f.dim() == 2 else x.shape[0]))
+        # trie nodes: (parent, module, value) -> id; ids continue after the sources
+        index: dict[tuple[int, str, int], int] = {}
+        nodes: list[tuple[int, str, int, int]] = []  # (parent, module, value, depth)
+        finals: list[list[int]] = []
+        src = 0
+        for f, x, ctxs in resolved:
+            group_finals = []
+            for b, ctx in enumerate(ctxs):
+                parent = src if f.dim() == 2 else src + b
+                chain = [("root", 0)]
+                chain += [(n, self.hierarchy.value_index(n, v)) for n, v in ctx.items()]
+                chain.append((f"leaf:{ctx.path[-1]}", 0))
+                for depth, (name, v) in enumerate(chain):
+                    k = (parent, name, v)
+                    node = index.get(k)
+                    if node is None:
+                        node = n_sources + len(nodes)
+                        index[k] = node
+                        nodes.append((parent, name, v, depth))
+                    parent = node
+                group_finals.append(parent)
+            finals.append(group_finals)
+            src += 1 if f.dim() == 2 else x.shape[0]
+        for parent, _, _, _ in nodes:
+            rows.append(rows[parent])
+        # steps: by depth, then module (first appearance), then row count for batched sets
+        calls: dict[tuple[int, str], list[int]] = {}
+        for i, (_, name, _, depth) in enumerate(nodes):
+            calls.setdefault((depth, name), []).append(n_sources + i)
+        steps: list[_Step] = []
+        order: list[int] = []  # node ids in the order the steps produce them
+        for (_, name), ids in sorted(calls.items(), key=lambda kv: kv[0][0]):  # parents first
+            values = {nodes[i - n_sources][2] for i in ids}
+            if len(values) == 1:
+                parents = tuple(nodes[i - n_sources][0] for i in ids)
+                v0 = torch.full((1,), values.pop(), dtype=torch.long, device=device)
+                steps.append(_Step(name, parents, None, v0, tuple(rows[p] for p in parents)))
+                order.extend(ids)
+                continue
+            by_rows: dict[int, list[int]] = {}
+            for i in ids:
+                by_rows.setdefault(rows[i], []).append(i)
+            for same in by_rows.values():
+                parents = tuple(nodes[i - n_sources][0] for i in same)
+                picked = [nodes[i - n_sources][2] for i in same]
+                vals = torch.as_tensor(picked, dtype=torch.long, device=device)
+                steps.append(_Step(name, parents, vals, None, ()))
+                order.extend(same)
+        # outputs are appended in step order: renumber the trie's ids to positions in ``outs``
+        pos = list(range(n_sources)) + [0] * len(nodes)
+        for at, i in enumerate(order):
+            pos[i] = n_sources + at
+        steps = [_Step(s.module, tuple(pos[p] for p in s.parents), s.values, s.value0, s.rows) for s in steps]
+        return _Plan(tuple(steps), tuple(tuple(pos[i] for i in g) for g in finals))
 
     def penalty(self, contexts: Sequence[Context], l1: float, l2: float) -> torch.Tensor:
         """Compute ``sum_kappa l1 |theta_kappa|_1 + l2/2 |theta_kappa|^2`` (sets on kappa's path)."""
-        counts = self._penalty_counts(tuple(self.hierarchy.context(c) for c in contexts))
+        ctxs = tuple(self.hierarchy.context(c) for c in contexts)
+        counts = self._penalty_counts(ctxs)
         total = torch.zeros((), device=self.device, dtype=self.dtype)
         for name, cnt in counts.items():
-            module = self.blocks[name]
-            custom = getattr(module, "penalty", None)
+            custom = getattr(self.blocks[name], "penalty", None)
             if callable(custom):
                 total = total + custom(cnt, l1, l2)
+        params = self._default_penalty_params(counts)
+        if params:
+            # every other parameter in one flat vector, each entry weighted by the number of
+            # contexts using it: a handful of operations (and of backward nodes) instead of
+            # some eight per parameter tensor, a third of a small model's epoch in torch
+            weight = self._penalty_weights(ctxs, counts)
+            flat = torch.cat([p.reshape(-1) for p in params])
+            total = total + l1 * (weight * flat.abs()).sum() + (0.5 * l2) * (weight * flat * flat).sum()
+        return total
+
+    def _default_penalty_params(self, counts: dict[str, torch.Tensor]) -> list[nn.Parameter]:
+        """Parameters of the used modules that define no ``penalty`` of their own, in a fixed order."""
+        return [
+            p
+            for name in counts
+            if not callable(getattr(self.blocks[name], "penalty", None))
+            for p in self.blocks[name].parameters()
+        ]
+
+    def _penalty_weights(self, ctxs: tuple[Context, ...], counts: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Use count of each entry of :meth:`_default_penalty_params`, flat (cached per context tuple).
+
+        A parameter whose first dimension is its module's ``n_values`` holds one set per value
+        (entry weight: the count of that value); any other is shared by every use of the module.
+        """
+        key = (ctxs, self.device, self.dtype)
+        hit = self._weights.get(key)
+        if hit is not None:
+            return hit
+        parts: list[torch.Tensor] = []
+        for name, cnt in counts.items():
+            module = self.blocks[name]
+            if callable(getattr(module, "penalty", None)):
                 continue
             for p in module.parameters():
                 if p.dim() >= 1 and p.shape[0] == cnt.shape[0]:
-                    flat = p.reshape(p.shape[0], -1)
-                    per = l1 * flat.abs().sum(dim=1) + 0.5 * l2 * (flat * flat).sum(dim=1)
-                    total = total + (cnt * per).sum()
+                    parts.append(cnt.repeat_interleave(p[0].numel()))
                 else:
-                    total = total + cnt.sum() * (l1 * p.abs().sum() + 0.5 * l2 * (p * p).sum())
-        return total
+                    parts.append(cnt.sum().expand(p.numel()))
+        weight = torch.cat(parts)
+        if len(self._weights) > 256:
+            self._weights.clear()
+        self._weights[key] = weight
+        return weight
 
     def _penalty_counts(self, ctxs: tuple[Context, ...]) -> dict[str, torch.Tensor]:
         """Count the contexts using each value of each module (cached per context tuple)."""

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from torch import nn
 
 from chirl import BatchedMLP, ContextHierarchy, ModularReward, ModuleFactory, RewardModel
@@ -153,3 +155,162 @@ def test_device_dtype_seed():
     assert d.dtype == torch.float64 and d.device == torch.device("cpu")
     assert isinstance(a, RewardModel)
     assert isinstance(a.blocks["Nav"], BatchedMLP) and a.blocks["Nav"].weights[0].shape[0] == 4
+
+
+class ScaledPerValue(nn.Module):
+    """Per-value weights, a shared scale (first dimension not n_values) and, when asked, its own penalty."""
+
+    def __init__(self, n_values, fan_in, fan_out, own_penalty):
+        super().__init__()
+        g = torch.Generator().manual_seed(n_values * 100 + fan_in * 10 + fan_out)
+        self.weight = nn.Parameter(torch.randn(n_values, fan_in, fan_out, generator=g, dtype=torch.float64))
+        self.scale = nn.Parameter(torch.randn(fan_out + 7, generator=g, dtype=torch.float64))
+        if own_penalty:
+            self.penalty = self._own_penalty
+
+    def forward(self, x, value):
+        return torch.bmm(x, self.weight[value]) * self.scale[: self.weight.shape[2]].abs()
+
+    def _own_penalty(self, counts, l1, l2):
+        return 3.0 * counts.sum() * (self.weight**2).sum()
+
+
+def _reference_penalty(m, ctxs, l1, l2):
+    """The penalty term by term: every parameter set on every context's path, one at a time."""
+    total = torch.zeros((), dtype=torch.float64)
+    for c in ctxs:
+        for name in m.path_modules(c):
+            block = m.blocks[name]
+            n_values = len(m.hierarchy.values(name)) if name in c.path else 1
+            v = m.hierarchy.value_index(name, c.values[c.path.index(name)]) if name in c.path else 0
+            if hasattr(block, "penalty"):
+                total = total + block.penalty(torch.eye(n_values, dtype=torch.float64)[v], l1, l2)
+                continue
+            for p in block.parameters():
+                q = p[v] if p.shape[0] == n_values else p
+                total = total + l1 * q.abs().sum() + 0.5 * l2 * (q**2).sum()
+    return total
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    picks=st.lists(st.integers(0, 9), min_size=1, max_size=12),
+    own=st.sets(st.sampled_from(["root", "Nav", "Get", "leaf:Nav"])),
+    l1=st.floats(0.0, 2.0),
+    l2=st.floats(0.0, 2.0),
+)
+def test_penalty_matches_term_by_term_reference(picks, own, l1, l2):
+    """Value and gradient of the flat penalty equal the per-parameter sum, for any multiset of contexts.
+
+    Modules mix per-value parameters, a shared parameter and (for ``own``) their own ``penalty``.
+    """
+
+    def factory(name, *, n_values, in_features, out_features, final):
+        return ScaledPerValue(n_values, in_features, out_features, name in own)
+
+    h = taxi_hierarchy()
+    m = ModularReward(h, 3, width=4, factory=factory, device="cpu", dtype=torch.float64)
+    ctxs = [h.contexts[i % len(h.contexts)] for i in picks]
+    got = m.penalty(ctxs, l1, l2)
+    want = _reference_penalty(m, ctxs, l1, l2)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    params = list(m.parameters())
+    g_got = torch.autograd.grad(got, params, allow_unused=True)
+    g_want = torch.autograd.grad(want, params, allow_unused=True)
+    for a, b in zip(g_got, g_want, strict=True):
+        a = torch.zeros(()) if a is None else a
+        b = torch.zeros(()) if b is None else b
+        torch.testing.assert_close(a.expand_as(b) if a.dim() == 0 else a, b, rtol=1e-12, atol=1e-12)
+
+
+def _jct_like_hierarchy() -> ContextHierarchy:
+    """Two per-value levels (rule -> intention) and a one-value branch ending early."""
+    return ContextHierarchy(
+        {"rule": ["RS", "LS"], "intention": ["ST", "TL", "TR"], "park": ["P"]},
+        [("rule", "intention")],
+        ends=["intention", "park"],
+    )
+
+
+def _manual_reward(m, x, ctx):
+    """Eq. 4 one context at a time with the modules' own call (the reference for forward_groups)."""
+    zero = torch.zeros(1, dtype=torch.long)
+    z = m.blocks["root"](x.unsqueeze(0), zero)
+    for node, val in ctx.items():
+        v = torch.full((1,), m.hierarchy.value_index(node, val), dtype=torch.long)
+        z = m.blocks[node](z, v)
+    return m.blocks[f"leaf:{ctx.path[-1]}"](z, zero)[0, :, 0]
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    which=st.sampled_from(["taxi", "jct"]),
+    spec=st.lists(
+        st.tuples(
+            st.integers(1, 6),  # rows
+            st.booleans(),  # stacked features (B, n, d) instead of shared (n, d)
+            st.lists(st.integers(0, 20), min_size=1, max_size=5),  # contexts (with repeats)
+        ),
+        min_size=1,
+        max_size=4,
+    ),
+    seed=st.integers(0, 2**16),
+)
+def test_forward_groups_is_eq4_for_any_grouping(which, spec, seed):
+    """Values and parameter gradients equal the per-context composition, for any mix of groups.
+
+    Groups repeat contexts, share prefixes (Get vs Get/Nav(t)), mix row counts, and use shared or
+    stacked features; a repeated feature matrix across groups is allowed too.
+    """
+    h = taxi_hierarchy() if which == "taxi" else _jct_like_hierarchy()
+    m = ModularReward(h, 3, width=4, hidden=(5,), seed=seed % 97, device="cpu", dtype=torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    shared_x = torch.randn(4, 3, generator=g, dtype=torch.float64)
+    groups, refs = [], []
+    for rows, stacked, picks in spec:
+        ctxs = [h.contexts[i % len(h.contexts)] for i in picks]
+        if stacked:
+            x = torch.randn(len(ctxs), rows, 3, generator=g, dtype=torch.float64)
+            refs.append([(x[b], c) for b, c in enumerate(ctxs)])
+        else:
+            x = shared_x if rows == 4 else torch.randn(rows, 3, generator=g, dtype=torch.float64)
+            refs.append([(x, c) for c in ctxs])
+        groups.append((x, ctxs))
+    got = m.forward_groups(groups)
+    want = [torch.stack([_manual_reward(m, x, c) for x, c in ref]) for ref in refs]
+    weights = [torch.randn(w.shape, generator=g, dtype=torch.float64) for w in want]
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    params = list(m.parameters())
+    loss_got = sum((a * w).sum() for a, w in zip(got, weights, strict=True))
+    loss_want = sum((b * w).sum() for b, w in zip(want, weights, strict=True))
+    g_got = torch.autograd.grad(loss_got, params, allow_unused=True)
+    g_want = torch.autograd.grad(loss_want, params, allow_unused=True)
+    for a, b in zip(g_got, g_want, strict=True):
+        if a is None or b is None:
+            assert a is None and b is None
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_forward_groups_default_loops_over_forward():
+    """A RewardModel without its own forward_groups gets one forward call per group."""
+
+    class Linear(RewardModel):
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.arange(3, dtype=torch.float64))
+            self.calls = 0
+
+        def forward(self, features, contexts):
+            self.calls += 1
+            x = features if features.dim() == 3 else features.expand(len(contexts), -1, -1)
+            return x @ self.w
+
+    lin = Linear()
+    h = taxi_hierarchy()
+    x1, x2 = torch.ones(2, 3, dtype=torch.float64), torch.ones(3, 2, 3, dtype=torch.float64)
+    out = lin.forward_groups([(x1, [h.contexts[0]]), (x2, list(h.contexts[:3]))])
+    assert lin.calls == 2 and out[0].shape == (1, 2) and out[1].shape == (3, 2)
+    torch.testing.assert_close(out[1], torch.full((3, 2), 3.0, dtype=torch.float64))

@@ -48,6 +48,7 @@ certified in general.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import warnings
 import weakref
@@ -318,6 +319,9 @@ def threads(n_threads: int | None) -> Iterator[None]:
     if not 1 <= n_threads <= limit:
         raise ModelError(f"n_threads must lie in [1, {limit}] on this machine; got {n_threads}")
     old = numba.get_num_threads()
+    if old == n_threads:  # set_num_threads takes numba's launch lock: ~10 us, a small leaf's solve
+        yield
+        return
     numba.set_num_threads(int(n_threads))
     try:
         yield
@@ -474,6 +478,18 @@ def cheap_lu(prep: Prepared) -> bool:
     return ok
 
 
+@functools.cache
+def _lapack() -> Any:
+    """Return scipy's LAPACK wrappers, imported on first use.
+
+    Lazy for import time; a function-level import costs some microseconds per call, as much as a
+    small leaf's solve.
+    """
+    from scipy.linalg import lapack
+
+    return lapack
+
+
 @dataclass(frozen=True, eq=False)
 class PolicyFactor:
     """An LU factorization of ``I - P_pi`` for one policy of one model (:func:`policy_factor`).
@@ -492,8 +508,7 @@ class PolicyFactor:
     def solve(self, rhs: np.ndarray, *, transpose: bool = False) -> np.ndarray:
         b = np.ascontiguousarray(rhs, dtype=np.float64)
         if self.perm is None:
-            from scipy.linalg import lapack  # lazy (import time)
-
+            lapack = _lapack()
             # LAPACK's getrs directly: scipy.linalg.lu_solve's argument handling costs 5 to 7 us a
             # call, as much as the solve itself on a leaf of 25 states (the same numbers result)
             x, _ = lapack.dgetrs(self.lu[0], self.lu[1], b, trans=1 if transpose else 0)
@@ -517,12 +532,11 @@ def policy_factor(prep: Prepared, probs: np.ndarray, *, what: str) -> PolicyFact
     :class:`ModelError` naming ``what`` when the system is singular.
     """
     if use_dense(prep):
-        from scipy.linalg import lapack  # lazy (import time)
-
         M = -dense_policy_matrix(prep, probs)
-        M[np.diag_indices(prep.n_states)] += 1.0
-        lu, piv, info = lapack.dgetrf(M)  # as scipy.linalg.lu_factor, without its per-call overhead
-        if info != 0 or not (np.isfinite(lu).all() and np.all(np.diag(lu) != 0)):
+        M.flat[:: prep.n_states + 1] += 1.0
+        # as scipy.linalg.lu_factor, without its per-call overhead; info > 0: an exactly zero pivot
+        lu, piv, info = _lapack().dgetrf(M)
+        if info != 0 or not np.isfinite(lu).all():
             raise ModelError(f"{what} is singular")
         return PolicyFactor(prep=prep, probs=probs.copy(), lu=(lu, piv), perm=None, what=what)
     import scipy.sparse.linalg as spla  # lazy: the small-model path never needs it
