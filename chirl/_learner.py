@@ -38,7 +38,7 @@ from chirl._errors import DemonstrationError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._maxent import DemoStatistics, MaxEntStep, maxent_step
 from chirl._problems import LeafProblem, problems_by_context
-from chirl._reward import ModularReward, RewardModel
+from chirl._reward import DISTINCT_PAYS, ModularReward, RewardModel
 from hmdp.solvers import SolverCache
 
 __all__ = ["CHIRL", "EpochRecord", "TrainingResult"]
@@ -240,6 +240,8 @@ class CHIRL:
             torch_threads = 1 if small else None
         self.torch_threads = torch_threads
         self._features: dict[tuple[int, ...], torch.Tensor] = {}
+        # per shared feature matrix: its distinct rows and each state's row (_distinct_rows)
+        self._distinct: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
         self.history: list[EpochRecord] = []
         self.epoch = 0
         self.last_steps: dict[Context, MaxEntStep] = {}
@@ -289,13 +291,42 @@ class CHIRL:
                 out[c] = r[b]
         return out
 
+    def _distinct_rows(self, group: Sequence[Context]) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Distinct rows ``(u, d)`` of a group's shared feature matrix and each state's row ``(n,)``.
+
+        None unless the group shares one matrix (n, d) and its rows repeat enough to pay.
+        States of a leaf often share features (JctNav's partial observations: 93 distinct rows
+        of 1,024), and a reward is a function of the feature row, so the model runs on the
+        distinct rows and each state takes its row's value (the gradient sums over the states
+        sharing a row). Computed once per feature matrix (the leaves' features are fixed).
+        """
+        arrays = [self.problems[c].features for c in group]
+        if any(a is not arrays[0] for a in arrays) or not getattr(self.model, "rowwise", True):
+            return None
+        key = id(arrays[0])
+        place = (self.model_device, self.model_dtype)
+        hit = self._distinct.get(key)
+        if key not in self._distinct or (hit is not None and (hit[0].device, hit[0].dtype) != place):
+            rows, inverse = np.unique(arrays[0], axis=0, return_inverse=True)
+            hit = None
+            if rows.shape[0] <= DISTINCT_PAYS * arrays[0].shape[0]:
+                hit = (
+                    torch.as_tensor(rows, dtype=self.model_dtype, device=self.model_device),
+                    torch.as_tensor(inverse.reshape(-1), dtype=torch.long, device=self.model_device),
+                )
+            self._distinct[key] = hit
+        return hit
+
     def _forward(self, groups: list[list[Context]]) -> list[torch.Tensor]:
         """Rewards ``(B, S)`` of each group, in one call where the model shares work across groups."""
-        batch = [(self._feature_tensor(g), g) for g in groups]
+        batch, expand = [], []
+        for g in groups:
+            distinct = self._distinct_rows(g)
+            batch.append((self._feature_tensor(g) if distinct is None else distinct[0], g))
+            expand.append(None if distinct is None else distinct[1])
         many = getattr(self.model, "forward_groups", None)
-        if callable(many):
-            return list(many(batch))
-        return [self.model(f, g) for f, g in batch]
+        out = list(many(batch)) if callable(many) else [self.model(f, g) for f, g in batch]
+        return [r if e is None else r.index_select(1, e) for r, e in zip(out, expand, strict=True)]
 
     def rewards(self, contexts: Sequence[Context | str] | None = None) -> dict[Context, np.ndarray]:
         """Learned leaf rewards (numpy float64), shape (S_kappa,) each."""

@@ -111,7 +111,9 @@ class ModuleFactory(Protocol):
 
     The returned ``nn.Module`` is called as ``module(x, value)`` with ``x`` of shape
     ``(B, n, in_features)`` and ``value`` a long tensor ``(B,)`` of value indices, and returns
-    ``(B, n, out_features)``. Parameters whose first dimension is ``n_values`` are per-value
+    ``(B, n, out_features)``, each row from its own input row alone (as an MLP does: the
+    learner concatenates rows of different leaves into one call, and runs the root module on
+    distinct feature rows only). Parameters whose first dimension is ``n_values`` are per-value
     parameter sets (regularised per value); a module may instead define
     ``penalty(counts, l1, l2) -> Tensor`` with ``counts`` ``(n_values,)`` the number of contexts
     using each value.
@@ -123,6 +125,10 @@ class ModuleFactory(Protocol):
         """Build the module for node ``name`` (``"root"``, a variable name, or ``"leaf:V"``)."""
         ...
 
+
+#: the encoder runs on distinct feature rows when at most this fraction of rows is distinct
+#: (below, the gather and its scatter-add backward cost more than the rows saved)
+DISTINCT_PAYS = 0.8
 
 _ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "relu": torch.relu,
@@ -214,7 +220,13 @@ class RewardModel(nn.Module):
     (:class:`chirl.CHIRL`) and every baseline use only these two, plus :attr:`device` and
     :attr:`dtype`. A monolithic network on features + context one-hot, a linear model or
     :class:`ModularReward` all fit.
+
+    A reward is a function of each state's feature row: the learner evaluates a leaf's
+    distinct rows once and gives every state its row's value. A model whose output for a row
+    depends on the other rows sets the class attribute ``rowwise = False``.
     """
+
+    rowwise: bool = True
 
     def forward(self, features: torch.Tensor, contexts: Sequence[Context]) -> torch.Tensor:
         """Rewards of ``B`` contexts on a shared feature matrix: ``(n, d)`` or ``(B, n, d)`` -> ``(B, n)``."""
@@ -322,6 +334,7 @@ class ModularReward(RewardModel):
                     )
         self.blocks = nn.ModuleDict(mods)
         self._plans: dict[Any, _Plan] = {}
+        self._unique: dict[Any, Any] = {}  # distinct root-input rows per feature tensors (_unique_rows)
         self._counts: dict[Any, dict[str, torch.Tensor]] = {}
         self._weights: dict[Any, torch.Tensor] = {}
         _place(self, device, dtype)
@@ -356,7 +369,9 @@ class ModularReward(RewardModel):
         per depth on everything that goes through it: inputs that share a feature matrix and a
         path prefix (module and value) are computed once (the ``Get`` module on the features of
         all four ``Get/Nav(t)`` contexts), rows of one parameter set are concatenated into one
-        product, and per-value sets of equal row counts are batched into one ``bmm``. The same
+        product, per-value sets of equal row counts are batched into one ``bmm``, and the root
+        module (the feature encoder) runs on the distinct feature rows of all groups once
+        (:meth:`_unique_rows`: leaves of one task share states, so rows repeat). The same
         composition as eq. 4, in a few dozen operations instead of some ten per context and
         module (a small model's epoch is bound by operation count, not arithmetic).
         """
@@ -386,8 +401,12 @@ class ModularReward(RewardModel):
             module = self.blocks[step.module]
             if step.values is None:  # one parameter set: rows concatenated into one product
                 parts = [outs[p] for p in step.parents]
-                xin = (parts[0] if len(parts) == 1 else torch.cat(parts, 0)).unsqueeze(0)
-                y = module(xin, step.value0).squeeze(0)
+                rows = self._unique_rows(resolved, step, parts) if step.module == "root" else None
+                if rows is None:
+                    xin = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+                    y = module(xin.unsqueeze(0), step.value0).squeeze(0)
+                else:  # the encoder once per distinct feature row, then each row's copy
+                    y = module(rows[0].unsqueeze(0), step.value0).squeeze(0).index_select(0, rows[1])
                 outs.extend(y.split(step.rows, 0) if len(parts) > 1 else [y])
             else:  # per-value sets, equal row counts: one batched product
                 xin = torch.stack([outs[p] for p in step.parents], 0)
@@ -396,6 +415,36 @@ class ModularReward(RewardModel):
         for finals in plan.finals:
             results.append(torch.stack([outs[i].squeeze(-1) for i in finals], 0))
         return results
+
+    def _unique_rows(
+        self,
+        resolved: list[tuple[torch.Tensor, torch.Tensor, tuple[Context, ...]]],
+        step: _Step,
+        parts: list[torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Distinct rows of the root's input (``parts`` stacked by rows) and each row's index among them.
+
+        Leaves of one task see the same states through different projections, so their feature
+        rows repeat (Taxi 20x20: 3,604 distinct of 6,420); the encoder, the largest module, then
+        runs on the distinct rows only. None when an input needs its gradient or too few rows repeat
+        to pay for the gather. Kept per feature tensors (by identity and in-place version), so
+        the learner's fixed features are sorted once.
+        """
+        if any(p.requires_grad for p in parts):
+            return None
+        feats = tuple(f for f, _, _ in resolved)
+        key = (tuple(id(f) for f in feats), step.parents)
+        versions = tuple(f._version for f in feats)
+        hit = self._unique.get(key)
+        if hit is not None and hit[1] == versions and all(a is b for a, b in zip(hit[0], feats, strict=True)):
+            return hit[2]
+        x = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+        uniq, inverse = torch.unique(x, dim=0, return_inverse=True)
+        rows = (uniq, inverse) if uniq.shape[0] <= DISTINCT_PAYS * x.shape[0] else None
+        if len(self._unique) >= 16:
+            self._unique.clear()
+        self._unique[key] = (feats, versions, rows)  # holds feats: their ids stay theirs
+        return rows
 
     def _plan(
         self, resolved: list[tuple[torch.Tensor, torch.Tensor, tuple[Context, ...]]], device: torch.device

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -115,6 +116,46 @@ def test_custom_reward_model_on_the_same_path(goalnav):
     learner.step()
     np.testing.assert_allclose(learner.model.w.grad.numpy(), g, rtol=1e-6, atol=1e-6)
     assert torch.equal(learner.model.w.detach(), w0)
+
+
+def test_repeated_feature_rows_are_evaluated_once(goalnav):
+    """A leaf whose states share feature rows: the model sees each distinct row once, and the
+    rewards and the gradient the learner applies are those of the full feature matrix."""
+    h, probs, demos = goalnav
+    coarse = np.repeat(np.eye(5), 5, axis=0)  # (25, 5): each cell's grid row, 5 distinct rows
+    probs = [dataclasses.replace(p, features=coarse) for p in probs]
+    seen: list[int] = []
+
+    class Spy(LinearContextReward):
+        def forward(self, features, contexts):
+            seen.append(features.shape[-2])
+            return super().forward(features, contexts)
+
+    learner = CHIRL(probs, demos, Spy(h, 5), l1=0.0, l2=0.0, lr=0.1, eval_every=0)
+    learner.fit(3, progress=False)
+    assert set(seen) == {5}
+    ctxs = list(learner.trained_contexts)
+    with torch.no_grad():
+        full = LinearContextReward.forward(learner.model, torch.as_tensor(coarse), ctxs)
+    rs = learner.rewards(ctxs)
+    for b, c in enumerate(ctxs):
+        np.testing.assert_allclose(rs[c], full[b].numpy(), rtol=0, atol=1e-12)
+    from chirl import maxent_step
+
+    g = np.zeros(5 + h.n_contexts)
+    for c in ctxs:
+        step = maxent_step(learner.problems[c].model, rs[c], learner.stats[c], tol=1e-10)
+        g[:5] += coarse.T @ step.gradient
+        g[5 + h.index(c)] += step.gradient.sum()
+    for grp in learner.optimizer.param_groups:
+        grp["lr"] = 0.0
+    learner.step()
+    np.testing.assert_allclose(learner.model.w.grad.numpy(), g, rtol=1e-6, atol=1e-6)
+    # a model that is not row-wise gets every state's row
+    seen.clear()
+    Spy.rowwise = False
+    CHIRL(probs, demos, Spy(h, 5), l1=0.0, l2=0.0, eval_every=0).fit(1, progress=False)
+    assert set(seen) == {25}
 
 
 def test_learner_rejects_bad_configuration(goalnav):

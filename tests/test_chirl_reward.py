@@ -255,28 +255,41 @@ def _manual_reward(m, x, ctx):
         max_size=4,
     ),
     seed=st.integers(0, 2**16),
+    pool=st.sampled_from([0, 2, 5]),
 )
-def test_forward_groups_is_eq4_for_any_grouping(which, spec, seed):
+def test_forward_groups_is_eq4_for_any_grouping(which, spec, seed, pool):
     """Values and parameter gradients equal the per-context composition, for any mix of groups.
 
     Groups repeat contexts, share prefixes (Get vs Get/Nav(t)), mix row counts, and use shared or
-    stacked features; a repeated feature matrix across groups is allowed too.
+    stacked features; a repeated feature matrix across groups is allowed too. With ``pool`` > 0
+    every feature row is one of ``pool`` rows, so rows repeat within and across matrices (the
+    encoder then runs on the distinct rows only).
     """
     h = taxi_hierarchy() if which == "taxi" else _jct_like_hierarchy()
     m = ModularReward(h, 3, width=4, hidden=(5,), seed=seed % 97, device="cpu", dtype=torch.float64)
     g = torch.Generator().manual_seed(seed)
-    shared_x = torch.randn(4, 3, generator=g, dtype=torch.float64)
+    rows_of = torch.randn(max(pool, 1), 3, generator=g, dtype=torch.float64)
+
+    def feats(*shape):
+        if pool == 0:
+            return torch.randn(*shape, 3, generator=g, dtype=torch.float64)
+        return rows_of[torch.randint(pool, shape, generator=g)]
+
+    shared_x = feats(4)
     groups, refs = [], []
     for rows, stacked, picks in spec:
         ctxs = [h.contexts[i % len(h.contexts)] for i in picks]
         if stacked:
-            x = torch.randn(len(ctxs), rows, 3, generator=g, dtype=torch.float64)
+            x = feats(len(ctxs), rows)
             refs.append([(x[b], c) for b, c in enumerate(ctxs)])
         else:
-            x = shared_x if rows == 4 else torch.randn(rows, 3, generator=g, dtype=torch.float64)
+            x = shared_x if rows == 4 else feats(rows)
             refs.append([(x, c) for c in ctxs])
         groups.append((x, ctxs))
     got = m.forward_groups(groups)
+    again = m.forward_groups(groups)  # the distinct rows come from the model's cache now
+    for a, b in zip(got, again, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
     want = [torch.stack([_manual_reward(m, x, c) for x, c in ref]) for ref in refs]
     weights = [torch.randn(w.shape, generator=g, dtype=torch.float64) for w in want]
     for a, b in zip(got, want, strict=True):
@@ -292,6 +305,21 @@ def test_forward_groups_is_eq4_for_any_grouping(which, spec, seed):
             assert a is None and b is None
         else:
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_forward_groups_sees_features_changed_in_place():
+    """The cache of distinct feature rows follows an in-place change of the features."""
+    h = taxi_hierarchy()
+    m = ModularReward(h, 3, width=4, seed=1, device="cpu", dtype=torch.float64)
+    x = torch.tensor([[0.0, 1.0, 2.0]] * 5 + [[1.0, 0.0, 0.0]], dtype=torch.float64)
+    ctxs = list(h.contexts[:3])
+    first = m.forward_groups([(x, ctxs)])[0]
+    torch.testing.assert_close(first, torch.stack([_manual_reward(m, x, c) for c in ctxs]))
+    assert len(m._unique) == 1 and next(iter(m._unique.values()))[2] is not None  # the rows repeat
+    x[2] = torch.tensor([3.0, -1.0, 0.5], dtype=torch.float64)  # in place: a new distinct row
+    second = m.forward_groups([(x, ctxs)])[0]
+    torch.testing.assert_close(second, torch.stack([_manual_reward(m, x, c) for c in ctxs]))
+    assert not torch.allclose(first[:, 2], second[:, 2])
 
 
 def test_forward_groups_default_loops_over_forward():
