@@ -1,0 +1,76 @@
+"""benchmarks/epoch_profile.py: windows, the factorization counter, the table and its output.
+
+Timings are not tested. The counter is checked against an independent count (a direct call of
+``policy_factor`` and ``SolverCache`` state), the table against means computed here.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+import hmdp.solvers._common as common
+from hmdp.domains import goalnav
+from hmdp.solvers import occupancy, soft_value_iteration
+from hmdp.solvers._common import prepare
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import epoch_profile as ep  # noqa: E402
+
+
+@given(st.lists(st.integers(-5, 60), max_size=8), st.integers(1, 50))
+def test_windows_cover_every_epoch_once(bounds, epochs):
+    wins = ep.windows_of(bounds, epochs)
+    covered = [e for a, b in wins for e in range(a, b)]
+    assert covered == list(range(epochs))
+    assert all(a < b for a, b in wins)
+
+
+def test_factor_counter_counts_every_factorization_and_restores():
+    mdp = goalnav.make_mdp()
+    orig = common.policy_factor
+    with ep.FactorCounter() as counter:
+        res = soft_value_iteration(mdp, method="policy-iteration", tol=1e-10)
+        n_soft = counter.count
+        occupancy(mdp, res.policy, np.ones(mdp.n_states), method="exact")
+        n_occ = counter.count - n_soft
+        common.policy_factor(prepare(mdp), res.policy, what="test")
+    assert common.policy_factor is orig
+    # plain soft policy iteration factors once per solve (each iteration but the last, which stops)
+    assert n_soft == res.iterations - 1
+    assert n_occ == 1
+    assert counter.count == n_soft + n_occ + 1
+
+
+def test_table_means_and_ratios():
+    data = {
+        "chirl": {"seconds": [4.0, 1.0, 1.0, 2.0], "factorizations": [3.0, 1.0, 1.0, 0.0]},
+        "deepirl": {"seconds": [8.0, 5.0, 3.0, 6.0], "factorizations": [6.0, 2.0, 2.0, 1.0]},
+    }
+    text = ep.table(data, [0, 1, 3], "chirl")
+    lines = text.splitlines()
+    assert lines[2].split(" | ")[1:] == ["4.0000", "3.0", "8.0000", "6.0", "2.0x |"]
+    assert lines[3].startswith("| 1 to 2 | 1.0000 | 1.0 | 4.0000 | 2.0 | 4.0x")
+    assert lines[4].startswith("| 3 | 2.0000 | 0.0 | 6.0000 | 1.0 | 3.0x")
+    whole = statistics.fmean(data["deepirl"]["seconds"]) / statistics.fmean(data["chirl"]["seconds"])
+    assert lines[5].endswith(f"{whole:.1f}x |")
+
+
+def test_main_writes_the_record(tmp_path, capsys):
+    out = tmp_path / "p.json"
+    ep.main(["--size", "5", "--epochs", "3", "--windows", "0,1", "--out", str(out)])
+    rec = json.loads(out.read_text())
+    printed = capsys.readouterr().out
+    assert rec["table"] in printed
+    for m in ("chirl", "deepirl"):
+        assert len(rec["epochs"][m]["seconds"]) == 3
+        # epoch 0 has no warm start: every context's first solve and occupancy factor afresh
+        assert rec["epochs"][m]["factorizations"][0] >= 1
