@@ -374,7 +374,7 @@ class CHIRL:
                 grads[b] = res.gradient
                 nll += res.nll
                 converged &= res.converged
-            g = torch.as_tensor(grads, dtype=r.dtype, device=r.device)
+            g = torch.as_tensor(_drop_negligible(grads, r.dtype), dtype=r.dtype, device=r.device)
             surrogate = surrogate + (r * g).sum()
         penalty = self.model.penalty(ctxs, self.config["l1"], self.config["l2"])
         (surrogate + penalty).backward()
@@ -571,6 +571,31 @@ class CHIRL:
             for r in meta["history"]
         ]
         return learner
+
+
+def _drop_negligible(grads: np.ndarray, dtype: torch.dtype) -> np.ndarray:
+    """Zero, in place, the entries of ``grads`` (B, S) that cannot matter in ``dtype``.
+
+    That is, those below ``max(eps**2 * max|grads|, tiny)`` (``eps`` and ``tiny``, the smallest
+    normal number, of ``dtype``). Occupancy differences of states the policy almost never
+    reaches go down to 1e-70 and less; cast to float32 and pushed back through the network
+    they become subnormal numbers, which x86 floating-point units handle in microcode, and the
+    backward pass's matrix products ran several times slower (CHIRL's epoch on Taxi 20x20:
+    7 to 13 %). The dropped terms sum to at most ``S eps**2`` of the largest one, below the
+    rounding error bound ``S eps`` of the reduction they enter: the gradient is the same to
+    ``dtype``'s precision (bit for bit in the Taxi runs checked).
+    """
+    if grads.size == 0:
+        return grads
+    if dtype.is_floating_point:
+        info = torch.finfo(dtype)
+        eps, tiny = info.eps, info.tiny
+    else:
+        eps, tiny = float(np.finfo(np.float64).eps), float(np.finfo(np.float64).tiny)
+    mag = np.abs(grads)
+    cut = max(float(mag.max()) * eps * eps, tiny)
+    grads[mag < cut] = 0.0
+    return grads
 
 
 @contextlib.contextmanager

@@ -8,6 +8,8 @@ import time
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from chirl import CHIRL, Context, RewardModel
 from chirl.metrics import leaf_evd
@@ -193,3 +195,71 @@ def test_warm_start_passes_previous_values(goalnav, monkeypatch, tmp_path):
     resumed.fit(3, progress=False)
     for c, v in zip(resumed.trained_contexts, seen[:n], strict=True):
         np.testing.assert_allclose(v, last[c])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    exps=st.lists(st.floats(-90.0, 2.0), min_size=1, max_size=40),
+    signs=st.lists(st.booleans(), min_size=40, max_size=40),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+)
+def test_negligible_gradient_entries_are_dropped_only_below_rounding(exps, signs, dtype):
+    """Entries below max(eps^2 max|g|, tiny) are zeroed, the rest kept bit for bit; cast to the
+    model's dtype, nothing subnormal is left (x86 handles subnormals in microcode)."""
+    from chirl._learner import _drop_negligible
+
+    g = np.array([(-1.0 if s else 1.0) * 10.0**e for e, s in zip(exps, signs)]).reshape(1, -1)
+    orig = g.copy()
+    out = _drop_negligible(g, dtype)
+    assert out is g
+    eps = torch.finfo(dtype).eps
+    cut = max(np.abs(orig).max() * eps * eps, torch.finfo(dtype).tiny)
+    keep = np.abs(orig) >= cut
+    np.testing.assert_array_equal(out[keep], orig[keep])
+    assert not out[~keep].any()
+    assert np.abs(orig[~keep]).sum() <= orig.size * cut
+    if np.abs(orig).max() > 1e-20:
+        assert np.abs(orig[~keep]).max(initial=0.0) < eps * eps * np.abs(orig).max()
+    cast = torch.as_tensor(out, dtype=dtype).abs()
+    assert not ((cast > 0) & (cast < torch.finfo(dtype).tiny)).any()
+
+
+def test_dropping_negligible_entries_keeps_the_float32_gradient(goalnav, monkeypatch):
+    """The learner's float32 parameter gradient with occupancy differences spanning 1e-70 to 1
+    agrees with the float64 one of the undropped differences to float32 rounding."""
+    import chirl._learner as learner_module
+    from chirl import maxent_step as real_step
+
+    h, probs, demos = goalnav
+    rng = np.random.default_rng(3)
+
+    def tiny_tails(*args, **kwargs):
+        res = real_step(*args, **kwargs)
+        g = res.gradient.copy()
+        g[::2] = rng.choice([-1.0, 1.0], g[::2].size) * 10.0 ** rng.uniform(-70, -30, g[::2].size)
+        return dataclasses.replace(res, gradient=g)
+
+    monkeypatch.setattr(learner_module, "maxent_step", tiny_tails)
+    learner = CHIRL(probs, demos, l1=0.0, l2=0.0, eval_every=0, seed=0)
+    assert learner.model_dtype == torch.float32
+    applied: dict[str, np.ndarray] = {}
+    for grp in learner.optimizer.param_groups:
+        grp["lr"] = 0.0
+    learner.step()
+    for name, p in learner.model.named_parameters():
+        applied[name] = p.grad.detach().numpy().astype(np.float64)
+    # the reference: the same network in float64, the same (undropped) differences
+    ref = learner.model.to(torch.float64)
+    ref.zero_grad()
+    ctxs = learner._epoch_contexts()
+    total = torch.zeros((), dtype=torch.float64)
+    for c, res in learner.last_steps.items():
+        if c not in ctxs:
+            continue
+        r = ref(torch.as_tensor(learner.problems[c].features, dtype=torch.float64), [c])[0]
+        total = total + (r * torch.as_tensor(res.gradient)).sum()
+    total.backward()
+    for name, p in ref.named_parameters():
+        want = p.grad.numpy()
+        scale = np.abs(want).max() + 1e-30
+        np.testing.assert_allclose(applied[name], want, rtol=0, atol=1e-5 * scale, err_msg=name)
