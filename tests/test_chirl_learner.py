@@ -208,7 +208,9 @@ def test_negligible_gradient_entries_are_dropped_only_below_rounding(exps, signs
     model's dtype, nothing subnormal is left (x86 handles subnormals in microcode)."""
     from chirl._learner import _drop_negligible
 
-    g = np.array([(-1.0 if s else 1.0) * 10.0**e for e, s in zip(exps, signs)]).reshape(1, -1)
+    # signs has 40 entries, exps at most 40: zip pairs each exponent with a sign
+    g = np.array([(-1.0 if s else 1.0) * 10.0**e for e, s in zip(exps, signs, strict=False)])
+    g = g.reshape(1, -1)
     orig = g.copy()
     out = _drop_negligible(g, dtype)
     assert out is g
@@ -230,7 +232,7 @@ def test_dropping_negligible_entries_keeps_the_float32_gradient(goalnav, monkeyp
     import chirl._learner as learner_module
     from chirl import maxent_step as real_step
 
-    h, probs, demos = goalnav
+    _, probs, demos = goalnav
     rng = np.random.default_rng(3)
 
     def tiny_tails(*args, **kwargs):
