@@ -581,19 +581,15 @@ def _drop_negligible(grads: np.ndarray, dtype: torch.dtype) -> np.ndarray:
     reaches go down to 1e-70 and less; cast to float32 and pushed back through the network
     they become subnormal numbers, which x86 floating-point units handle in microcode, and the
     backward pass's matrix products ran several times slower (CHIRL's epoch on Taxi 20x20:
-    7 to 13 %). The dropped terms sum to at most ``S eps**2`` of the largest one, below the
+    7 to 9 %). The dropped terms sum to at most ``S eps**2`` of the largest one, below the
     rounding error bound ``S eps`` of the reduction they enter: the gradient is the same to
     ``dtype``'s precision (bit for bit in the Taxi runs checked).
     """
     if grads.size == 0:
         return grads
-    if dtype.is_floating_point:
-        info = torch.finfo(dtype)
-        eps, tiny = info.eps, info.tiny
-    else:
-        eps, tiny = float(np.finfo(np.float64).eps), float(np.finfo(np.float64).tiny)
+    info = torch.finfo(dtype)  # a reward model's output is floating point
     mag = np.abs(grads)
-    cut = max(float(mag.max()) * eps * eps, tiny)
+    cut = max(float(mag.max()) * info.eps * info.eps, info.tiny)
     grads[mag < cut] = 0.0
     return grads
 
