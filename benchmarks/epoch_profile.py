@@ -4,8 +4,11 @@ The Figure 5b sweeps (docs/results.md) report each run's mean seconds per epoch.
 10 epochs and over a whole 500-epoch run the ratio between learners differs, because their epochs
 change differently as the reward settles. This script shows why: it trains the learners side by
 side on one Taxi grid, epochs interleaved (one epoch of each in turn, so machine load hits all
-alike), and prints per window of epochs the mean seconds per epoch, the fresh factorizations of
-``I - P_pi`` per epoch (all contexts together) and the ratio of each learner's time to CHIRL's.
+alike), and prints per window of epochs the mean seconds per epoch, the seconds of those spent in
+the leaf solves (``maxent_step``: soft value iteration and occupancy, all contexts together), the
+fresh factorizations of ``I - P_pi`` per epoch, the ratio of each learner's epoch to CHIRL's and
+the ratio of its solves to CHIRL's solves. The rest of an epoch is the reward network's forward
+and backward pass, the optimizer step and bookkeeping.
 
 Before timing, each method trains one untimed epoch on one trajectory (as ``chirl bench`` does),
 so that numba's kernel loading is not in epoch 0; epoch 0 still has no warm start.
@@ -30,10 +33,11 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 from tqdm.auto import tqdm
 
+import chirl._learner as _learner_mod
 import hmdp.solvers._cache as _cache_mod
 import hmdp.solvers._common as _common_mod
 import hmdp.solvers._soft as _soft_mod
@@ -43,27 +47,71 @@ from chirl.domains import TaxiTask
 _FACTOR_USERS = (_common_mod, _soft_mod, _cache_mod)  # modules that call policy_factor by name
 
 
-class FactorCounter:
-    """Counts calls of ``hmdp.solvers._common.policy_factor`` while active (measurement only)."""
+class _Patched:
+    """Replaces ``name`` in ``modules`` by ``self.wrap(original)`` while active, then restores it."""
+
+    modules: tuple[Any, ...]
+    name: str
 
     def __init__(self) -> None:
-        self.count = 0
-        self._orig: Callable[..., Any] = _common_mod.policy_factor
+        self._orig: Callable[..., Any] = getattr(self.modules[0], self.name)
 
-    def __enter__(self) -> FactorCounter:
-        orig = self._orig
+    def wrap(self, orig: Callable[..., Any]) -> Callable[..., Any]:
+        """Return the stand-in for ``orig`` while active; subclasses record their measure in it."""
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        wrapped = self.wrap(self._orig)
+        for mod in self.modules:
+            setattr(mod, self.name, wrapped)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for mod in self.modules:
+            setattr(mod, self.name, self._orig)
+
+
+class FactorCounter(_Patched):
+    """Counts calls of ``hmdp.solvers._common.policy_factor`` while active (measurement only)."""
+
+    modules = _FACTOR_USERS
+    name = "policy_factor"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def wrap(self, orig: Callable[..., Any]) -> Callable[..., Any]:
+        """``orig``, counting each call."""
 
         def counted(*args: Any, **kwargs: Any) -> Any:
             self.count += 1
             return orig(*args, **kwargs)
 
-        for mod in _FACTOR_USERS:
-            mod.policy_factor = counted  # type: ignore[attr-defined]
-        return self
+        return counted
 
-    def __exit__(self, *exc: object) -> None:
-        for mod in _FACTOR_USERS:
-            mod.policy_factor = self._orig  # type: ignore[attr-defined]
+
+class SolveTimer(_Patched):
+    """Sums the seconds spent in the learner's ``maxent_step`` calls while active (measurement only)."""
+
+    modules = (_learner_mod,)
+    name = "maxent_step"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seconds = 0.0
+
+    def wrap(self, orig: Callable[..., Any]) -> Callable[..., Any]:
+        """``orig``, adding each call's wall time to ``seconds``."""
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return orig(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - t0
+
+        return timed
 
 
 def windows_of(bounds: list[int], epochs: int) -> list[tuple[int, int]]:
@@ -75,7 +123,7 @@ def windows_of(bounds: list[int], epochs: int) -> list[tuple[int, int]]:
 def profile(
     size: int, methods: list[str], epochs: int, trajectories: int, seed: int
 ) -> dict[str, dict[str, list[float]]]:
-    """Per method: ``seconds`` and ``factorizations`` of each epoch, epochs interleaved."""
+    """Per method: ``seconds``, ``solve_seconds`` and ``factorizations`` of each epoch, interleaved."""
     task = TaxiTask(size=size)
     hp = task.hyperparameters
     trajs = task.expert_trajectories(trajectories, seed)
@@ -87,41 +135,55 @@ def profile(
         # untimed warm-up on one trajectory: numba kernels and the leaf models' cached forms
         make_learner(m, task.problems(kind), task.demonstrations(one, kind), **opts).step()
         learners[m] = make_learner(m, task.problems(kind), task.demonstrations(trajs, kind), **opts)
-    out: dict[str, dict[str, list[float]]] = {m: {"seconds": [], "factorizations": []} for m in methods}
-    with FactorCounter() as counter:
+    keys = ("seconds", "solve_seconds", "factorizations")
+    out: dict[str, dict[str, list[float]]] = {m: {k: [] for k in keys} for m in methods}
+    with FactorCounter() as counter, SolveTimer() as solves:
         for _ in tqdm(range(epochs), desc=f"Taxi {size}x{size} epochs", leave=False):
             for m, learner in learners.items():
-                before = counter.count
+                before, solve_before = counter.count, solves.seconds
                 t0 = time.perf_counter()
                 learner.step()
                 out[m]["seconds"].append(time.perf_counter() - t0)
+                out[m]["solve_seconds"].append(solves.seconds - solve_before)
                 out[m]["factorizations"].append(float(counter.count - before))
     return out
 
 
 def table(data: dict[str, dict[str, list[float]]], bounds: list[int], reference: str) -> str:
-    """Markdown table: per window, each method's mean s/epoch and factorizations/epoch, ratios."""
+    """Markdown table: per window, each method's mean s/epoch, solve s/epoch, factorizations/epoch, ratios.
+
+    ``data[m]`` holds per-epoch lists ``seconds`` and ``factorizations`` and, optionally,
+    ``solve_seconds`` (records written before the solve timer existed lack it; their solve
+    columns are left out).
+    """
     methods = list(data)
     epochs = len(data[methods[0]]["seconds"])
-    head = ["epochs"]
-    for m in methods:
-        head += [f"{m} s/epoch", f"{m} factorizations/epoch"]
+    with_solves = all("solve_seconds" in data[m] for m in methods)
+    cols = ["seconds", "solve_seconds", "factorizations"] if with_solves else ["seconds", "factorizations"]
+    names = {
+        "seconds": "s/epoch",
+        "solve_seconds": "solves s/epoch",
+        "factorizations": "factorizations/epoch",
+    }
+    digits = {"seconds": 4, "solve_seconds": 4, "factorizations": 1}
     others = [m for m in methods if m != reference]
+    head = ["epochs"] + [f"{m} {names[k]}" for m in methods for k in cols]
     head += [f"{m} / {reference}" for m in others]
+    if with_solves:
+        head += [f"{m} solves / {reference} solves" for m in others]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def row(label: str, a: int, b: int) -> str:
+        mean = {(m, k): statistics.fmean(data[m][k][a:b]) for m in methods for k in cols}
+        cells = [label] + [f"{mean[m, k]:.{digits[k]}f}" for m in methods for k in cols]
+        cells += [f"{mean[m, 'seconds'] / mean[reference, 'seconds']:.1f}x" for m in others]
+        if with_solves:
+            cells += [f"{mean[m, 'solve_seconds'] / mean[reference, 'solve_seconds']:.1f}x" for m in others]
+        return "| " + " | ".join(cells) + " |"
+
     for a, b in windows_of(bounds, epochs):
-        cells = [f"{a}" if b == a + 1 else f"{a} to {b - 1}"]
-        mean = {m: statistics.fmean(data[m]["seconds"][a:b]) for m in methods}
-        for m in methods:
-            cells += [f"{mean[m]:.4f}", f"{statistics.fmean(data[m]['factorizations'][a:b]):.1f}"]
-        cells += [f"{mean[m] / mean[reference]:.1f}x" for m in others]
-        lines.append("| " + " | ".join(cells) + " |")
-    whole = {m: statistics.fmean(data[m]["seconds"]) for m in methods}
-    cells = [f"all {epochs}"]
-    for m in methods:
-        cells += [f"{whole[m]:.4f}", f"{statistics.fmean(data[m]['factorizations']):.1f}"]
-    cells += [f"{whole[m] / whole[reference]:.1f}x" for m in others]
-    lines.append("| " + " | ".join(cells) + " |")
+        lines.append(row(f"{a}" if b == a + 1 else f"{a} to {b - 1}", a, b))
+    lines.append(row(f"all {epochs}", 0, epochs))
     return "\n".join(lines)
 
 

@@ -1,7 +1,9 @@
-"""benchmarks/epoch_profile.py: windows, the factorization counter, the table and its output.
+"""benchmarks/epoch_profile.py: windows, the factorization counter, the solve timer, the table.
 
 Timings are not tested. The counter is checked against an independent count (a direct call of
-``policy_factor`` and ``SolverCache`` state), the table against means computed here.
+``policy_factor`` and ``SolverCache`` state), the solve timer against its bounds (no more than the
+epoch, more than zero when the learner solves) and its restoring the learner's ``maxent_step``,
+the table against means computed here.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
+import chirl._learner as learner_mod
 import hmdp.solvers._common as common
 from hmdp.domains import goalnav
 from hmdp.solvers import occupancy, soft_value_iteration
@@ -50,6 +53,31 @@ def test_factor_counter_counts_every_factorization_and_restores():
     assert counter.count == n_soft + n_occ + 1
 
 
+def test_table_with_solve_columns():
+    data = {
+        "chirl": {"seconds": [4.0, 2.0], "solve_seconds": [3.0, 1.0], "factorizations": [3.0, 1.0]},
+        "deepirl": {"seconds": [8.0, 10.0], "solve_seconds": [6.0, 9.0], "factorizations": [6.0, 2.0]},
+    }
+    lines = ep.table(data, [0, 1], "chirl").splitlines()
+    head = ["chirl s/epoch", "chirl solves s/epoch", "chirl factorizations/epoch"]
+    assert lines[0].split(" | ")[1:4] == head
+    assert lines[0].endswith("| deepirl / chirl | deepirl solves / chirl solves |")
+    first = ["4.0000", "3.0000", "3.0", "8.0000", "6.0000", "6.0", "2.0x", "2.0x |"]
+    assert lines[2].split(" | ")[1:] == first
+    rest = ["2.0000", "1.0000", "1.0", "10.0000", "9.0000", "2.0", "5.0x", "9.0x |"]
+    assert lines[3].split(" | ")[1:] == rest
+    # the whole run: 9 / 3 = 3.0x epochs, 7.5 / 2 = 3.8x solves
+    assert lines[4].split(" | ")[-2:] == ["3.0x", "3.8x |"]
+
+
+def test_solve_timer_patches_and_restores():
+    orig = learner_mod.maxent_step
+    with ep.SolveTimer() as timer:
+        assert learner_mod.maxent_step is not orig
+        assert timer.seconds == 0.0
+    assert learner_mod.maxent_step is orig
+
+
 def test_table_means_and_ratios():
     data = {
         "chirl": {"seconds": [4.0, 1.0, 1.0, 2.0], "factorizations": [3.0, 1.0, 1.0, 0.0]},
@@ -72,5 +100,8 @@ def test_main_writes_the_record(tmp_path, capsys):
     assert rec["table"] in printed
     for m in ("chirl", "deepirl"):
         assert len(rec["epochs"][m]["seconds"]) == 3
+        # every epoch solves each context once: some time, never more than the whole epoch
+        for total, solves in zip(rec["epochs"][m]["seconds"], rec["epochs"][m]["solve_seconds"], strict=True):
+            assert 0.0 < solves < total
         # epoch 0 has no warm start: every context's first solve and occupancy factor afresh
         assert rec["epochs"][m]["factorizations"][0] >= 1
