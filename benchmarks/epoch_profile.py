@@ -19,7 +19,8 @@ Usage::
     python benchmarks/epoch_profile.py --size 10 --epochs 200 --out /tmp/profile.json
 
 It writes ``--out`` (JSON: the settings, the machine, each method's per-epoch seconds and
-factorization counts, and the table) and prints the table.
+factorization counts, and the table) and prints the table. An existing ``--out`` is refused
+before anything runs (docs/ quote the stored records); ``--overwrite`` replaces it.
 """
 
 from __future__ import annotations
@@ -196,7 +197,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--methods", default="chirl,deepirl", help="comma-separated; the first is the reference")
     p.add_argument("--windows", default="0,1,10,50,100,200", help="window bounds (epochs)")
     p.add_argument("--out", default="benchmarks/results/epoch_profile.json")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace --out if it exists (docs/ cite the stored records)"
+    )
     a = p.parse_args(argv)
+    out = Path(a.out)
+    # Checked before the run, not after it: a stored record is what docs/results.md quotes, and a
+    # collision found only at the end would waste minutes of timing.
+    if out.exists() and not a.overwrite:
+        p.error(f"--out {out} exists; pass a new path, or --overwrite to replace it")
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
@@ -211,7 +220,6 @@ def main(argv: list[str] | None = None) -> None:
         f"{os.getloadavg()[0]:.2f} at end"
     )
     print(machine + "\n\n" + text)
-    out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {"settings": vars(a), "machine": machine, "table": text, "epochs": data}
     out.write_text(json.dumps(record, indent=1), encoding="utf-8")

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -105,3 +106,24 @@ def test_main_writes_the_record(tmp_path, capsys):
             assert 0.0 < solves < total
         # epoch 0 has no warm start: every context's first solve and occupancy factor afresh
         assert rec["epochs"][m]["factorizations"][0] >= 1
+
+
+def test_main_refuses_to_overwrite_a_stored_record(tmp_path, monkeypatch):
+    out = tmp_path / "p.json"
+    out.write_text("{}", encoding="utf-8")
+
+    def never(*args, **kwargs):
+        raise AssertionError("the run started before the collision was reported")
+
+    monkeypatch.setattr(ep, "profile", never)
+    with pytest.raises(SystemExit) as err:
+        ep.main(["--size", "5", "--epochs", "1", "--out", str(out)])
+    assert err.value.code == 2
+    assert out.read_text(encoding="utf-8") == "{}"
+
+
+def test_main_overwrites_when_asked(tmp_path):
+    out = tmp_path / "p.json"
+    out.write_text("{}", encoding="utf-8")
+    ep.main(["--size", "5", "--epochs", "1", "--windows", "0,1", "--out", str(out), "--overwrite"])
+    assert len(json.loads(out.read_text())["epochs"]["chirl"]["seconds"]) == 1
