@@ -2,7 +2,8 @@
 
 ::
 
-    hmdp solve taxi --size N --terminals k [--slip p] [--fickle] [--gamma g] [--tol t] [--flat] [--json]
+    hmdp solve taxi --size N --terminals k [--slip p] [--fickle] [--rules {gymnasium,dietterich}]
+                    [--gamma g] [--tol t] [--flat] [--json]
     hmdp solve goalnav [--size N] [--slip p] [--gamma g] [--tol t] [--hierarchical] [--json]
     hmdp graph taxi [--size N] [--terminals k] [--dot]
 
@@ -47,12 +48,21 @@ def _taxi_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--terminals", type=int, default=4, help="number of landmarks k (default 4)")
     p.add_argument("--slip", type=float, default=0.0, help="probability of a perpendicular move (default 0)")
     p.add_argument("--fickle", action="store_true", help="Fickle Taxi (Dietterich 2000)")
+    p.add_argument(
+        "--rules",
+        choices=("gymnasium", "dietterich"),
+        default="gymnasium",
+        help="reward rules: gymnasium's Taxi-v4, or Dietterich's (every dropoff but the delivery "
+        "is illegal, -10); default gymnasium",
+    )
 
 
 def _taxi_build(a: argparse.Namespace) -> Any:
     from hmdp.domains import taxi
 
-    return taxi.make(size=a.size, terminals=a.terminals, slip=a.slip, fickle=a.fickle, gamma=a.gamma)
+    return taxi.make(
+        size=a.size, terminals=a.terminals, slip=a.slip, fickle=a.fickle, gamma=a.gamma, rules=a.rules
+    )
 
 
 def _goalnav_args(p: argparse.ArgumentParser) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import subprocess
@@ -226,3 +227,40 @@ def test_python_dash_m_and_console_script():
     )
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["domain"] == "goalnav"
+
+
+@pytest.mark.parametrize("extra", [[], ["--flat"]])
+def test_solve_taxi_rules_dietterich_json(capsys, extra):
+    r = run_json(capsys, "taxi", "--rules", "dietterich", "--slip", "0.2", *extra)
+    assert r["params"]["rules"] == "dietterich" and r["params"]["slip"] == 0.2
+    assert r["solver"] == ("value_iteration" if extra else "solve_hierarchy") and r["converged"] is True
+    mdp = taxi.make(slip=0.2, rules="dietterich").mdp
+    v = dense_values(mdp)
+    assert r["mean_initial_value"] == pytest.approx(float(mdp.initial @ v), abs=1e-7)
+    for s in r["samples"]:
+        assert s["value"] == pytest.approx(v[s["index"]], abs=1e-7)
+    assert run_json(capsys, "taxi", "--samples", "0")["params"]["rules"] == "gymnasium"
+
+
+def test_rules_option_reaches_the_model(capsys):
+    parser = build_parser()
+    usage = argparse.ArgumentParser()
+    DOMAINS["taxi"].add_arguments(usage)
+    assert f"--rules {{{','.join(taxi.RULES)}}}" in usage.format_usage()  # the choices are taxi.RULES
+    for rules in taxi.RULES:
+        a = parser.parse_args(["solve", "taxi", "--size", "6", "--rules", rules])
+        got = DOMAINS["taxi"].build(a)
+        want = taxi.make(size=6, rules=rules)
+        assert got.params == want.params
+        np.testing.assert_array_equal(got.mdp.rewards, want.mdp.rewards)
+        assert (got.mdp.transitions != want.mdp.transitions).nnz == 0
+    assert parser.parse_args(["solve", "taxi"]).rules == "gymnasium"
+    assert not np.array_equal(
+        taxi.make(size=6).mdp.rewards, taxi.make(size=6, rules="dietterich").mdp.rewards
+    )
+    assert main(["solve", "taxi", "--rules", "dietterich", "--samples", "1", "--no-progress"]) == 0
+    assert "rules=dietterich" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        main(["solve", "taxi", "--rules", "maxq"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'maxq'" in capsys.readouterr().err

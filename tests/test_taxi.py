@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import pickle
+import re
 import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hmdp import ModelError, ModelTypeError, TabularMDP
 from hmdp.domains import Domain, taxi
@@ -400,3 +404,213 @@ def test_taxi_50x50_16_terminals_builds_in_seconds():
     elapsed = time.perf_counter() - t0
     assert mdp.n_states == 680_000 and mdp.n_actions == 6
     assert elapsed < 20.0  # ~2 s on an idle core; generous for a loaded 2-core machine
+
+
+# ---- rules="dietterich": Dietterich's (2000) and the CHIRL paper's reward rules ----------------------
+def ref_dense_dietterich(
+    n: int, k: int, slip: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Dietterich-rules Taxi written out by hand: P (A, S, S), R (S, A), terminal (S,), initial (S,).
+
+    Independent of hmdp: the index is computed by its formula, the moves from ``ref_walls``;
+    rows of terminal states are zero (the model ignores them).
+    """
+    wall = ref_walls(n)
+    locs = ref_landmarks(n, k)
+    S, A = n * n * (k + 1) * k, 6
+    P = np.zeros((A, S, S))
+    R = np.zeros((S, A))
+    terminal = np.zeros(S, dtype=bool)
+    initial = np.zeros(S)
+    delta = [(1, 0), (-1, 0), (0, 1), (0, -1)]  # south, north, east, west
+    lateral = [(2, 3), (3, 2), (1, 0), (0, 1)]
+
+    def index(r: int, c: int, p: int, d: int) -> int:
+        return ((r * n + c) * (k + 1) + p) * k + d
+
+    def blocked(r: int, c: int, m: int) -> bool:
+        return [r == n - 1, r == 0, c == n - 1 or wall[r][c], c == 0 or wall[r][c - 1]][m]
+
+    def go(r: int, c: int, m: int) -> tuple[int, int]:
+        return (r, c) if blocked(r, c, m) else (r + delta[m][0], c + delta[m][1])
+
+    for r in range(n):
+        for c in range(n):
+            for p in range(k + 1):  # k: in the taxi
+                for d in range(k):
+                    s = index(r, c, p, d)
+                    if p == d and locs[d] == (r, c):
+                        terminal[s] = True
+                        continue
+                    initial[s] = float(p < k and p != d)
+                    for m in range(4):
+                        if slip == 0 or blocked(r, c, m):
+                            outs = [(1.0, go(r, c, m))]
+                        else:
+                            side = (1 - (1 - slip)) / 2  # gymnasium's (and hmdp's) float expression
+                            outs = [(1 - slip, go(r, c, m))] + [(side, go(r, c, x)) for x in lateral[m]]
+                        for prob, (r2, c2) in outs:
+                            P[m, s, index(r2, c2, p, d)] += prob
+                        R[s, m] = -1.0
+                    if p < k and locs[p] == (r, c):
+                        P[4, s, index(r, c, k, d)], R[s, 4] = 1.0, -1.0
+                    else:
+                        P[4, s, s], R[s, 4] = 1.0, -10.0
+                    if p == k and locs[d] == (r, c):
+                        P[5, s, index(r, c, d, d)], R[s, 5] = 1.0, 20.0
+                    else:
+                        P[5, s, s], R[s, 5] = 1.0, -10.0
+    return P, R, terminal, initial / initial.sum()
+
+
+@pytest.mark.parametrize(("n", "k", "slip"), [(5, 4, 0.2), (6, 4, 0.0), (6, 3, 0.2)])
+def test_dietterich_rules_equal_dense_reference_exactly(n, k, slip):
+    mdp = taxi.make_mdp(size=n, terminals=k, slip=slip, rules="dietterich")
+    P, R, terminal, initial = ref_dense_dietterich(n, k, slip)
+    S = mdp.n_states
+    assert S == P.shape[1] and mdp.actions == taxi.ACTIONS
+    got = mdp.transitions.toarray().reshape(S, 6, S).transpose(1, 0, 2)
+    np.testing.assert_array_equal(got, P)
+    np.testing.assert_array_equal(mdp.rewards, R)
+    np.testing.assert_array_equal(mdp.terminal, terminal)
+    np.testing.assert_array_equal(mdp.initial, initial)
+
+
+@pytest.mark.parametrize("fickle", [False, True])
+def test_rules_differ_only_at_dropoffs_with_the_passenger_aboard_at_a_wrong_landmark(fickle):
+    gym_ = taxi.make_mdp(size=6, terminals=5, slip=0.2, fickle=fickle)
+    die = taxi.make_mdp(size=6, terminals=5, slip=0.2, fickle=fickle, rules="dietterich")
+    assert_same_model(gym_, taxi.make_mdp(size=6, terminals=5, slip=0.2, fickle=fickle, rules="gymnasium"))
+    S = gym_.n_states
+    cols = gym_.space.decode()
+    locs = list(taxi.landmarks(6, 5).values())
+    here = np.array([locs.index((r, c)) if (r, c) in locs else -1 for r, c in cols[:, :2].tolist()])
+    # the passenger aboard, the taxi at a landmark, not the destination
+    wrong = (cols[:, 2] == 5) & (here >= 0) & (here != cols[:, 3])
+    assert wrong.sum() == 5 * 4 * (2 if fickle else 1)  # k landmarks x (k - 1) other destinations
+    same = np.ones((S, 6), dtype=bool)
+    same[wrong, 5] = False
+    rows = np.flatnonzero(same.ravel())  # row s * 6 + a of the (S * A, S) transitions
+    assert (gym_.transitions[rows] != die.transitions[rows]).nnz == 0
+    np.testing.assert_array_equal(gym_.rewards[same], die.rewards[same])
+    np.testing.assert_array_equal(gym_.rewards[wrong, 5], -1.0)
+    np.testing.assert_array_equal(die.rewards[wrong, 5], -10.0)
+    stay = die.transitions[np.flatnonzero(wrong) * 6 + 5].toarray()
+    np.testing.assert_array_equal(stay, np.eye(S)[wrong])  # the passenger stays aboard
+    for name in ("terminal", "initial", "available"):
+        np.testing.assert_array_equal(getattr(gym_, name), getattr(die, name))
+
+
+def test_dietterich_rules_specific_transitions():
+    mdp = taxi.make_mdp(rules="dietterich")
+    gmdp = taxi.make_mdp()
+    sp_ = mdp.space
+    pickup, dropoff = taxi.ACTIONS.index("pickup"), taxi.ACTIONS.index("dropoff")
+
+    def state(values):
+        return sp_.state(sp_.index(values))
+
+    def one(m, values, a):
+        idx, probs = m.successors(sp_.index(values), a)
+        assert probs.tolist() == [1.0]
+        return sp_.state(int(idx[0])), float(m.rewards[sp_.index(values), a])
+
+    # passenger aboard at R, destination G: Dietterich -10 and nothing changes; gymnasium lets it out at R
+    assert one(mdp, (0, 0, "taxi", "G"), dropoff) == (state((0, 0, "taxi", "G")), -10.0)
+    assert one(gmdp, (0, 0, "taxi", "G"), dropoff) == (state((0, 0, "R", "G")), -1.0)
+    # at the destination G: +20 into a terminal state
+    nxt, r = one(mdp, (0, 4, "taxi", "G"), dropoff)
+    assert (nxt, r) == (state((0, 4, "G", "G")), 20.0) and mdp.terminal[sp_.index(nxt)]
+    assert mdp.terminal[sp_.index((0, 4, "G", "G"))] and int(mdp.terminal.sum()) == 4
+    # off a landmark, or with no passenger aboard: -10, nothing changes (both rules)
+    for m in (mdp, gmdp):
+        assert one(m, (2, 2, "taxi", "G"), dropoff) == (state((2, 2, "taxi", "G")), -10.0)
+        assert one(m, (0, 0, "R", "G"), dropoff) == (state((0, 0, "R", "G")), -10.0)
+    # pickup: legal only at the waiting passenger's cell
+    assert one(mdp, (4, 0, "Y", "B"), pickup) == (state((4, 0, "taxi", "B")), -1.0)
+    assert one(mdp, (4, 3, "Y", "B"), pickup) == (state((4, 3, "Y", "B")), -10.0)
+    assert one(mdp, (4, 0, "taxi", "B"), pickup) == (state((4, 0, "taxi", "B")), -10.0)
+
+
+@functools.cache
+def _dietterich(n: int, slip: float) -> TabularMDP:
+    return taxi.make_mdp(size=n, terminals=4, slip=slip, rules="dietterich")
+
+
+@st.composite
+def _taxi_states(draw):
+    """A size, a slip, a state (the taxi at a landmark half the time) and an action."""
+    n = draw(st.sampled_from([5, 6, 7]))
+    cells = list(taxi.landmarks(n, 4).values())
+    cell = draw(st.sampled_from(cells) | st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)))
+    names = taxi.landmark_names(4)
+    values = (*cell, draw(st.sampled_from((*names, taxi.TAXI))), draw(st.sampled_from(names)))
+    return n, draw(st.sampled_from([0.0, 0.2])), values, draw(st.integers(0, 5))
+
+
+@settings(max_examples=200, deadline=None)
+@given(case=_taxi_states())
+def test_dietterich_passenger_moves_only_by_pickup_at_its_cell_and_the_delivery(case):
+    n, slip, values, a = case
+    mdp = _dietterich(n, slip)
+    s = mdp.space.index(values)
+    st_ = mdp.space.state(s)
+    locs = taxi.landmarks(n, 4)
+    idx, probs = mdp.successors(s, a)
+    if mdp.terminal[s]:
+        assert idx.size == 0
+        return
+    assert probs.sum() == pytest.approx(1.0, abs=1e-12)
+    for s2 in idx.tolist():
+        nxt = mdp.space.state(s2)
+        assert nxt.destination == st_.destination
+        if nxt.passenger == st_.passenger:
+            # a dropoff with the passenger aboard at the destination always delivers
+            assert not (a == 5 and nxt.passenger == "taxi" and locs[st_.destination] == (st_.row, st_.col))
+            if a >= 4:  # an illegal pickup or dropoff: nothing changes, -10
+                assert s2 == s and mdp.rewards[s, a] == -10.0
+            continue
+        assert (nxt.row, nxt.col) == (st_.row, st_.col)
+        if a == 4:  # pickup at the waiting passenger's cell
+            assert st_.passenger != "taxi" and locs[st_.passenger] == (st_.row, st_.col)
+            assert nxt.passenger == "taxi" and mdp.rewards[s, a] == -1.0
+        else:  # the delivery, into a terminal state
+            assert a == 5 and st_.passenger == "taxi" and locs[st_.destination] == (st_.row, st_.col)
+            assert nxt.passenger == st_.destination and mdp.terminal[s2] and mdp.rewards[s, a] == 20.0
+
+
+@pytest.mark.parametrize("n", [5, 10])
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+def test_dietterich_hierarchy_value_equals_flat_value(n, slip):
+    """Recursively optimal = optimal: Put ends only by the delivery, WRONG_DROPOFF is never paid."""
+    from hmdp.solvers import solve_hierarchy, value_iteration
+
+    d = taxi.make(size=n, slip=slip, rules="dietterich")
+    assert d.params["rules"] == "dietterich"
+    assert d.graph.check_abstractions() == []
+    hs = solve_hierarchy(d.graph, tol=1e-10)
+    flat = value_iteration(d.mdp, tol=1e-10)
+    assert hs.converged and flat.converged
+    start = np.flatnonzero(d.mdp.initial > 0)
+    assert start.size == n * n * 12
+    np.testing.assert_allclose(hs.values_at(start), flat.values[start], rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("bad", ["maxq", "Dietterich", "", None, 1])
+def test_bad_rules(bad):
+    match = rf"rules must be one of 'gymnasium', 'dietterich'; got {re.escape(repr(bad))}$"
+    with pytest.raises(ModelError, match=match) as exc:
+        taxi.make(rules=bad)
+    assert isinstance(exc.value, ValueError)
+    with pytest.raises(ModelError, match=match):
+        taxi.make_mdp(rules=bad)
+
+
+def test_rules_recorded_in_params():
+    assert taxi.RULES == ("gymnasium", "dietterich")
+    assert taxi.make().params["rules"] == "gymnasium"
+    d = taxi.make(size=6, slip=0.2, rules="dietterich")
+    assert d.params["rules"] == "dietterich" and "rules='dietterich'" in repr(d)
+    again = taxi.make(**d.params)
+    assert (again.mdp.transitions != d.mdp.transitions).nnz == 0
+    np.testing.assert_array_equal(again.mdp.rewards, d.mdp.rewards)

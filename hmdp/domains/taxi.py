@@ -1,11 +1,13 @@
 """Taxi (Dietterich 2000) as a flat tabular MDP: N x N grids, k terminals, slip, Fickle Taxi.
 
-At ``size=5, terminals=4`` the model is gymnasium's ``Taxi-v4`` exactly, state for state:
-the same state index, action order, walls, rewards, terminal states and start
-distribution (``slip=0.2`` is ``Taxi-v4`` with ``is_rainy=True``), so an executor can
-drive gymnasium's own environment with our policies. Everything is built vectorized
-through :meth:`hmdp.TabularMDP.from_table` (Taxi 50 x 50 with 16 terminals, 680,000
-states x 6 actions, builds in a few seconds).
+At ``size=5, terminals=4`` with the default ``rules="gymnasium"`` the model is gymnasium's
+``Taxi-v4`` exactly, state for state: the same state index, action order, walls, rewards,
+terminal states and start distribution (``slip=0.2`` is ``Taxi-v4`` with
+``is_rainy=True``), so an executor can drive gymnasium's own environment with our
+policies. ``rules="dietterich"`` is Dietterich's (2000) reward rule, the CHIRL paper's
+(see Rewards). Everything is built vectorized through
+:meth:`hmdp.TabularMDP.from_table` (Taxi 50 x 50 with 16 terminals, 680,000 states x 6
+actions, builds in a few seconds).
 
 ## Description
 A taxi moves on an N x N grid with walls; k cells are landmarks (terminals, in
@@ -55,14 +57,21 @@ probability 1, with no lateral drift: gymnasium's ``is_rainy`` rule. ``pickup`` 
 ``dropoff`` are deterministic.
 
 ## Rewards
-- -1 per step unless another reward is triggered (also for moves into walls);
-- +20 for the dropoff at the destination (the delivery);
-- -10 for an illegal ``pickup`` (no waiting passenger at the taxi's cell) or ``dropoff``
-  (no passenger in the taxi, or the taxi not at a landmark).
+Two rule sets, chosen by ``rules``; both pay -1 per step unless another reward is triggered
+(also for moves into walls), +20 for the dropoff at the destination with the passenger
+aboard (the delivery) and -10 for an illegal ``pickup`` (no waiting passenger at the taxi's
+cell: nothing changes). They differ in the ``dropoff`` away from the destination:
 
-A ``dropoff`` at a landmark other than the destination lets the passenger out there, for
--1 (gymnasium's rule; Dietterich 2000 counts any dropoff away from the destination as
-illegal, -10). The passenger then waits at that landmark.
+- ``rules="gymnasium"`` (the default; gymnasium's Taxi-v4): with the passenger aboard, a
+  ``dropoff`` at a landmark other than the destination lets the passenger out there, for
+  -1; the passenger then waits at that landmark. Any other ``dropoff`` (no passenger in
+  the taxi, or the taxi not at a landmark) is illegal: -10, nothing changes.
+- ``rules="dietterich"`` (Dietterich 2000 and the CHIRL paper): the only legal
+  ``dropoff`` is the delivery; every other one is illegal, -10, and the passenger stays
+  where it is (in the taxi, or waiting). The passenger's place therefore changes only by
+  a pickup at its cell and by the delivery.
+
+Moves, terminal states and the start distribution are the same under both.
 
 ## Episode End
 Termination: the delivery. The terminal states are the k states reached by it (taxi at
@@ -86,7 +95,9 @@ whole environment there. The two agree in distribution on every trajectory.
 Combine with ``slip=0.2`` for Dietterich's noisy moves.
 
 ## Arguments
-``make(size=5, terminals=4, slip=0.0, fickle=False, gamma=0.95, *, fickle_probability=0.3)``.
+``make(size=5, terminals=4, slip=0.0, fickle=False, gamma=0.95, *, fickle_probability=0.3,
+rules="gymnasium")``; ``rules`` is one of :data:`RULES`, ``"gymnasium"`` or ``"dietterich"``
+(see Rewards; the IRL experiments use ``rules="dietterich", slip=0.2``).
 
 ## References
 T. G. Dietterich, "Hierarchical Reinforcement Learning with the MAXQ Value Function
@@ -98,7 +109,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hmdp._errors import ModelTypeError
+from hmdp._errors import ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP
 from hmdp._space import FactoredSpace
 from hmdp.domains import taxi_graph
@@ -119,6 +130,7 @@ __all__ = [
     "ACTIONS",
     "BASE_MAP",
     "FICKLE_VALUES",
+    "RULES",
     "TAXI",
     "landmark_names",
     "landmarks",
@@ -132,6 +144,8 @@ __all__ = [
 ACTIONS: tuple[str, ...] = (*MOVES, "pickup", "dropoff")
 TAXI = "taxi"  # the passenger value "in the taxi"
 FICKLE_VALUES: tuple[str, str] = ("pending", "settled")
+#: the reward rule sets: gymnasium's Taxi-v4, and Dietterich's (2000) as in the CHIRL paper
+RULES: tuple[str, str] = ("gymnasium", "dietterich")
 
 STEP_REWARD = -1.0
 ILLEGAL_REWARD = -10.0
@@ -142,6 +156,13 @@ def _check(size: object, terminals: object) -> tuple[int, int]:
     n = check_int(size, "size", 5)
     k = check_int(terminals, "terminals", 2, n * n)
     return n, k
+
+
+def _check_rules(rules: object) -> str:
+    if not isinstance(rules, str) or rules not in RULES:
+        allowed = ", ".join(repr(r) for r in RULES)
+        raise ModelError(f"rules must be one of {allowed}; got {rules!r}")
+    return rules
 
 
 def space(size: int = 5, terminals: int = 4, fickle: bool = False) -> FactoredSpace:
@@ -167,6 +188,7 @@ def make_mdp(
     gamma: float = 0.95,
     *,
     fickle_probability: float = 0.3,
+    rules: str = "gymnasium",
 ) -> TabularMDP:
     """Build the flat Taxi model (see the module docstring); :func:`make` wraps it in a :class:`Domain`.
 
@@ -184,6 +206,11 @@ def make_mdp(
         Discount.
     fickle_probability : float
         Probability that the destination changes on the first move with the passenger aboard.
+    rules : {"gymnasium", "dietterich"}
+        The reward rules (module docstring, Rewards): ``"gymnasium"`` lets a ``dropoff`` at
+        a landmark other than the destination set the passenger down there for -1;
+        ``"dietterich"`` counts every ``dropoff`` but the delivery as illegal (-10, the
+        passenger stays where it is).
 
     Returns
     -------
@@ -193,6 +220,7 @@ def make_mdp(
     n, k = _check(size, terminals)
     slip = check_probability(slip, "slip")
     fickle_p = check_probability(fickle_probability, "fickle_probability")
+    rules = _check_rules(rules)
     if not isinstance(fickle, (bool, np.bool_)):
         raise ModelTypeError(f"fickle must be a bool; got {type(fickle).__name__}")
     sp_ = space(n, k, bool(fickle))
@@ -249,11 +277,16 @@ def make_mdp(
     ok = waiting & (here == np.where(waiting, pas, -2))
     emit(s, 4, np.where(ok, s + (k - pas) * rad[2], s), ones, np.where(ok, STEP_REWARD, ILLEGAL_REWARD))
 
-    # ---- dropoff: at the destination delivers; at another landmark lets the passenger out -------
-    aboard_at_landmark = (pas == k) & (here >= 0)
-    deliver = aboard_at_landmark & (here == dst)
-    reward = np.where(deliver, DELIVERY_REWARD, np.where(aboard_at_landmark, STEP_REWARD, ILLEGAL_REWARD))
-    emit(s, 5, np.where(aboard_at_landmark, s + (here - pas) * rad[2], s), ones, reward)
+    # ---- dropoff: at the destination delivers; elsewhere it depends on the rules ------------------
+    aboard = pas == k
+    deliver = aboard & (here == dst)
+    if rules == "gymnasium":  # at another landmark the passenger gets out there, for -1
+        legal = aboard & (here >= 0)
+        reward = np.where(deliver, DELIVERY_REWARD, np.where(legal, STEP_REWARD, ILLEGAL_REWARD))
+    else:  # dietterich: only the delivery is legal; the passenger stays where it is otherwise
+        legal = deliver
+        reward = np.where(deliver, DELIVERY_REWARD, ILLEGAL_REWARD)
+    emit(s, 5, np.where(legal, s + (here - pas) * rad[2], s), ones, reward)
 
     terminal = (pas == dst) & (here == dst)
     start = (pas < k) & (pas != dst)
@@ -282,12 +315,13 @@ def make(
     gamma: float = 0.95,
     *,
     fickle_probability: float = 0.3,
+    rules: str = "gymnasium",
 ) -> Domain:
     """Build the Taxi domain (see the module docstring).
 
     Parameters
     ----------
-    size, terminals, slip, fickle, gamma, fickle_probability
+    size, terminals, slip, fickle, gamma, fickle_probability, rules
         As for :func:`make_mdp`.
 
     Returns
@@ -298,9 +332,14 @@ def make(
         ``.landmarks`` the landmark cells; ``.graph`` the MAXQ task graph
         (:func:`hmdp.domains.taxi_graph.build`).
     """
-    mdp = make_mdp(size, terminals, slip, fickle, gamma, fickle_probability=fickle_probability)
+    mdp = make_mdp(size, terminals, slip, fickle, gamma, fickle_probability=fickle_probability, rules=rules)
     params: dict[str, object] = dict(
-        size=int(size), terminals=int(terminals), slip=float(slip), fickle=bool(fickle), gamma=float(gamma)
+        size=int(size),
+        terminals=int(terminals),
+        slip=float(slip),
+        fickle=bool(fickle),
+        gamma=float(gamma),
+        rules=str(rules),
     )
     if fickle:
         params["fickle_probability"] = float(fickle_probability)
