@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from chirl.baselines import METHODS, make_learner
-from chirl.domains import GoalNavTask, IRLTask, TaxiTask
+from chirl.tasks import GoalNavTask, IRLTask, TaxiTask
 
 ALL_METHODS = ("chirl", "chirl-noabs", "hirl", "deepirl", "maxent")
 

@@ -43,7 +43,7 @@ import hmdp.solvers._cache as _cache_mod
 import hmdp.solvers._common as _common_mod
 import hmdp.solvers._soft as _soft_mod
 from chirl.baselines import METHODS, make_learner
-from chirl.domains import TaxiTask
+from chirl.tasks import TaxiTask
 
 _FACTOR_USERS = (_common_mod, _soft_mod, _cache_mod)  # modules that call policy_factor by name
 

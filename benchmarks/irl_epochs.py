@@ -59,10 +59,10 @@ def _solver_options(strategy: str) -> dict[str, Any]:
 def make_learners(case: str, method: str, trajectories: int, seed: int) -> dict[str, Any]:
     """One learner per strategy, all on the same task, demonstrations, seed and device (CPU)."""
     from chirl.baselines import METHODS, make_learner
-    from chirl.cli import make_task_cached
+    from chirl.tasks import make_task
 
     domain, opts = CASES[case]
-    task = make_task_cached(domain, **opts)
+    task = make_task(domain, **opts)
     kind = METHODS[method][1]
     demos = task.demonstrations(task.expert_trajectories(trajectories, seed), kind)
     problems = task.problems(kind)

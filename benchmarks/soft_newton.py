@@ -109,7 +109,7 @@ def build_cases(quick: bool, only: set[str] | None = None) -> list[Case]:
             cases.append(Case(name, model, S))
 
     if want("taxi5-nav", "taxi5-get", "jctnav", "taxi20-nav", "taxi20-get", "taxi20-flat"):
-        import chirl.domains as cd  # imported only when a CHIRL leaf is asked for
+        import chirl.tasks as cd  # imported only when a CHIRL leaf is asked for
 
         if want("taxi5-nav", "taxi5-get"):
             t5 = cd.TaxiTask(size=5).problems("abstract")

@@ -25,29 +25,83 @@ from typing import Any
 
 import numpy as np
 
+from chirl._errors import CHIRLError
 from chirl._hierarchy import Context
 from chirl._maxent import state_reward_model
 from chirl._problems import LeafProblem, _exit_keys, leaf_rewards_to_abstract
+from hmdp import SMDP
 from hmdp._hpolicy import HierarchicalPolicy
 
-__all__ = ["ExecutionReport", "LearnedPolicy", "PlanResult", "evaluate_policy", "plan"]
+__all__ = [
+    "TIE_TOLERANCE",
+    "ExecutionReport",
+    "LearnedPolicy",
+    "PlanResult",
+    "evaluate_policy",
+    "optimal_policy",
+    "plan",
+]
+
+#: relative tolerance within which two Q values are a tie (value iteration runs to 1e-10)
+TIE_TOLERANCE = 1e-8
+
+
+def optimal_policy(model: SMDP, reward: np.ndarray, *, tol: float = 1e-10) -> np.ndarray:
+    """Return the optimal policy of a state reward on a model, ties split evenly.
+
+    Parameters
+    ----------
+    model : SMDP
+        A learner's model (:func:`absorbing_model`, or a subtask's leaf SMDP).
+    reward : float array, shape (S,)
+        The state reward, received in ``s`` (a terminal state's value is its reward).
+    tol : float
+        Value-iteration tolerance.
+
+    Returns
+    -------
+    float64 array, shape (S, A)
+        Uniform over the available actions whose Q is within ``TIE_TOLERANCE * (1 + max|Q|)``
+        of the best; terminal rows uniform over available actions (never used).
+    """
+    from hmdp.solvers import value_iteration
+
+    r = np.asarray(reward, dtype=np.float64)
+    if r.shape != (model.n_states,):
+        raise CHIRLError(f"reward must have shape ({model.n_states},); got {r.shape}")
+    m = state_reward_model(model, r)
+    nt = 1 if m.n_states * m.n_actions < 50_000 else None  # thread start-up dominates small solves
+    return _split_ties(m, np.asarray(value_iteration(m, tol=tol, n_threads=nt).q, dtype=np.float64))
+
+
+def _split_ties(model: SMDP, q: np.ndarray) -> np.ndarray:
+    """Uniform over the available actions within ``TIE_TOLERANCE * (1 + max|Q|)`` of the best, (S, A)."""
+    avail = np.asarray(model.available, dtype=bool)
+    q = np.where(avail, q, -np.inf)
+    best = q.max(axis=1, keepdims=True)
+    scale = TIE_TOLERANCE * (1.0 + np.abs(np.where(avail, q, 0.0)).max())
+    pi = (q >= best - scale).astype(np.float64)
+    pi[model.terminal] = avail[model.terminal]
+    pi[pi.sum(axis=1) == 0] = 1.0  # rows with no available action (exits): never used
+    return pi / pi.sum(axis=1, keepdims=True)
 
 
 class LearnedPolicy(HierarchicalPolicy):
-    """Greedy policies of learned leaf rewards, one per call path; other callers delegate.
+    """Optimal policies of learned leaf rewards, one per call path (ties split evenly); others delegate.
 
     Parameters
     ----------
     graph : TaskGraph
     leaves : mapping path -> (solution, children, policy)
         For each learned call path (root first): the subtask solution whose ``index(full states)``
-        gives SMDP rows, its children names (column order of ``policy``) and the chosen column per
-        active row ``(n,)``.
+        gives SMDP rows, its children names (column order of ``policy``) and the policy per row:
+        the chosen column ``(n,)`` int, or probabilities ``(n, len(children))``.
     fallback : HierarchicalPolicy
         Used for call paths without a learned leaf (the dummy root).
-    """
 
-    deterministic = True
+    The policy is deterministic (vectorized :meth:`choices`) when every leaf policy is; otherwise
+    :meth:`probabilities` gives each caller's distribution and the executor draws from it.
+    """
 
     def __init__(
         self,
@@ -58,31 +112,59 @@ class LearnedPolicy(HierarchicalPolicy):
         super().__init__(graph)
         self.fallback = fallback
         self._leaves: dict[tuple[str, ...], tuple[Any, tuple[str, ...], np.ndarray, np.ndarray]] = {}
+        det = bool(getattr(fallback, "deterministic", True))
         for path, (proj, children, policy) in leaves.items():
             kids = tuple(children)
             graph_kids = tuple(graph.subtask(path[-1]).children)
             col = {k: i for i, k in enumerate(graph_kids)}
             to_graph = np.array([col[k] for k in kids], dtype=np.int64)
-            self._leaves[tuple(path)] = (proj, kids, np.asarray(policy, dtype=np.int64), to_graph)
+            pol = np.asarray(policy)
+            if pol.ndim == 2:  # probabilities: one-hot rows collapse to the deterministic form
+                if np.all((pol == 0) | (pol == 1)):
+                    pol = pol.argmax(axis=1)
+                else:
+                    pol = np.asarray(pol, dtype=np.float64)
+                    det = False
+            if pol.ndim == 1:
+                pol = np.asarray(pol, dtype=np.int64)
+            self._leaves[tuple(path)] = (proj, kids, pol, to_graph)
+        self.deterministic = det
 
     @property
     def paths(self) -> tuple[tuple[str, ...], ...]:
         """The learned call paths."""
         return tuple(self._leaves)
 
+    def _rows(self, path: tuple[str, ...], sol: Any, states: np.ndarray) -> np.ndarray:
+        x = np.asarray(sol.index(np.asarray(states, dtype=np.int64)), dtype=np.int64)
+        if (x < 0).any():
+            from hmdp import ExecutionError
+
+            bad = int(np.asarray(states)[np.flatnonzero(x < 0)[0]])
+            raise ExecutionError(f"caller {path[-1]!r} is not active at state {bad}")
+        return x
+
+    def probabilities(self, stack: Sequence[str], state: Any) -> Mapping[str, float]:
+        """Return the caller's distribution over its children at ``state``."""
+        path = tuple(stack)
+        leaf = self._leaves.get(path)
+        if leaf is None:
+            return self.fallback.probabilities(stack, state)
+        sol, kids, policy, _ = leaf
+        x = int(self._rows(path, sol, np.array([self._state_index(state)]))[0])
+        if policy.ndim == 1:
+            return {kids[int(policy[x])]: 1.0}
+        return {kids[j]: float(p) for j, p in enumerate(policy[x]) if p > 0}
+
     def act(self, stack: Sequence[str], state: Any) -> str:
-        """Return the child the caller ``stack[-1]`` picks at ``state`` (greedy for the learned reward)."""
+        """Return the child the caller ``stack[-1]`` picks at ``state`` (the first of tied ones)."""
         path = tuple(stack)
         leaf = self._leaves.get(path)
         if leaf is None:
             return self.fallback.act(stack, state)
         sol, kids, policy, _ = leaf
-        x = int(np.asarray(sol.index(np.array([self._state_index(state)], dtype=np.int64)))[0])
-        if x < 0:
-            from hmdp import ExecutionError
-
-            raise ExecutionError(f"caller {path[-1]!r} is not active at state {state!r}")
-        return kids[int(policy[x])]
+        x = int(self._rows(path, sol, np.array([self._state_index(state)]))[0])
+        return kids[int(policy[x] if policy.ndim == 1 else np.argmax(policy[x]))]
 
     def choices(self, stack: Sequence[str], states: np.ndarray) -> np.ndarray:
         """Vectorized :meth:`act`: column of the chosen child in ``graph[stack[-1]].children``."""
@@ -91,13 +173,8 @@ class LearnedPolicy(HierarchicalPolicy):
         if leaf is None:
             return self.fallback.choices(stack, states)
         sol, _, policy, to_graph = leaf
-        x = np.asarray(sol.index(np.asarray(states, dtype=np.int64)), dtype=np.int64)
-        if (x < 0).any():
-            from hmdp import ExecutionError
-
-            bad = int(np.asarray(states)[np.flatnonzero(x < 0)[0]])
-            raise ExecutionError(f"caller {path[-1]!r} is not active at state {bad}")
-        return to_graph[policy[x]]
+        x = self._rows(path, sol, states)
+        return to_graph[policy[x] if policy.ndim == 1 else policy[x].argmax(axis=1)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,7 +184,7 @@ class PlanResult:
     policy: LearnedPolicy  # the executable hierarchical policy
     solution: Any  # HierarchySolution of solve_hierarchy with the learned rewards
     leaf_values: dict[tuple[str, ...], np.ndarray]  # path -> [n + n_exit] optimal leaf values (SMDP rows)
-    leaf_policies: dict[tuple[str, ...], np.ndarray]  # path -> [n + n_exit] chosen child column per row
+    leaf_policies: dict[tuple[str, ...], np.ndarray]  # path -> [n + n_exit, children] probabilities per row
 
 
 def plan(
@@ -170,7 +247,7 @@ def plan(
             else [r_abs[np.asarray(sol.states, dtype=np.int64)]]
         )
         vi = value_iteration(state_reward_model(sol.smdp, rows), tol=tol, n_threads=nt)
-        pol = np.asarray(vi.policy, dtype=np.int64)
+        pol = _split_ties(sol.smdp, np.asarray(vi.q, dtype=np.float64))
         leaves[path] = (sol, tuple(sol.children), pol)
         values[path] = np.asarray(vi.values)
         policies[path] = pol

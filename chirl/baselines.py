@@ -6,7 +6,7 @@ iteration, ``mu_R = nu_D (I - P_pi)^-1`` by :func:`hmdp.solvers.occupancy`, the 
 ``mu_R - mu_D``), the regularisers, Adam, the history, checkpoints and evaluation:
 
 ==================  =====================================================  ===========================
-learner             reward model                                           leaf problems (chirl.domains)
+learner             reward model                                           leaf problems (chirl.tasks)
 ==================  =====================================================  ===========================
 ``CHIRL``           :class:`~chirl.ModularReward` (one module per context  ``"abstract"``: subtask
                     variable, composed along the path, eq. 4)              abstract states
@@ -24,7 +24,7 @@ The paper: "we appended context labels as part of the input data to MaxEnt, Deep
 HIRL"; HIRL is "a variant of original HIRL ... we add the context label as extra features";
 like CHIRL it "learns context-dependent rewards, but learns one for each context almost
 independently without data sharing". The leaf problems are chosen by the caller (see
-:mod:`chirl.domains`); the table gives the pairing the command line and the benchmarks use.
+:mod:`chirl.tasks`); the table gives the pairing the command line and the benchmarks use.
 
 Regularisation: ``l1 |theta_kappa| + l2/2 |theta_kappa|^2`` per context in the epoch, where
 ``theta_kappa`` is the parameter set that context's reward depends on: all parameters for the
@@ -327,7 +327,7 @@ class MaxEntIRL(_Baseline):
     """MaxEnt IRL (Ziebart et al. 2008): a :class:`LinearReward` on features + context one-hot.
 
     Same parameters as :class:`~chirl.CHIRL` (``model_options`` go to :class:`LinearReward`);
-    the paper trains it on the flat MDP (``chirl.domains`` kind ``"flat"``).
+    the paper trains it on the flat MDP (``chirl.tasks`` kind ``"flat"``).
     """
 
     model_class = LinearReward
@@ -337,7 +337,7 @@ class DeepMaxEntIRL(_Baseline):
     """Deep MaxEnt IRL (Wulfmeier et al. 2015): one :class:`MonolithicReward` on features + context one-hot.
 
     Same parameters as :class:`~chirl.CHIRL` (``model_options`` go to :class:`MonolithicReward`);
-    the paper trains it on the flat MDP (``chirl.domains`` kind ``"flat"``).
+    the paper trains it on the flat MDP (``chirl.tasks`` kind ``"flat"``).
     """
 
     model_class = MonolithicReward
@@ -358,7 +358,7 @@ class CHIRLNoAbs(_Baseline):
     """CHIRL without state abstraction (the paper's section 5.2 ablation): same network, full-state leaves.
 
     Exactly :class:`~chirl.CHIRL` with its :class:`~chirl.ModularReward`; the difference is the leaf
-    problems it is given: each subtask's model on full states (``chirl.domains`` kind ``"full"``,
+    problems it is given: each subtask's model on full states (``chirl.tasks`` kind ``"full"``,
     :func:`chirl.taskgraph_problems` with ``abstraction=False``).
     """
 

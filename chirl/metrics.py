@@ -3,9 +3,10 @@
 EVD (seed paper, section 4.2; Levine et al. 2011):
 ``EVD = sum_s nu0(s) [V*(s) - V^{pi_R}(s)]`` under the true reward ``R*``, where ``pi_R``
 is optimal for the learned reward and values are exact (policy evaluation, no Monte
-Carlo). It is reported raw (task reward units), normalised by ``sum_s |R*(s)|`` for a
-state reward (the paper's ``c |R*|_1 = 1``), and as a fraction of the EVD of the uniform
-random policy over the available actions (scale-free, any reward).
+Carlo). It is reported raw (task reward units), normalised by ``|R*|_1`` (the paper's
+``c |R*|_1 = 1``: ``sum_s |R*(s)|`` for a state reward, ``sum_{s,a} |R*(s, a)|`` over the available
+pairs of non-terminal states for a state-action reward), and as a fraction of the EVD of the
+uniform random policy over the available actions (scale-free, any reward).
 
 NLL: ``-sum_t log pi_R(a_t | s_t)`` with ``pi_R`` the soft-optimal (MaxEnt) policy of the
 learned reward.
@@ -34,7 +35,7 @@ class EVD:
     """Expected value difference of a policy under the true reward, in three normalisations."""
 
     raw: float  # sum_s nu0(s) [V*(s) - V^pi(s)], task reward units
-    normalized: float  # raw / sum_s |R*(s)| (NaN unless the true reward is a state reward)
+    normalized: float  # raw / |R*|_1: sum_s |R*(s)|, or sum |R*(s, a)| over available non-terminal pairs
     random: float  # raw EVD of the uniform random policy
     fraction: float  # raw / random (scale-free); NaN when random == 0
     optimal_value: float  # sum_s nu0(s) V*(s)
@@ -139,11 +140,14 @@ def evd(
     opt = float(nu0 @ v_star)
     raw = opt - float(nu0 @ v_pi)
     rand = opt - float(nu0 @ v_rand)
-    norm = (
-        raw / float(np.abs(state_r).sum())
-        if state_r is not None and np.abs(state_r).sum() > 0
-        else float("nan")
-    )
+    # the paper's c |R*|_1 = 1: over states for a state reward, over the available pairs of the
+    # non-terminal states for a state-action reward (terminal rows are never acted in)
+    if state_r is not None:
+        l1 = float(np.abs(state_r).sum())
+    else:
+        pairs = true_m.available & ~true_m.terminal[:, None]
+        l1 = float(np.abs(true_m.rewards[pairs]).sum())
+    norm = raw / l1 if l1 > 0 else float("nan")
     frac = raw / rand if rand > 0 else float("nan")
     return EVD(
         raw=raw, normalized=norm, random=rand, fraction=frac, optimal_value=opt, policy_value=opt - raw

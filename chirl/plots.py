@@ -62,7 +62,12 @@ METHOD_STYLE: dict[str, tuple[str, str]] = {
     "deepirl": ("DeepMaxEntIRL", "#2ca02c"),
     "maxent": ("MaxEnt", "#d62728"),
     "chirl-noabs": ("CHIRL-NoAbs", "#9467bd"),
+    "random": ("random (null)", "#7f7f7f"),
+    "constant-flat": ("constant-flat (null)", "#bcbd22"),
+    "constant-hierarchical": ("constant-hierarchical (null)", "#17becf"),
 }
+#: the null rows: they learn nothing, so they have no epochs and no training time
+NULL_METHODS = ("random", "constant-flat", "constant-hierarchical")
 _EXTRA_COLOURS = ("#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
 
 DOMAIN_TITLES = {"goalnav": "GoalNav", "jctnav": "JctNav", "taxi": "Taxi"}
@@ -312,11 +317,12 @@ def figure_comparison(
         sel = _select(rows, domain=d, size=size, methods=methods)
         if not sel:
             raise BenchError(f"no rows for domain {d!r}")
-        ev, tm = series(sel, metric), series(sel, "seconds_per_epoch")
+        ev = series(sel, metric)
+        tm = series([r for r in sel if r["method"] not in NULL_METHODS], "seconds_per_epoch")
         _draw(axes[i, 0], ev, extra=extra)
         _draw(axes[i, 1], tm, log_y=True, extra=extra)
         xs = [r["trajectories"] for r in sel]
-        epochs = sorted({r["epochs"] for r in sel})
+        epochs = sorted({r["epochs"] for r in sel if r["method"] not in NULL_METHODS}) or [0]
         reps = max((int(s.count.max()) for s in ev.values()), default=0)
         title = DOMAIN_TITLES.get(d, d) + ("" if size == DEFAULT_SIZES.get(d) else f" {size}x{size}")
         for j, what in enumerate((METRIC_LABELS.get(metric, metric), "training time (s / epoch)")):
@@ -576,9 +582,10 @@ def summary_tables(
     out: list[str] = []
     for domain, size in panels:
         sel = _select(rows, domain=domain, size=size)
-        methods = sorted({r["method"] for r in sel}, key=lambda m: (order.index(m) if m in order else 99, m))
-        epochs = sorted({r["epochs"] for r in sel})
+        every = sorted({r["method"] for r in sel}, key=lambda m: (order.index(m) if m in order else 99, m))
+        epochs = sorted({r["epochs"] for r in sel if r["method"] not in NULL_METHODS}) or [0]
         for metric in metrics:
+            methods = [m for m in every if metric != "seconds_per_epoch" or m not in NULL_METHODS]
             by = series(sel, metric)
             title = DOMAIN_TITLES.get(domain, domain)
             ep = "/".join(map(str, epochs))

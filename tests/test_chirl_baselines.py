@@ -19,7 +19,7 @@ from chirl.baselines import (
     MonolithicReward,
     make_learner,
 )
-from chirl.domains import GoalNavTask
+from chirl.tasks import GoalNavTask
 
 
 @pytest.fixture(scope="module")

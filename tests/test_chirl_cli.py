@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from chirl import CHIRL, Demonstrations
-from chirl.cli import main, make_task_cached, train
+from chirl.cli import main
+from chirl.tasks import make_task
+from chirl.training import NULL_METHODS, train
 
 REQUIRED = {"evd", "evd_random", "success_rate", "seconds_per_epoch", "epochs"}
 
@@ -97,7 +99,7 @@ def test_train_out_directory_and_resume(tmp_path, capsys):
     # the checkpoint resumes with the same learner class
     from chirl.baselines import HIRL
 
-    task = make_task_cached("goalnav")
+    task = make_task("goalnav")
     learner = HIRL.resume(out / "checkpoint", task.problems("abstract"), demos)
     assert learner.epoch == 5 and isinstance(learner, CHIRL)
     np.testing.assert_allclose([h.loss for h in learner.history], [float(x["loss"]) for x in rows])
@@ -114,6 +116,25 @@ def test_train_errors(capsys):
         main(["train", "chess"])
     with pytest.raises(ValueError, match="unknown method 'gail'"):
         train("goalnav", method="gail")
+    code, _, err = run(capsys, "train", "goalnav", "--epochs", "1", "--device", "bogus")
+    assert code == 2 and "'bogus' is not a torch device" in err
+    code, _, err = run(capsys, "train", "goalnav", "--epochs", "1", "--device", "cuda:7")
+    assert code == 2 and "cuda:7" in err
+    code, _, err = run(capsys, "train", "goalnav", "--epochs", "1", "--out", "/proc/chirl-out")
+    assert code == 2 and "not a writable directory" in err
+
+
+@pytest.mark.parametrize("method", list(NULL_METHODS))
+def test_null_rows_carry_the_usual_keys(capsys, method):
+    code, out, _ = run(
+        capsys, "train", "goalnav", "--method", method, "--trajectories", "4", "--episodes", "40", "--json"
+    )
+    assert code == 0
+    r = json.loads(out)
+    assert REQUIRED <= set(r) and r["method"] == method and r["epochs"] == 0
+    # GoalNav is leak-free: a reward that learns nothing scores exactly the random policy
+    assert r["evd"] == pytest.approx(r["evd_random"], rel=1e-9) and r["evd_fraction"] == pytest.approx(1.0)
+    assert (r["constant"] is None) == (method == "random")
 
 
 def test_console_script_prints_clean_json():

@@ -86,8 +86,12 @@ def test_evd_against_dense_reference():
     assert evd(mdp, r, learned_reward=r).raw == pytest.approx(0.0, abs=1e-8)
     assert evd(mdp, r, policy=random_policy(mdp)).fraction == pytest.approx(1.0)
     assert evd(mdp, r, values=v_pi).raw == pytest.approx(e.raw, abs=1e-8)
-    # a state-action reward: normalisation by |R*|_1 is undefined, the random fraction is not
-    e2 = evd(mdp, np.tile(r[:, None], (1, A)), policy=onehot)
-    assert math.isnan(e2.normalized) and e2.fraction >= 0
+    # a state-action reward: normalised by sum |R*(s, a)| over available non-terminal pairs
+    rsa = np.tile(r[:, None], (1, A))
+    e2 = evd(mdp, rsa, policy=onehot)
+    pairs = np.asarray(mdp.available) & ~np.asarray(mdp.terminal)[:, None]
+    assert e2.normalized == pytest.approx(e2.raw / np.abs(rsa[pairs]).sum())
+    assert e2.fraction >= 0
+    assert math.isnan(evd(mdp, np.zeros((S, A)), policy=onehot).normalized)  # |R*|_1 = 0
     with pytest.raises(ValueError, match="exactly one"):
         evd(mdp, r)

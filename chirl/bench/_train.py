@@ -1,7 +1,8 @@
-"""The real cell function: one ``chirl train`` run (:func:`chirl.cli.train`) on a sweep cell.
+"""The real cell function: one ``chirl train`` run (:func:`chirl.training.train`) on a sweep cell.
 
-A cell's ``size`` is the domain's grid side (``--size``); its options are split between the
-domain (:data:`chirl.cli.DOMAIN_OPTIONS`: ``slip``, ``terminals``, ``map_seed``, ``gamma``), the
+A cell's ``size`` is the domain's grid side (``--size``). JctNav's road map is drawn per repeat
+(``map_seed`` = the repeat, unless the cell's options fix it). The options are split between the
+domain (:data:`chirl.training.DOMAIN_OPTIONS`: ``slip``, ``terminals``, ``map_seed``, ``gamma``), the
 learner's hyper-parameters (``lr``, ``l1``, ``l2``; default the paper's for the domain), the
 evaluation (``episodes``, default 200) and further learner keyword arguments
 (``learner_options``, a mapping). The task of a (domain, options) pair is built once per worker
@@ -25,12 +26,11 @@ from chirl.bench._cells import BenchError, Cell, CellResult
 __all__ = ["TRAIN_OPTIONS", "check_cell", "train_cell"]
 
 TRAIN_OPTIONS = ("lr", "l1", "l2", "episodes", "device", "learner_options")
-"""Cell options passed to :func:`chirl.cli.train` itself (the rest go to the domain)."""
+"""Cell options passed to :func:`chirl.training.train` itself (the rest go to the domain)."""
 
 
 def _split(cell: Cell) -> tuple[dict[str, Any], dict[str, Any]]:
-    from chirl.baselines import METHODS
-    from chirl.cli import DOMAIN_OPTIONS
+    from chirl.training import DOMAIN_OPTIONS, METHODS
 
     if cell.method not in METHODS:
         raise BenchError(
@@ -54,6 +54,8 @@ def _split(cell: Cell) -> tuple[dict[str, Any], dict[str, Any]]:
         raise BenchError(
             f"cell {cell.label()}: unknown option(s) {', '.join(bad)}; options: {', '.join(allowed)}"
         )
+    if "map_seed" in known and "map_seed" not in domain_opts:
+        domain_opts["map_seed"] = int(cell.repeat)  # JctNav: each repeat draws its own road map
     if cell.size is not None:
         if "size" not in known:
             raise BenchError(f"domain {cell.domain!r} has no grid size; drop --sizes")
@@ -80,7 +82,7 @@ def train_cell(cell: Cell) -> CellResult | Mapping[str, Any]:
         policy on the flat task, the final demonstration NLL, seconds per epoch, the success rate,
         and the run's other numbers in ``extra``.
     """
-    from chirl.cli import train
+    from chirl.training import train
 
     domain_opts, train_opts = _split(cell)
     _warm_up(cell, domain_opts, train_opts)
@@ -103,8 +105,10 @@ _WARMED: set[tuple[str, str, str]] = set()
 
 def _warm_up(cell: Cell, domain_opts: dict[str, Any], train_opts: dict[str, Any]) -> None:
     """Train one untimed epoch on one trajectory, once per process and (domain, options, method)."""
-    from chirl.cli import train
+    from chirl.training import NULL_METHODS, train
 
+    if cell.method in NULL_METHODS:  # nothing is trained: nothing to warm up
+        return
     key = (cell.domain, cell.method, repr(sorted(domain_opts.items())))
     if key in _WARMED:
         return

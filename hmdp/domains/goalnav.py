@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hmdp._errors import SpaceError
+from hmdp._errors import ModelError, SpaceError
 from hmdp._mdp import TabularMDP
 from hmdp._space import FactoredSpace
 from hmdp.domains import goalnav_graph
@@ -59,6 +59,7 @@ from hmdp.domains._grid import MOVES, check_int, check_probability, landmark_nam
 
 __all__ = [
     "ACTIONS",
+    "EPISODE_ENDS",
     "GOAL_REWARD",
     "destination_rewards",
     "make",
@@ -91,9 +92,18 @@ def _cell_features(n: int, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray
 
 
 def _build(
-    sp_: FactoredSpace, n: int, goal_row: np.ndarray, goal_col: np.ndarray, slip: float, gamma: float
+    sp_: FactoredSpace,
+    n: int,
+    goal_row: np.ndarray,
+    goal_col: np.ndarray,
+    slip: float,
+    gamma: float,
+    ends: np.ndarray | None = None,
 ) -> TabularMDP:
-    """Vectorized navigation model on ``sp_`` (first two variables row, col); goal per state."""
+    """Vectorized navigation model on ``sp_`` (first two variables row, col); goal per state.
+
+    ``ends`` (N, N) bool marks the cells where an episode ends (default: the goal cell only).
+    """
     S = sp_.size
     codes = sp_.decode()
     row, col = codes[:, 0], codes[:, 1]
@@ -114,7 +124,7 @@ def _build(
                     np.where(arrive, GOAL_REWARD, 0.0)[keep],
                 )
             )
-    terminal = (row == goal_row) & (col == goal_col)
+    terminal = (row == goal_row) & (col == goal_col) if ends is None else ends[row, col]
     initial = ~terminal / np.count_nonzero(~terminal)
     cat = [np.concatenate([part[i] for part in parts]) for i in range(5)]
     return TabularMDP.from_table(
@@ -131,7 +141,31 @@ def _build(
     )
 
 
-def make_mdp(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> TabularMDP:
+EPISODE_ENDS: tuple[str, ...] = ("destination", "landmark")
+
+
+def _ends(episode_end: object, n: int, k: int) -> np.ndarray | None:
+    """Cells where an episode ends for ``episode_end`` (None: at the state's own destination)."""
+    if episode_end not in EPISODE_ENDS:
+        raise ModelError(
+            f"episode_end must be one of {', '.join(map(repr, EPISODE_ENDS))}; got {episode_end!r}"
+        )
+    if episode_end == "destination":
+        return None
+    ends = np.zeros((n, n), dtype=bool)
+    for r, c in landmarks(n, k).values():
+        ends[r, c] = True
+    return ends
+
+
+def make_mdp(
+    gamma: float = 0.95,
+    size: int = 5,
+    *,
+    slip: float = 0.2,
+    terminals: int = 4,
+    episode_end: str = "destination",
+) -> TabularMDP:
     """Build the flat GoalNav model over ``(row, col, destination)`` (see the module docstring).
 
     Parameters
@@ -144,20 +178,32 @@ def make_mdp(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals
         Probability of a perpendicular move (0.2: the paper's 0.8 / 0.1 / 0.1).
     terminals : int
         Number of destinations (landmarks), 4 in the paper.
+    episode_end : {"destination", "landmark"}
+        Where an episode ends: at the state's own destination (the goal alone is terminal), or
+        at any landmark (every context then shares one dynamics and one set of episode ends; the
+        +5 is still paid only at the destination).
     """
     n, k, slip = _check(size, terminals, slip)
+    ends = _ends(episode_end, n, k)
     sp_ = space(n, k)
     dst = sp_.decode()[:, 2]
     locs = np.array(list(landmarks(n, k).values()), dtype=np.int64)  # [k, 2]
-    return _build(sp_, n, locs[dst, 0], locs[dst, 1], slip, gamma)
+    return _build(sp_, n, locs[dst, 0], locs[dst, 1], slip, gamma, ends)
 
 
-def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> Domain:
+def make(
+    gamma: float = 0.95,
+    size: int = 5,
+    *,
+    slip: float = 0.2,
+    terminals: int = 4,
+    episode_end: str = "destination",
+) -> Domain:
     """Build the flat GoalNav domain.
 
     Parameters
     ----------
-    gamma, size, slip, terminals
+    gamma, size, slip, terminals, episode_end
         As for :func:`make_mdp`.
 
     Returns
@@ -167,10 +213,12 @@ def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: in
         ``.state_reward`` (S,) +5 in goal states, ``.landmarks`` the destinations' cells,
         ``.graph`` the task graph Root -> Nav(t) (:func:`hmdp.domains.goalnav_graph.build`).
     """
-    mdp = make_mdp(gamma, size, slip=slip, terminals=terminals)
+    mdp = make_mdp(gamma, size, slip=slip, terminals=terminals, episode_end=episode_end)
     n = mdp.space.variable("row").size
     codes = mdp.space.decode()
     feats, names = _cell_features(n, codes[:, 0], codes[:, 1])
+    locs = np.array(list(landmarks(n, terminals).values()), dtype=np.int64)  # [k, 2]
+    at_goal = (codes[:, 0] == locs[codes[:, 2], 0]) & (codes[:, 1] == locs[codes[:, 2], 1])
     return Domain(
         name="goalnav",
         mdp=mdp,
@@ -178,8 +226,10 @@ def make(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: in
         feature_names=names,
         graph=goalnav_graph.build(mdp),
         landmarks=landmarks(n, terminals),
-        state_reward=np.where(mdp.terminal, GOAL_REWARD, 0.0),
-        params=dict(gamma=float(gamma), size=n, slip=float(slip), terminals=int(terminals)),
+        state_reward=np.where(at_goal, GOAL_REWARD, 0.0),
+        params=dict(
+            gamma=float(gamma), size=n, slip=float(slip), terminals=int(terminals), episode_end=episode_end
+        ),
     )
 
 
@@ -202,7 +252,13 @@ def destination_rewards(size: int = 5, terminals: int = 4) -> dict[str, np.ndarr
 
 
 def view(
-    destination: str, gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4
+    destination: str,
+    gamma: float = 0.95,
+    size: int = 5,
+    *,
+    slip: float = 0.2,
+    terminals: int = 4,
+    episode_end: str = "destination",
 ) -> Domain:
     """Build the navigation MDP of one destination on the ``(row, col)`` cells alone.
 
@@ -213,8 +269,9 @@ def view(
     ----------
     destination : str
         A landmark name (``"R"``, ``"G"``, ``"Y"``, ``"B"``).
-    gamma, size, slip, terminals
-        As for :func:`make_mdp`.
+    gamma, size, slip, terminals, episode_end
+        As for :func:`make_mdp` (``"landmark"``: every view has the same model, ending at any
+        landmark; only ``state_reward`` tells the destinations apart).
 
     Returns
     -------
@@ -228,7 +285,7 @@ def view(
         raise SpaceError(f"unknown destination {destination!r}; destinations: {', '.join(locs)}")
     r, c = locs[destination]
     sp_ = FactoredSpace([("row", n), ("col", n)])
-    mdp = _build(sp_, n, np.asarray(r), np.asarray(c), slip, gamma)
+    mdp = _build(sp_, n, np.asarray(r), np.asarray(c), slip, gamma, _ends(episode_end, n, k))
     return Domain(
         name=f"goalnav[{destination}]",
         mdp=mdp,
@@ -237,11 +294,26 @@ def view(
         landmarks={destination: (r, c)},
         state_reward=destination_rewards(n, k)[destination],
         params=dict(
-            destination=destination, gamma=float(gamma), size=n, slip=float(slip), terminals=int(terminals)
+            destination=destination,
+            gamma=float(gamma),
+            size=n,
+            slip=float(slip),
+            terminals=int(terminals),
+            episode_end=episode_end,
         ),
     )
 
 
-def views(gamma: float = 0.95, size: int = 5, *, slip: float = 0.2, terminals: int = 4) -> dict[str, Domain]:
+def views(
+    gamma: float = 0.95,
+    size: int = 5,
+    *,
+    slip: float = 0.2,
+    terminals: int = 4,
+    episode_end: str = "destination",
+) -> dict[str, Domain]:
     """:func:`view` for every destination, in landmark order."""
-    return {d: view(d, gamma, size, slip=slip, terminals=terminals) for d in landmark_names(terminals)}
+    return {
+        d: view(d, gamma, size, slip=slip, terminals=terminals, episode_end=episode_end)
+        for d in landmark_names(terminals)
+    }

@@ -96,6 +96,8 @@ from hmdp._mdp import TabularMDP
 from hmdp._space import FactoredSpace
 from hmdp.domains._domain import Domain
 from hmdp.domains._grid import check_int, check_probability
+from hmdp.execution import rollouts as flat_rollouts
+from hmdp.solvers import value_iteration
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -390,6 +392,8 @@ class JctNavDomain(Domain):
         default_factory=lambda: {"rule": RULES, "intention": INTENTIONS}
     )
     context_edges: tuple[tuple[str, str], ...] = (("rule", "intention"),)
+    pass_reward: float = REWARD_PASS
+    wrong_exit_reward: float | None = None
     _experts: dict[int, Expert] = field(default_factory=dict, repr=False)
 
     @property
@@ -459,8 +463,16 @@ class JctNavDomain(Domain):
         r[rm == DIVIDER] = REWARD_DIVIDER
         r[(rm == JUNCTION) | correct] = REWARD_LANE
         exit_cells = lay.terminal.reshape(-1) & (lay.arm_map.reshape(-1) == ARMS.index(EXIT_ARM[intention]))
-        r[exit_cells & correct] = REWARD_PASS
+        passed = exit_cells & correct
+        if self.wrong_exit_reward is not None:  # leaving the map anywhere but the intended exit
+            r[lay.terminal.reshape(-1) & ~passed] = self.wrong_exit_reward
+        r[passed] = self.pass_reward
         return r
+
+    def pass_cells(self, context: Any) -> np.ndarray:
+        """Where an episode of a context succeeds: the intended exit in a correct lane, bool (S,)."""
+        k = self.context_index(context)
+        return self.mdp.terminal & (self.reward(k) == self.pass_reward)
 
     def initial(self, context: Any) -> np.ndarray:
         """Start distribution of a context: the entry cells of the rule's forward lanes, shape (S,)."""
@@ -497,9 +509,8 @@ class JctNavDomain(Domain):
         cached = self._experts.get(k)
         if cached is not None:
             return cached
-        solvers = importlib.import_module("hmdp.solvers")
         m = self.mdp_for(k)
-        sol = solvers.value_iteration(m, tol=tol, n_threads=1)  # S = N^2 is small: threads only cost
+        sol = value_iteration(m, tol=tol, n_threads=1)  # S = N^2 is small: threads only cost
         values = np.where(m.terminal, self.reward(k), np.asarray(sol.values, dtype=np.float64))
         q = np.asarray(sol.q, dtype=np.float64)
         # ties to the first action, independent of how the solver breaks them
@@ -561,50 +572,28 @@ class JctNavDomain(Domain):
                 f"contexts must be a context or a sequence of them; got {type(contexts).__name__}"
             )
         ep_ctx = np.array([ks[i % len(ks)] for i in range(n)], dtype=np.int64)
-        mdp = self.mdp
-        S, A = mdp.n_states, mdp.n_actions
-        T = mdp.transitions
-        cum = np.cumsum(T.data)
+        S = self.mdp.n_states
         policies = np.stack([self.expert(k).policy for k in range(len(self.contexts))])  # [K, S]
         starts = np.stack([self.initial(k) for k in range(len(self.contexts))])  # [K, S]
         state = np.empty(n, dtype=np.int64)
         for k in np.unique(ep_ctx):
             idx = np.flatnonzero(ep_ctx == k)
             state[idx] = gen.choice(S, size=idx.size, p=starts[k])
-        alive = ~mdp.terminal[state]
-        steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        for _ in range(max_steps):
-            if not alive.any():
-                break
-            ids = np.flatnonzero(alive)
-            s = state[ids]
-            a = policies[ep_ctx[ids], s]
-            steps.append((ids, s, a))
-            row = s * A + a
-            lo, hi = T.indptr[row], T.indptr[row + 1]
-            base = np.where(lo > 0, cum[np.maximum(lo - 1, 0)], 0.0)
-            target = base + gen.random(ids.size) * (cum[hi - 1] - base)
-            pos = np.minimum(np.searchsorted(cum, target, side="right"), hi - 1)
-            state[ids] = T.indices[pos]
-            alive[ids] = ~mdp.terminal[state[ids]]
-        if steps:
-            ep = np.concatenate([st[0] for st in steps])
-            ss = np.concatenate([st[1] for st in steps])
-            aa = np.concatenate([st[2] for st in steps])
-            order = np.argsort(ep, kind="stable")  # episode-major, time order kept
-            ep, ss, aa = ep[order], ss[order], aa[order]
-        else:  # pragma: no cover - starts are never terminal
-            ep = ss = aa = np.zeros(0, dtype=np.int64)
-        offsets = np.concatenate([[0], np.cumsum(np.bincount(ep, minlength=n))]).astype(np.int64)
+        flat = flat_rollouts(self.mdp, policies, state, ep_ctx, gen, max_steps=max_steps)
+        lengths = np.array([a.shape[0] for a in flat.actions], dtype=np.int64)  # [n]
+        ss = np.concatenate([st[:-1] for st in flat.states])
+        aa = np.concatenate(flat.actions)
+        ep = np.repeat(np.arange(n, dtype=np.int64), lengths)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         return Rollouts(
-            states=ss.astype(np.int64),
-            actions=aa.astype(np.int64),
+            states=ss,
+            actions=aa,
             contexts=ep_ctx[ep],
-            episodes=ep.astype(np.int64),
+            episodes=ep,
             offsets=offsets,
             episode_contexts=ep_ctx,
-            final_states=state.copy(),
-            terminated=~alive,
+            final_states=np.array([st[-1] for st in flat.states], dtype=np.int64),
+            terminated=flat.ended,
             context_labels=self.context_labels,
         )
 
@@ -617,6 +606,8 @@ def make(
     *,
     slip: float = 0.1,
     junction: tuple[int, int] | None = None,
+    pass_reward: float = REWARD_PASS,
+    wrong_exit_reward: float | None = None,
 ) -> JctNavDomain:
     """Build the JctNav domain (see the module docstring).
 
@@ -632,6 +623,13 @@ def make(
         Probability that a move veers 45 degrees (half to each side).
     junction : (int, int), optional
         ``(h, v)``, the junction box's top-left cell, overriding the seed.
+    pass_reward : float
+        The reward of the intended exit in a correct lane (the paper's +1).
+    wrong_exit_reward : float, optional
+        The reward of every other border cell where an episode ends (None: the cell's own reward,
+        0 in a correct lane of another exit, as the paper). The IRL task (:mod:`chirl.tasks.jctnav`)
+        uses ``pass_reward=20, wrong_exit_reward=-10``, so that failing to take the intended exit
+        costs more than a success.
 
     Returns
     -------
@@ -672,8 +670,12 @@ def make(
             gamma=float(gamma),
             slip=slip,
             junction=(h, v),
+            pass_reward=float(pass_reward),
+            wrong_exit_reward=None if wrong_exit_reward is None else float(wrong_exit_reward),
         ),
         layout=lay,
+        pass_reward=float(pass_reward),
+        wrong_exit_reward=None if wrong_exit_reward is None else float(wrong_exit_reward),
     )
 
 

@@ -1,0 +1,325 @@
+"""One training run: build the task, draw the demonstrations, learn, plan, score (``chirl train``).
+
+:func:`train` is what ``chirl train`` runs and what every ``chirl bench`` / ``chirl tune`` cell
+calls. :data:`METHODS` lists the methods: the learners of :data:`chirl.baselines.METHODS` and
+the null rows, methods that learn nothing and are scored through exactly the same pipeline:
+
+``random``
+    the uniform policy over primitive actions on the flat task;
+``constant-flat``
+    a constant reward planned the flat learners' way (the ``flat`` leaf problems);
+``constant-hierarchical``
+    constant leaf rewards planned through the task graph, CHIRL's way (the ``abstract`` leaves).
+
+A ``constant-*`` row tries each of :data:`chirl.tasks.CONSTANTS` (-1, 0, +1) and reports the one
+with the lowest EVD (the most the task alone can give it), with its value under ``constant``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from chirl._errors import CHIRLError
+from chirl.tasks import CONSTANTS, OPTIONS, TaskCache
+
+__all__ = ["DOMAIN_OPTIONS", "METHODS", "NULL_METHODS", "train"]
+
+logger = logging.getLogger(__name__)
+
+#: options each domain's task accepts (the rest are refused with a clear message)
+DOMAIN_OPTIONS: dict[str, tuple[str, ...]] = OPTIONS
+
+#: the null rows and the leaf-problem kind each is planned on (None: no planning)
+NULL_METHODS: dict[str, str | None] = {
+    "random": None,
+    "constant-flat": "flat",
+    "constant-hierarchical": "abstract",
+}
+
+
+def _methods() -> dict[str, str | None]:
+    from chirl.baselines import METHODS as LEARNERS
+
+    return {**{m: kind for m, (_, kind) in LEARNERS.items()}, **NULL_METHODS}
+
+
+METHODS: tuple[str, ...] = ("chirl", "chirl-noabs", "hirl", "deepirl", "maxent", *NULL_METHODS)
+"""Every method of ``chirl train`` / ``chirl bench``: the learners, then the null rows."""
+
+_DEFAULT_TASKS = TaskCache()  # the command line's own: one process, one run
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe: NaN and infinities become None."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+def train(
+    domain: str,
+    *,
+    method: str = "chirl",
+    trajectories: int = 64,
+    epochs: int = 500,
+    seed: int = 0,
+    lr: float | None = None,
+    l1: float | None = None,
+    l2: float | None = None,
+    episodes: int = 200,
+    eval_every: int = 0,
+    out: str | os.PathLike[str] | None = None,
+    progress: bool = False,
+    device: str | None = None,
+    domain_options: Mapping[str, Any] | None = None,
+    learner_options: Mapping[str, Any] | None = None,
+    tasks: TaskCache | None = None,
+) -> dict[str, Any]:
+    """One ``chirl train`` run; returns the JSON object the command prints.
+
+    Parameters
+    ----------
+    domain : {"taxi", "goalnav", "jctnav"}
+    method : str
+        One of :data:`METHODS` (a learner or a null row).
+    trajectories : int
+        Number of expert trajectories (episodes from the task's start distribution).
+    epochs : int
+        Training epochs.
+    seed : int
+        Seeds the expert trajectories, the network initialisation and the evaluation episodes.
+    lr, l1, l2 : float, optional
+        Default: the paper's values for the domain (appendix table).
+    episodes : int
+        Episodes executed for the success rate.
+    eval_every : int
+        Record the flat-task EVD in the history every ``eval_every`` epochs (0: only at the end).
+    out : path, optional
+        Directory for history, result, demonstrations and checkpoint.
+    progress : bool
+        tqdm progress bar on stderr.
+    device : str, optional
+        Torch device of the reward network (default CUDA when available).
+    domain_options : mapping, optional
+        Task options (:data:`DOMAIN_OPTIONS`).
+    learner_options : mapping, optional
+        Further keyword arguments of the learner (``model_options``, ``contexts_per_epoch``, ...).
+    tasks : TaskCache, optional
+        Where built tasks are kept between calls (default: one cache for the process).
+
+    Returns
+    -------
+    dict
+        ``evd``, ``evd_random``, ``evd_fraction``, ``evd_normalized``, ``success_rate``,
+        ``mean_return``, ``seconds_per_epoch``, ``epochs``, ``final_nll``, the run's settings and sizes.
+    """
+    from chirl.baselines import make_learner
+
+    kinds = _methods()
+    if method not in kinds:
+        raise CHIRLError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
+    for name, val, lo in (
+        ("trajectories", trajectories, 1),
+        ("epochs", epochs, 0),
+        ("episodes", episodes, 0),
+    ):
+        if isinstance(val, bool) or not isinstance(val, int) or val < lo:
+            raise CHIRLError(f"{name} must be an int >= {lo}; got {val!r}")
+    if domain not in DOMAIN_OPTIONS:
+        raise CHIRLError(f"unknown domain {domain!r}; domains: {', '.join(DOMAIN_OPTIONS)}")
+    t_build = time.perf_counter()
+    task = (tasks if tasks is not None else _DEFAULT_TASKS).get(domain, **dict(domain_options or {}))
+    _check_out(out)
+    _check_device(device)
+    if method in NULL_METHODS:
+        return _null_row(task, domain, method, trajectories, seed, episodes, domain_options, t_build)
+    kind = kinds[method]
+    assert kind is not None  # every learner has a kind
+    hp = dict(task.hyperparameters)
+    config = {
+        "lr": float(hp["lr"] if lr is None else lr),
+        "l1": float(hp["l1"] if l1 is None else l1),
+        "l2": float(hp["l2"] if l2 is None else l2),
+    }
+    trajs = task.expert_trajectories(int(trajectories), int(seed))
+    demos = task.demonstrations(trajs, kind)
+    problems = task.problems(kind)
+    build_seconds = time.perf_counter() - t_build
+
+    def history_evd(learner: Any) -> dict[str, float]:
+        ev = task.evaluate(learner.rewards(), kind, episodes=0)
+        return {"evd": ev.evd, "evd_fraction": ev.evd_fraction}
+
+    learner = make_learner(
+        method,
+        problems,
+        demos,
+        seed=int(seed),
+        eval_every=int(eval_every),
+        evaluate=history_evd if eval_every else None,
+        device=device,
+        **config,
+        **dict(learner_options or {}),
+    )
+    ckpt = Path(out) / "checkpoint" if out is not None else None
+    t0 = time.perf_counter()
+    res = learner.fit(
+        int(epochs), progress=progress, checkpoint=ckpt, checkpoint_every=max(int(epochs) // 5, 1)
+    )
+    train_seconds = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    ev = task.evaluate(learner.rewards(), kind, episodes=int(episodes), rng=int(seed))
+    eval_seconds = time.perf_counter() - t1
+    result: dict[str, Any] = {
+        "domain": domain,
+        "method": method,
+        "kind": kind,
+        "trajectories": int(trajectories),
+        "seed": int(seed),
+        **ev.as_dict(),
+        "episodes": int(episodes),
+        "seconds_per_epoch": float(res.seconds_per_epoch) if res.epochs else float("nan"),
+        "epochs": int(res.epochs),
+        "final_nll": float(learner.history[-1].nll) if learner.history else float("nan"),
+        "first_nll": float(learner.history[0].nll) if learner.history else float("nan"),
+        "n_pairs": int(demos.n_pairs()),
+        "n_segments": len(demos),
+        "expert_success": float(trajs.reached.mean()),
+        "contexts": task.hierarchy.n_contexts,
+        "leaf_states": {p.context.label: int(p.n_states) for p in problems},
+        "parameters": int(sum(p.numel() for p in learner.model.parameters())),
+        "build_seconds": build_seconds,
+        "train_seconds": train_seconds,
+        "eval_seconds": eval_seconds,
+        **config,
+        "domain_options": dict(domain_options or {}),
+        "device": str(learner.model_device),
+    }
+    if out is not None:
+        _write_outputs(Path(out), learner, demos, result)
+    return _clean(result)
+
+
+def _check_out(out: str | os.PathLike[str] | None) -> None:
+    """Refuse an ``out`` directory that cannot be written, before any work is done."""
+    if out is None:
+        return
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".chirl-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise CHIRLError(f"--out {str(path)!r} is not a writable directory: {exc.strerror or exc}") from None
+
+
+def _check_device(device: str | None) -> None:
+    """Refuse a torch device that does not parse or is not on this machine."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise CHIRLError(f"--device {device!r} is not a torch device (try 'cpu' or 'cuda')") from None
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise CHIRLError(f"--device {device!r}: CUDA is not available on this machine")
+        if dev.index is not None and dev.index >= count:
+            raise CHIRLError(f"--device {device!r}: this machine has {count} CUDA device(s)")
+    elif dev.type != "cpu":
+        try:
+            torch.empty(0, device=dev)
+        except (RuntimeError, AssertionError) as exc:
+            raise CHIRLError(f"--device {device!r} is not usable here: {exc}") from None
+
+
+def _null_row(
+    task: Any,
+    domain: str,
+    method: str,
+    trajectories: int,
+    seed: int,
+    episodes: int,
+    domain_options: Mapping[str, Any] | None,
+    t_build: float,
+) -> dict[str, Any]:
+    """Score a null row through the learners' pipeline: no demonstrations, no epochs."""
+    kind = NULL_METHODS[method]
+    build_seconds = time.perf_counter() - t_build
+    t1 = time.perf_counter()
+    constant: float | None = None
+    if kind is None:
+        ev = task.evaluate_random(episodes=int(episodes), rng=int(seed))
+    else:
+        trials = [(task.evaluate(task.constant_rewards(kind, c), kind, episodes=0), c) for c in CONSTANTS]
+        constant = min(trials, key=lambda t: t[0].evd)[1]
+        ev = task.evaluate(task.constant_rewards(kind, constant), kind, episodes=int(episodes), rng=int(seed))
+    result: dict[str, Any] = {
+        "domain": domain,
+        "method": method,
+        "kind": kind,
+        "trajectories": int(trajectories),
+        "seed": int(seed),
+        **ev.as_dict(),
+        "episodes": int(episodes),
+        "seconds_per_epoch": 0.0,
+        "epochs": 0,
+        "final_nll": math.nan,
+        "first_nll": math.nan,
+        "constant": constant,
+        "n_pairs": 0,
+        "n_segments": 0,
+        "expert_success": math.nan,
+        "contexts": task.hierarchy_of(kind or "flat").n_contexts,
+        "leaf_states": {p.context.label: int(p.n_states) for p in task.problems(kind)} if kind else {},
+        "parameters": 0,
+        "build_seconds": build_seconds,
+        "train_seconds": 0.0,
+        "eval_seconds": time.perf_counter() - t1,
+        "domain_options": dict(domain_options or {}),
+        "device": "none",
+    }
+    return _clean(result)
+
+
+def _write_outputs(out: Path, learner: Any, demos: Any, result: Mapping[str, Any]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for r in learner.history:
+        row = {
+            "epoch": r.epoch,
+            "loss": r.loss,
+            "nll": r.nll,
+            "penalty": r.penalty,
+            "seconds": r.seconds,
+            "converged": r.converged,
+            "evd": "" if r.evd is None else r.evd,
+        }
+        row.update({k: v for k, v in r.extra.items()})
+        rows.append(row)
+    fields: list[str] = []
+    for row in rows:
+        fields.extend(k for k in row if k not in fields)
+    with open(out / "history.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields or ["epoch"])
+        w.writeheader()
+        w.writerows(rows)
+    (out / "history.json").write_text(json.dumps(_clean(rows), indent=1))
+    (out / "result.json").write_text(json.dumps(_clean(dict(result)), indent=1))
+    demos.save(out / "demonstrations.npz")
