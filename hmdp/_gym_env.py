@@ -16,6 +16,7 @@ from gymnasium import spaces
 from hmdp._errors import ExecutionError, ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP
 from hmdp._space import State
+from hmdp.execution import sample_successors
 
 __all__ = ["TabularEnv"]
 
@@ -134,11 +135,10 @@ class TabularEnv(gymnasium.Env[Any, Any]):
             s2, p, r = s, 1.0, self.invalid_reward
         else:
             row = s * self.mdp.n_actions + a
+            s2 = int(sample_successors(self._T, np.array([row]), np.array([self.np_random.random()]))[0])
             lo, hi = self._T.indptr[row], self._T.indptr[row + 1]
-            probs = self._T.data[lo:hi]
-            k = int(np.searchsorted(np.cumsum(probs), self.np_random.random() * probs.sum(), side="right"))
-            k = min(k, hi - lo - 1)
-            s2, p, r = int(self._T.indices[lo + k]), float(probs[k]), float(self.mdp.rewards[s, a])
+            p = float(self._T.data[lo:hi][self._T.indices[lo:hi] == s2].sum())
+            r = float(self.mdp.rewards[s, a])
         self.s = s2
         self.last_action = a
         self.elapsed_steps += 1

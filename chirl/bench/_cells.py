@@ -13,6 +13,7 @@ resumed or re-distributed sweep trains every cell exactly as the first attempt w
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib
 import json
@@ -22,11 +23,14 @@ import platform
 import socket
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from threadpoolctl import threadpool_limits
+
 from chirl._errors import CHIRLError
+from hmdp import solvers
 
 __all__ = [
     "BenchError",
@@ -312,8 +316,8 @@ def execute_cell(cell: Cell, fn: CellFunction, threads: int | None = None) -> Ce
     cell : Cell
     fn : CellFunction
     threads : int, optional
-        Limit torch's and numba's thread pools to this many threads while the cell runs (parallel
-        cells on one machine should not oversubscribe its cores).
+        Limit the BLAS / OpenMP, torch and numba thread pools to this many threads while the cell
+        runs (parallel cells on one machine should not oversubscribe its cores).
 
     Returns
     -------
@@ -345,38 +349,29 @@ def execute_cell(cell: Cell, fn: CellFunction, threads: int | None = None) -> Ce
     )
 
 
-class _thread_limit:
-    """Context manager limiting torch's and numba's threads (no-op for ``None``)."""
+@contextlib.contextmanager
+def _thread_limit(n: int | None) -> Iterator[None]:
+    """Limit the BLAS / OpenMP, torch and hmdp (numba) thread pools to ``n`` threads (no-op for None).
 
-    def __init__(self, n: int | None) -> None:
-        self.n = n
-        self._restore: list[Callable[[], None]] = []
-
-    def __enter__(self) -> None:
-        if self.n is None:
-            return
-        n = max(1, int(self.n))
+    BLAS and OpenMP through threadpoolctl, torch with ``torch.set_num_threads`` (where torch is
+    installed), the solvers' numba kernels with :func:`hmdp.solvers.threads` (at most
+    :func:`hmdp.solvers.max_threads`). Every setting is restored on exit.
+    """
+    if n is None:
+        yield
+        return
+    n = max(1, int(n))
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(threadpool_limits(limits=n))
         try:
             import torch
-
-            old_t = torch.get_num_threads()
+        except ImportError:
+            pass
+        else:
+            stack.callback(torch.set_num_threads, torch.get_num_threads())
             torch.set_num_threads(n)
-            self._restore.append(lambda: torch.set_num_threads(old_t))
-        except ImportError:
-            pass
-        try:
-            import numba
-
-            old_n = numba.get_num_threads()
-            numba.set_num_threads(min(n, int(getattr(numba.config, "NUMBA_NUM_THREADS", n))))
-            self._restore.append(lambda: numba.set_num_threads(old_n))
-        except ImportError:
-            pass
-
-    def __exit__(self, *exc: object) -> None:
-        for undo in reversed(self._restore):
-            undo()
-        self._restore.clear()
+        stack.enter_context(solvers.threads(min(n, solvers.max_threads())))
+        yield
 
 
 def machine_description() -> dict[str, Any]:

@@ -30,6 +30,7 @@ from hmdp._errors import ExecutionError, ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP
 from hmdp._space import State
 from hmdp.execution._episode import Call, Decision, Episode
+from hmdp.execution._rollout import sample_successors
 
 __all__ = ["execute"]
 
@@ -261,10 +262,7 @@ def execute(
                 raise ExecutionError(
                     f"subtask {top.name!r} chose action {child!r} at {st!r}, where it is not available"
                 )
-            row = s * A + a
-            lo, hi = T.indptr[row], T.indptr[row + 1]
-            k = _sample(np.cumsum(T.data[lo:hi]), float(gen.random()) * float(T.data[lo:hi].sum()))
-            s2 = int(T.indices[lo + k])
+            s2 = int(sample_successors(T, np.array([s * A + a]), np.array([gen.random()]))[0])
             r = float(mdp.rewards[s, a])
             env_term = env_trunc = False
         else:

@@ -10,6 +10,7 @@ summing to less than 1, terminal states held at ``terminal_values``).
 - :func:`soft_value_iteration` (log-sum-exp, temperature, reward override, finite horizon)
 - :func:`occupancy` (discounted expected visits from a possibly signed start vector)
 - :class:`SolverCache` (memory carried between the solves of one model in a sequence)
+- :func:`threads` / :func:`max_threads` (the numba threads the kernels run on, for a block of solves)
 
 The maths and the stopping rules are in the module docstrings of
 ``hmdp.solvers._common`` (bounds), ``_flat``, ``_soft`` and ``_occupancy``.
@@ -18,6 +19,7 @@ The maths and the stopping rules are in the module docstrings of
 from typing import TYPE_CHECKING, Any
 
 from hmdp.solvers._cache import SolverCache
+from hmdp.solvers._common import max_threads, threads
 from hmdp.solvers._flat import policy_evaluation, policy_iteration, value_iteration
 from hmdp.solvers._occupancy import occupancy
 from hmdp.solvers._results import PolicyIterationResult, SoftValueIterationResult, ValueIterationResult
@@ -48,10 +50,12 @@ __all__ = [
     "SolverCache",
     "SubtaskSolution",
     "ValueIterationResult",
+    "max_threads",
     "occupancy",
     "policy_evaluation",
     "policy_iteration",
     "soft_value_iteration",
     "solve_hierarchy",
+    "threads",
     "value_iteration",
 ]

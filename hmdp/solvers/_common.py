@@ -307,15 +307,44 @@ def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
     return str(value)
 
 
+def max_threads() -> int:
+    """Return the most threads the solvers' kernels can run on in this process.
+
+    Returns
+    -------
+    int
+        numba's thread pool size (``NUMBA_NUM_THREADS``, fixed when numba starts: the
+        number of CPUs unless that variable is set); the upper limit of ``n_threads``.
+    """
+    return int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]  # set at import
+
+
 @contextlib.contextmanager
 def threads(n_threads: int | None) -> Iterator[None]:
-    """Run the enclosed kernels on ``n_threads`` numba threads (all by default)."""
+    """Run the enclosed kernels on ``n_threads`` numba threads (all by default).
+
+    The context manager behind every solver's ``n_threads`` argument; use it directly to limit
+    a whole block of solves (a benchmark cell beside others on one machine). The previous
+    setting is restored on exit.
+
+    Parameters
+    ----------
+    n_threads : int or None
+        Threads in [1, :func:`max_threads`]; None leaves the current setting.
+
+    Raises
+    ------
+    ModelTypeError
+        ``n_threads`` is not an int or None.
+    ModelError
+        ``n_threads`` outside [1, :func:`max_threads`].
+    """
     if n_threads is None:
         yield
         return
     if isinstance(n_threads, bool) or not isinstance(n_threads, (int, np.integer)):
         raise ModelTypeError(f"n_threads must be an int or None; got {type(n_threads).__name__}")
-    limit = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]  # set at import
+    limit = max_threads()
     if not 1 <= n_threads <= limit:
         raise ModelError(f"n_threads must lie in [1, {limit}] on this machine; got {n_threads}")
     old = numba.get_num_threads()
