@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from chirl._errors import CHIRLError
+from chirl._errors import ConfigError
 from chirl._hierarchy import Context
 from chirl._maxent import state_reward_model
 from chirl._problems import LeafProblem, _exit_keys, leaf_rewards_to_abstract
@@ -68,7 +68,7 @@ def optimal_policy(model: SMDP, reward: np.ndarray, *, tol: float = 1e-10) -> np
 
     r = np.asarray(reward, dtype=np.float64)
     if r.shape != (model.n_states,):
-        raise CHIRLError(f"reward must have shape ({model.n_states},); got {r.shape}")
+        raise ConfigError(f"reward must have shape ({model.n_states},); got {r.shape}")
     m = state_reward_model(model, r)
     nt = 1 if m.n_states * m.n_actions < 50_000 else None  # thread start-up dominates small solves
     return _split_ties(m, np.asarray(value_iteration(m, tol=tol, n_threads=nt).q, dtype=np.float64))

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from chirl._errors import CHIRLError
+from chirl._errors import ConfigError
 
 __all__ = ["IGNORE", "OneHotFeatures"]
 
@@ -42,11 +42,11 @@ class OneHotFeatures:
     def __init__(self, space: object, variables: Sequence[str] | None = None) -> None:
         names = tuple(getattr(space, "names", ()))
         if not names:
-            raise CHIRLError(f"OneHotFeatures needs an hmdp.FactoredSpace; got {type(space).__name__}")
+            raise ConfigError(f"OneHotFeatures needs an hmdp.FactoredSpace; got {type(space).__name__}")
         chosen = names if variables is None else tuple(variables)
         unknown = [v for v in chosen if v not in names]
         if unknown:
-            raise CHIRLError(f"unknown state variable(s) {', '.join(unknown)}; variables: {', '.join(names)}")
+            raise ConfigError(f"unknown state variable(s) {', '.join(unknown)}; variables: {', '.join(names)}")
         self.space = space
         self.variables = chosen
         self._positions = [names.index(v) for v in chosen]
@@ -79,11 +79,11 @@ class OneHotFeatures:
         """
         codes = self.space.decode(np.asarray(states, dtype=np.int64))  # type: ignore[attr-defined]
         if isinstance(keep, str):
-            raise CHIRLError(f"keep must be a sequence of variable names, not the string {keep!r}")
+            raise ConfigError(f"keep must be a sequence of variable names, not the string {keep!r}")
         kept = set(self.variables if keep is None else keep)
         unknown = kept - set(self.space.names)  # type: ignore[attr-defined]
         if unknown:
-            raise CHIRLError(f"keep names unknown state variable(s) {', '.join(sorted(map(str, unknown)))}")
+            raise ConfigError(f"keep names unknown state variable(s) {', '.join(sorted(map(str, unknown)))}")
         n = codes.shape[0]
         out = np.zeros((n, self.n_features))
         col = 0

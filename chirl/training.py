@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from chirl._errors import CHIRLError
+from chirl._errors import ConfigError
 from chirl.tasks import CONSTANTS, OPTIONS, TaskCache
 
 __all__ = ["DOMAIN_OPTIONS", "METHODS", "NULL_METHODS", "train"]
@@ -129,16 +129,16 @@ def train(
 
     kinds = _methods()
     if method not in kinds:
-        raise CHIRLError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
+        raise ConfigError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
     for name, val, lo in (
         ("trajectories", trajectories, 1),
         ("epochs", epochs, 0),
         ("episodes", episodes, 0),
     ):
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
-            raise CHIRLError(f"{name} must be an int >= {lo}; got {val!r}")
+            raise ConfigError(f"{name} must be an int >= {lo}; got {val!r}")
     if domain not in DOMAIN_OPTIONS:
-        raise CHIRLError(f"unknown domain {domain!r}; domains: {', '.join(DOMAIN_OPTIONS)}")
+        raise ConfigError(f"unknown domain {domain!r}; domains: {', '.join(DOMAIN_OPTIONS)}")
     t_build = time.perf_counter()
     task = (tasks if tasks is not None else _DEFAULT_TASKS).get(domain, **dict(domain_options or {}))
     _check_out(out)
@@ -223,7 +223,7 @@ def _check_out(out: str | os.PathLike[str] | None) -> None:
         probe.write_text("")
         probe.unlink()
     except OSError as exc:
-        raise CHIRLError(f"--out {str(path)!r} is not a writable directory: {exc.strerror or exc}") from None
+        raise ConfigError(f"--out {str(path)!r} is not a writable directory: {exc.strerror or exc}") from None
 
 
 def _check_device(device: str | None) -> None:
@@ -235,18 +235,18 @@ def _check_device(device: str | None) -> None:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError):
-        raise CHIRLError(f"--device {device!r} is not a torch device (try 'cpu' or 'cuda')") from None
+        raise ConfigError(f"--device {device!r} is not a torch device (try 'cpu' or 'cuda')") from None
     if dev.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
-            raise CHIRLError(f"--device {device!r}: CUDA is not available on this machine")
+            raise ConfigError(f"--device {device!r}: CUDA is not available on this machine")
         if dev.index is not None and dev.index >= count:
-            raise CHIRLError(f"--device {device!r}: this machine has {count} CUDA device(s)")
+            raise ConfigError(f"--device {device!r}: this machine has {count} CUDA device(s)")
     elif dev.type != "cpu":
         try:
             torch.empty(0, device=dev)
         except (RuntimeError, AssertionError) as exc:
-            raise CHIRLError(f"--device {device!r} is not usable here: {exc}") from None
+            raise ConfigError(f"--device {device!r} is not usable here: {exc}") from None
 
 
 def _null_row(

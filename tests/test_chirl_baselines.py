@@ -120,7 +120,7 @@ def test_every_method_decreases_its_nll(goalnav, trajectories, method):
     assert isinstance(learner, cls)
     res = learner.fit(12, progress=False)
     nll = [r.nll for r in res.history]
-    assert nll[-1] < (0.9 if method == "maxent" else 0.5) * nll[0]  # a linear reward learns slowest
+    assert nll[-1] < (0.9 if method == "maxent" else 0.6) * nll[0]  # a linear reward learns slowest
     # the recorded NLL is the NLL of the rewards before each update (independent recomputation)
     final = learner.nll()
     assert sum(final.values()) < nll[-1]

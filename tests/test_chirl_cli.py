@@ -107,7 +107,7 @@ def test_train_out_directory_and_resume(tmp_path, capsys):
 
 def test_train_errors(capsys):
     code, _, err = run(capsys, "train", "taxi", "--map-seed", "3", "--epochs", "1")
-    assert code == 2 and "domain 'taxi' has no option map_seed" in err
+    assert code == 2 and "task 'taxi' has no option map_seed" in err
     code, _, err = run(capsys, "train", "goalnav", "--trajectories", "0")
     assert code == 2 and "trajectories must be an int >= 1; got 0" in err
     with pytest.raises(SystemExit):

@@ -330,7 +330,7 @@ def execute_cell(cell: Cell, fn: CellFunction, threads: int | None = None) -> Ce
         with _thread_limit(threads):
             out = fn(cell)
         result = out if isinstance(out, CellResult) else CellResult.from_mapping(out)
-        if result.epochs != cell.epochs:
+        if result.epochs != cell.epochs and not (result.epochs == 0 and _learns_nothing(cell.method)):
             raise BenchError(
                 f"cell {cell.label()}: asked for {cell.epochs} epochs, the cell trained {result.epochs}"
             )
@@ -397,3 +397,10 @@ def machine_description() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
     }
+
+
+def _learns_nothing(method: str) -> bool:
+    """Return True for the null rows (``random``, ``constant-*``): they train no epochs."""
+    from chirl.training import NULL_METHODS
+
+    return method in NULL_METHODS

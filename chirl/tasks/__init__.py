@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from chirl._errors import CHIRLError
+from chirl._errors import ConfigError
 from chirl.tasks._base import (
     CONSTANTS,
     KINDS,
@@ -61,11 +61,11 @@ def make_task(name: str, **options: Any) -> IRLTask:
     """Build a task by name (``"taxi"``, ``"goalnav"``, ``"jctnav"``) with its options (:data:`OPTIONS`)."""
     cls = TASKS.get(name)
     if cls is None:
-        raise CHIRLError(f"unknown task {name!r}; tasks: {', '.join(TASKS)}")
+        raise ConfigError(f"unknown task {name!r}; tasks: {', '.join(TASKS)}")
     opts = {k: v for k, v in options.items() if v is not None}
     bad = [k for k in opts if k not in OPTIONS[name]]
     if bad:
-        raise CHIRLError(f"task {name!r} has no option {', '.join(bad)}; options: {', '.join(OPTIONS[name])}")
+        raise ConfigError(f"task {name!r} has no option {', '.join(bad)}; options: {', '.join(OPTIONS[name])}")
     if "map_seed" in opts:
         opts["seed"] = opts.pop("map_seed")
     return cls(**opts)

@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from chirl._demos import Demonstrations
-from chirl._errors import CHIRLError
+from chirl._errors import CHIRLTypeError, ConfigError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._planning import TIE_TOLERANCE, optimal_policy
 from chirl._problems import LeafProblem
@@ -107,14 +107,14 @@ def rng_of(rng: int | np.random.Generator | None) -> np.random.Generator:
     if isinstance(rng, np.random.Generator):
         return rng
     if rng is not None and (isinstance(rng, bool) or not isinstance(rng, (int, np.integer))):
-        raise CHIRLError(f"rng must be an int seed, a numpy Generator or None; got {type(rng).__name__}")
+        raise CHIRLTypeError(f"rng must be an int seed, a numpy Generator or None; got {type(rng).__name__}")
     return np.random.default_rng(rng)
 
 
 def check_count(n: object, what: str, lo: int = 1) -> int:
     """``n`` as an int >= ``lo``, or a :class:`CHIRLError` naming ``what``."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < lo:
-        raise CHIRLError(f"{what} must be an int >= {lo}; got {n!r}")
+        raise ConfigError(f"{what} must be an int >= {lo}; got {n!r}")
     return int(n)
 
 
@@ -139,7 +139,7 @@ def absorbing_model(mdp: TabularMDP, terminal: np.ndarray | None = None) -> SMDP
     S, A = mdp.n_states, mdp.n_actions
     term = np.asarray(mdp.terminal if terminal is None else terminal, dtype=bool)
     if term.shape != (S,):
-        raise CHIRLError(f"terminal must have shape ({S},); got {term.shape}")
+        raise ConfigError(f"terminal must have shape ({S},); got {term.shape}")
     avail = np.asarray(mdp.available, dtype=bool).copy()
     avail[term] = True
     keep = np.repeat(~term, A).astype(np.float64)  # [S*A] rows that keep the model's dynamics
@@ -151,7 +151,7 @@ def absorbing_model(mdp: TabularMDP, terminal: np.ndarray | None = None) -> SMDP
     nt = ~term
     if (nt & ~avail.any(axis=1)).any():
         s = int(np.flatnonzero(nt & ~avail.any(axis=1))[0])
-        raise CHIRLError(f"state {s} is neither an episode end nor has an available action")
+        raise ConfigError(f"state {s} is neither an episode end nor has an available action")
     return SMDP.from_arrays(sp.csr_matrix(W + loops), np.zeros((S, A)), available=avail)
 
 
@@ -201,7 +201,7 @@ class IRLTask(abc.ABC):
             leaves on full states (CHIRL without abstraction); ``flat``: the flat learners'.
         """
         if kind not in KINDS:
-            raise CHIRLError(f"unknown kind of leaf problems {kind!r}; kinds: {', '.join(KINDS)}")
+            raise ConfigError(f"unknown kind of leaf problems {kind!r}; kinds: {', '.join(KINDS)}")
         if kind not in self._problems:
             self._problems[kind] = self._build_problems(kind)
         return self._problems[kind]
@@ -286,17 +286,17 @@ class IRLTask(abc.ABC):
             label = hier.context(key).label
             p = probs.get(label)
             if p is None:
-                raise CHIRLError(f"{self.name}: no {kind} leaf problem for context {label!r}")
+                raise ConfigError(f"{self.name}: no {kind} leaf problem for context {label!r}")
             arr = np.asarray(r, dtype=np.float64)
             if arr.shape != (p.n_states,):
-                raise CHIRLError(
+                raise ConfigError(
                     f"{self.name}: reward of context {label!r} must have shape ({p.n_states},) on the {kind} "
                     f"leaf; got {arr.shape}"
                 )
             out[label] = arr
         missing = [lab for lab in probs if lab not in out]
         if missing:
-            raise CHIRLError(f"{self.name}: no learned reward for context(s) {', '.join(missing)}")
+            raise ConfigError(f"{self.name}: no learned reward for context(s) {', '.join(missing)}")
         return out
 
     def __repr__(self) -> str:
@@ -418,7 +418,7 @@ class SharedModelTask(IRLTask):
         K = len(self._contexts)
         pols = np.asarray(policies, dtype=np.float64)
         if pols.shape != (K, self._model.n_states, self._model.n_actions):
-            raise CHIRLError(f"policies must have shape {(K, *self._model.rewards.shape)}; got {pols.shape}")
+            raise ConfigError(f"policies must have shape {(K, *self._model.rewards.shape)}; got {pols.shape}")
         fields = np.array(
             [
                 [

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from chirl._demos import Demonstrations
-from chirl._errors import CHIRLError
+from chirl._errors import ConfigError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._planning import optimal_policy
 from chirl._problems import LeafProblem
@@ -209,7 +209,7 @@ class TaxiTask(IRLTask):
             ]
             return Demonstrations.from_arrays(self.flat_hierarchy, items, self.problems("flat"))
         if trajectories.stacks is None:
-            raise CHIRLError("taxi demonstrations on leaf models need the call stacks of the trajectories")
+            raise ConfigError("taxi demonstrations on leaf models need the call stacks of the trajectories")
         names = self.mdp.actions
         stacked: list[tuple[Sequence[Any], Sequence[Any], Sequence[Sequence[str]]]] = [
             (s.tolist(), [names[int(x)] for x in a], stacks)
@@ -225,7 +225,7 @@ class TaxiTask(IRLTask):
         from chirl._planning import plan
 
         if kind == "flat":
-            raise CHIRLError(
+            raise ConfigError(
                 "taxi: flat rewards are planned on the flat MDP (flat_policy), not the task graph"
             )
         return plan(self.graph, self.problems(kind), self.rewards_by_label(rewards, kind))
