@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import math
 import os
@@ -251,6 +252,67 @@ def test_corrupt_results_are_refused(tmp_path: Path) -> None:
         ResultStore(tmp_path).done()
 
 
+def _corrupt_line_3(tmp_path: Path, edit: Any) -> Path:
+    """A finished sweep's results file with its second row (line 3) replaced by ``edit(fields)``."""
+    cells = _plan(repeats=1)
+    run_sweep(cells, tmp_path, fake_cell, progress=False)
+    path = tmp_path / "results.csv"
+    lines = path.read_bytes().splitlines(keepends=True)
+    fields = next(csv.reader([lines[2].decode()]))
+    line = edit(dict(zip(COLUMNS, fields, strict=True)))
+    path.write_bytes(b"".join([*lines[:2], line, *lines[3:]]))
+    return path
+
+
+def _row_line(row: dict[str, str]) -> bytes:
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerow(row.values())
+    return buf.getvalue().encode()
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "match"),
+    [
+        ("trajectories", "x", r"column 'trajectories' must be a non-negative integer; got 'x'"),
+        ("seed", "-3", r"column 'seed' must be a non-negative integer; got '-3'"),
+        ("epochs", "2.5", r"column 'epochs' must be a non-negative integer; got '2.5'"),
+        ("size", "ten", r"column 'size' must be a non-negative integer or empty; got 'ten'"),
+        ("evd", "x", r"column 'evd' must be a number \(or nan\); got 'x'"),
+        ("success_rate", "", None),  # empty floats read as NaN (chirl.plots): accepted
+        ("options", "[1, 2]", r"column 'options' must be a JSON object; got '\[1, 2\]'"),
+        ("options", "{oops", r"column 'options' must be a JSON object"),
+        ("method", "", r"column 'method' is empty"),
+    ],
+)
+def test_results_fields_of_the_wrong_type_are_refused(
+    tmp_path: Path, column: str, value: str, match: str | None
+) -> None:
+    path = _corrupt_line_3(tmp_path, lambda row: _row_line({**row, column: value}))
+    if match is None:
+        assert ResultStore(tmp_path).rows()[1][column] == value
+        return
+    with pytest.raises(BenchError, match=rf"results\.csv, line 3: {match}"):
+        ResultStore(tmp_path).rows()
+    with pytest.raises(BenchError, match=rf"results\.csv, line 3: {match}"):
+        ResultStore.parse(path.read_bytes(), source=str(path))
+    with pytest.raises(BenchError, match=r"line 3"):  # a resume refuses it before running anything
+        run_sweep(_plan(repeats=2), tmp_path, fake_cell, progress=False)
+
+
+def test_results_row_of_x_fields_and_undecodable_bytes_are_refused(tmp_path: Path) -> None:
+    path = _corrupt_line_3(tmp_path, lambda row: (",".join(["x"] * len(COLUMNS)) + "\n").encode())
+    with pytest.raises(
+        BenchError, match=r"results\.csv, line 3: column 'trajectories' must be a non-negative"
+    ):
+        ResultStore(tmp_path).done()
+    path = _corrupt_line_3(tmp_path / "b", lambda row: _row_line(row).replace(b"toy", b"t\xffy", 1))
+    with pytest.raises(BenchError, match=r"results\.csv, line 3: not UTF-8 text \(byte b'\\xff' at offset"):
+        ResultStore(path.parent).rows()
+    path = _corrupt_line_3(tmp_path / "c", lambda row: b'chirl,"toy\n')  # an unterminated quote
+    with pytest.raises(BenchError, match=r"results\.csv, line \d+: unreadable CSV"):
+        ResultStore(path.parent).rows()
+
+
 def test_failed_cells_get_no_row_and_are_retried(tmp_path: Path) -> None:
     cells = _plan(options={"fail_method": "maxent"})
     rep = run_sweep(cells, tmp_path, fake_cell, progress=False)
@@ -338,7 +400,7 @@ def test_unreachable_scheduler(tmp_path: Path) -> None:
 
 
 # ---- kill -9 mid-sweep, then resume ---------------------------------------------------------------
-def _bench_cmd(out: Path, log: Path, *extra: str) -> list[str]:
+def _bench_cmd(out: Path, log: Path, *extra: str, sleep: str = "0.05") -> list[str]:
     return [
         sys.executable,
         "-m",
@@ -357,7 +419,7 @@ def _bench_cmd(out: Path, log: Path, *extra: str) -> list[str]:
         "--cell",
         FAKE,
         "--option",
-        "sleep=0.05",
+        f"sleep={sleep}",
         "--option",
         f"log={json.dumps(str(log))}",
         "--no-progress",
@@ -426,6 +488,59 @@ def test_sigkill_mid_sweep_then_resume(tmp_path: Path, jobs: str) -> None:
     _check_values(rows, cells)
 
 
+def _alive(p: Any) -> bool:
+    import psutil
+
+    try:
+        return bool(p.is_running() and p.status() != psutil.STATUS_ZOMBIE)
+    except psutil.NoSuchProcess:
+        return False
+
+
+@pytest.mark.slow
+def test_sigkill_of_the_sweep_process_leaves_no_worker_alive(tmp_path: Path) -> None:
+    psutil = pytest.importorskip("psutil")
+    out, log = tmp_path / "sweep", tmp_path / "calls.log"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        _bench_cmd(out, log, "--jobs", "2", sleep="0.3"),
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,  # a group of its own, so the cleanup below can reach leftovers
+    )
+    try:
+        parent = psutil.Process(proc.pid)
+        children: list[Any] = []
+        csv_path = out / "results.csv"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if csv_path.exists() and csv_path.read_bytes().count(b"\n") >= 1 + 2:  # workers ran cells
+                children = parent.children(recursive=True)
+                if len(children) >= 2:
+                    break
+            if proc.poll() is not None:
+                pytest.fail(
+                    f"sweep ended before the kill: {proc.stderr.read().decode() if proc.stderr else ''}"
+                )
+            time.sleep(0.02)
+        assert len(children) >= 2, "no worker processes seen"
+        os.kill(proc.pid, signal.SIGKILL)  # the sweep alone, not its process group
+        proc.wait()
+        gone_by = time.monotonic() + 10
+        alive = children
+        while alive and time.monotonic() < gone_by:
+            alive = [p for p in alive if _alive(p)]
+            time.sleep(0.1)
+        assert not alive, f"still alive 10 s after the sweep was killed: {[(p.pid, p.name()) for p in alive]}"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 def test_cli_quick_defaults(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc = bench_main(
         ["toy", "--methods", "chirl", "--quick", "--out", str(tmp_path), "--cell", FAKE, "--json"]
@@ -443,7 +558,7 @@ def test_cli_quick_defaults(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 
 # ---- the real training code through the harness -------------------------------------------------------
 def _train_direct(cell: Cell) -> dict[str, Any]:
-    from chirl.cli import train
+    from chirl.training import train
 
     opts = dict(cell.options)
     return train(
@@ -494,7 +609,7 @@ def test_quick_sweep_of_the_real_code_then_plot(tmp_path: Path, capsys: pytest.C
         "goalnav",
         "--quick",
         "--methods",
-        "chirl,maxent",
+        "chirl,maxent,random",
         "--option",
         "episodes=10",
         "--out",
@@ -502,13 +617,17 @@ def test_quick_sweep_of_the_real_code_then_plot(tmp_path: Path, capsys: pytest.C
     ]
     assert main([*argv, "--json", "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert (summary["completed"], summary["failed"]) == (2 * 3 * 3, [])
+    assert (summary["completed"], summary["failed"]) == (3 * 3 * 3, [])
     rows = _rows(out)
     assert sorted({int(r["trajectories"]) for r in rows}) == [2, 8, 32]
-    assert {int(r["repeat"]) for r in rows} == {0, 1, 2} and {r["epochs"] for r in rows} == {"30"}
+    assert {int(r["repeat"]) for r in rows} == {0, 1, 2}
+    assert {r["epochs"] for r in rows if r["method"] != "random"} == {"30"}
+    assert {r["epochs"] for r in rows if r["method"] == "random"} == {"0"}  # a null row trains nothing
     for r in rows:
         assert int(r["seed"]) == derive_seed(int(r["repeat"]), r["method"], int(r["trajectories"]))
-        assert 0 <= float(r["evd"]) <= float(r["evd_random"])
+        assert float(r["evd"]) >= 0  # MaxEnt may do worse than random: it cannot tell destinations apart
+        if r["method"] == "chirl":
+            assert float(r["evd"]) <= float(r["evd_random"])
     # one cell recomputed on its own gives its row's numbers
     last = rows[-1]
     cell = plan_cells(
@@ -526,7 +645,7 @@ def test_quick_sweep_of_the_real_code_then_plot(tmp_path: Path, capsys: pytest.C
 def test_real_cell_warms_up_once_per_method_and_task(monkeypatch: pytest.MonkeyPatch) -> None:
     # the first cell of a (domain, options, method) in a process trains one untimed epoch first, so
     # that no cell's seconds per epoch include kernel loading; later cells go straight to work
-    import chirl.cli
+    import chirl.training
     from chirl.bench import _train
 
     calls: list[tuple[str, int, int]] = []
@@ -535,7 +654,7 @@ def test_real_cell_warms_up_once_per_method_and_task(monkeypatch: pytest.MonkeyP
         calls.append((kw["method"], kw["trajectories"], kw["epochs"]))
         return {"evd": 0.0, "seconds_per_epoch": 0.01, "epochs": kw["epochs"], "final_nll": 1.0}
 
-    monkeypatch.setattr(chirl.cli, "train", fake_train)
+    monkeypatch.setattr(chirl.training, "train", fake_train)
     monkeypatch.setattr(_train, "_WARMED", set())
     cells = plan_cells("goalnav", ["chirl", "hirl"], [4], 2, 3, options={"lr": 0.02})
     for c in cells:

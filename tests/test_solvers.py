@@ -565,8 +565,8 @@ def test_callback_loop_equals_fused_kernel(model, data):
         np.testing.assert_array_equal(a.values, b.values)
         assert (a.iterations, a.converged, a.error_bound) == (b.iterations, b.converged, b.error_bound)
         assert [i for i, _ in seen] == list(range(1, b.iterations + 1))
-        if a.converged:
-            assert seen[-1][1] == b.error_bound
+        if a.converged:  # equal, or both below the smallest normal (a subnormal gamma underflows)
+            assert seen[-1][1] == b.error_bound or max(seen[-1][1], b.error_bound) < np.finfo(float).tiny
 
 
 def test_callback_reports_decreasing_bounds():
