@@ -1,16 +1,31 @@
 """Exception hierarchy of :mod:`chirl`.
 
 Each class subclasses the builtin that fits, so callers may catch either ours or
-the builtin (``ValueError`` for a bad value).
+the builtin (``ValueError`` for a bad value, ``TypeError`` for a wrong kind).
 """
 
 from __future__ import annotations
 
-__all__ = ["CHIRLError", "ContextError", "DemonstrationError"]
+__all__ = [
+    "CHIRLError",
+    "CHIRLTypeError",
+    "CheckpointError",
+    "ConfigError",
+    "ContextError",
+    "DemonstrationError",
+]
 
 
 class CHIRLError(Exception):
     """Base class of every error raised by :mod:`chirl`."""
+
+
+class CHIRLTypeError(CHIRLError, TypeError):
+    """An argument has the wrong kind (type); the message names the argument and what it got."""
+
+
+class ConfigError(CHIRLError, ValueError):
+    """An argument has a bad value (an epoch count, a learning rate, a scale); the message quotes it."""
 
 
 class ContextError(CHIRLError, ValueError):
@@ -18,4 +33,8 @@ class ContextError(CHIRLError, ValueError):
 
 
 class DemonstrationError(CHIRLError, ValueError):
-    """Demonstrations are malformed; the message names the trajectory and step at fault."""
+    """Demonstrations are malformed; the message names the trajectory and step (or the file) at fault."""
+
+
+class CheckpointError(CHIRLError, ValueError):
+    """A learner checkpoint is missing, unreadable or inconsistent; the message names the path."""

@@ -20,10 +20,14 @@ problems (the flat MDP per context, full-state subtask models).
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import io
 import json
 import logging
 import math
+import numbers
 import os
+import pickle
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -34,7 +38,7 @@ import numpy as np
 import torch
 
 from chirl._demos import Demonstrations
-from chirl._errors import DemonstrationError
+from chirl._errors import CheckpointError, CHIRLTypeError, ConfigError, DemonstrationError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._maxent import DemoStatistics, MaxEntStep, maxent_step
 from chirl._problems import LeafProblem, problems_by_context
@@ -45,7 +49,9 @@ __all__ = ["CHIRL", "EpochRecord", "TrainingResult"]
 
 logger = logging.getLogger(__name__)
 
-_META = "chirl.CHIRL/1"
+_META = "chirl.CHIRL/2"  # meta.json records the epoch and SHA-256 of state.pt; state.pt its epoch
+_META_V1 = "chirl.CHIRL/1"  # older checkpoints: no consistency record, read unchecked (with a warning)
+_STATE, _META_FILE = "state.pt", "meta.json"
 
 
 @dataclass(frozen=True)
@@ -166,23 +172,26 @@ class CHIRL:
         warm_start: bool = True,
     ) -> None:
         if not isinstance(demonstrations, Demonstrations):
-            raise TypeError(f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}")
+            raise CHIRLTypeError(
+                f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}"
+            )
         self.hierarchy = hierarchy if hierarchy is not None else demonstrations.hierarchy
         self.problems = problems_by_context(self.hierarchy, problems)
         if not self.problems:
-            raise ValueError("CHIRL needs at least one leaf problem")
+            raise ConfigError("CHIRL needs at least one leaf problem")
         self.demonstrations = demonstrations
         if scale not in ("sum", "mean"):
-            raise ValueError(f"scale must be 'sum' or 'mean'; got {scale!r}")
+            raise ConfigError(f"scale must be 'sum' or 'mean'; got {scale!r}")
         if contexts_per_epoch is not None and (
             not isinstance(contexts_per_epoch, int)
             or isinstance(contexts_per_epoch, bool)
             or contexts_per_epoch < 1
         ):
-            raise ValueError(f"contexts_per_epoch must be None or an int >= 1; got {contexts_per_epoch!r}")
+            raise ConfigError(f"contexts_per_epoch must be None or an int >= 1; got {contexts_per_epoch!r}")
         for name, val in (("lr", lr), ("l1", l1), ("l2", l2)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0; got {val!r}")
+                raise ConfigError(f"{name} must be a finite number >= 0; got {val!r}")
+        eval_every = _count("eval_every", eval_every)
         self.config: dict[str, Any] = dict(
             lr=float(lr),
             l1=float(l1),
@@ -197,7 +206,7 @@ class CHIRL:
         )
         dims = {p.features.shape[1] for p in self.problems.values()}
         if len(dims) != 1:
-            raise ValueError(f"leaf problems have different feature dimensions {sorted(dims)}")
+            raise ConfigError(f"leaf problems have different feature dimensions {sorted(dims)}")
         self.in_features = dims.pop()
         if reward_model is None:
             reward_model = ModularReward(
@@ -213,7 +222,7 @@ class CHIRL:
             if device is not None:
                 reward_model.to(device)
         if not isinstance(reward_model, torch.nn.Module):
-            raise TypeError(f"reward_model must be a torch nn.Module; got {type(reward_model).__name__}")
+            raise CHIRLTypeError(f"reward_model must be a torch nn.Module; got {type(reward_model).__name__}")
         self.model = reward_model
         self.optimizer = _adam(self.model.parameters(), float(lr))
         self._rng = np.random.default_rng(int(seed))
@@ -429,10 +438,20 @@ class CHIRL:
         checkpoint : path, optional
             Directory to write checkpoints to (every ``checkpoint_every`` epochs and at the end).
         checkpoint_every : int
+            Checkpoint period in epochs (0: only at the end).
+
+        Raises
+        ------
+        ConfigError
+            When ``epochs`` or ``checkpoint_every`` is negative (a :class:`ValueError`).
+        CHIRLTypeError
+            When either is not an integer (a :class:`TypeError`).
         """
         from tqdm.auto import tqdm
 
-        todo = max(int(epochs) - self.epoch, 0)
+        epochs = _count("epochs", epochs)
+        checkpoint_every = _count("checkpoint_every", checkpoint_every)
+        todo = max(epochs - self.epoch, 0)
         bar = tqdm(total=todo, desc="CHIRL", unit="epoch", disable=not progress, leave=False)
         try:
             for _ in range(todo):
@@ -477,7 +496,14 @@ class CHIRL:
         """Write a checkpoint directory: ``state.pt`` and ``meta.json``.
 
         ``state.pt`` holds the reward model's and optimizer's state dicts, each context's warm-start
-        values and its :class:`hmdp.solvers.SolverCache` state (so a resumed run continues exactly).
+        values and its :class:`hmdp.solvers.SolverCache` state (so a resumed run continues exactly),
+        and the epoch. ``meta.json`` holds the configuration, the history, the epoch and the SHA-256
+        of ``state.pt``, so :meth:`resume` can tell that the two files belong together.
+
+        Each file is written whole to a temporary name, synced, and renamed into place, ``state.pt``
+        first and ``meta.json`` last: a save killed part way leaves either the previous checkpoint
+        or a pair that :meth:`resume` refuses (:class:`~chirl.CheckpointError`), never a pair that
+        loads with the weights of one epoch and the metadata of another.
         """
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
@@ -486,19 +512,22 @@ class CHIRL:
             c.label: {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in cache.state_dict().items()}
             for c, cache in self._caches.items()
         }
+        buf = io.BytesIO()
         torch.save(
             {
                 "model": self.model.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "warm": warm,
                 "solver": solver,
+                "epoch": self.epoch,
             },
-            d / "state.pt.tmp",
+            buf,
         )
-        os.replace(d / "state.pt.tmp", d / "state.pt")
+        data = buf.getvalue()
         meta = {
             "format": _META,
             "epoch": self.epoch,
+            "state": {"file": _STATE, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)},
             "config": self.config,
             "default_model": self._default_model,
             "in_features": self.in_features,
@@ -506,9 +535,12 @@ class CHIRL:
             "rng": _jsonable(self._rng.bit_generator.state),
             "history": [asdict(r) for r in self.history],
         }
-        tmp = d / "meta.json.tmp"
-        tmp.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp, d / "meta.json")
+        state_tmp, meta_tmp = d / f"{_STATE}.tmp", d / f"{_META_FILE}.tmp"
+        _write_synced(state_tmp, data)
+        _write_synced(meta_tmp, json.dumps(meta, indent=1).encode())
+        os.replace(state_tmp, d / _STATE)
+        os.replace(meta_tmp, d / _META_FILE)
+        _sync_directory(d)
         return d
 
     @classmethod
@@ -526,16 +558,28 @@ class CHIRL:
 
         The problems and demonstrations must be the ones the checkpoint was trained on; a custom
         reward model must be passed again (freshly built: its state is loaded).
+
+        Raises
+        ------
+        CheckpointError
+            When a file is missing or unreadable, or ``state.pt`` and ``meta.json`` disagree (epoch,
+            SHA-256 of ``state.pt``, length of the history): a save was interrupted, or files of two
+            checkpoints were mixed. The message names the directory and what disagrees.
         """
         d = Path(path)
-        meta = json.loads((d / "meta.json").read_text())
-        if meta.get("format") != _META:
-            raise ValueError(f"{os.fspath(d)!r} is not a CHIRL checkpoint")
-        hierarchy = ContextHierarchy.from_dict(meta["hierarchy"])
+        meta, state = _read_checkpoint(d)
+        try:
+            hierarchy = ContextHierarchy.from_dict(meta["hierarchy"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(
+                f"checkpoint {os.fspath(d)!r}: bad hierarchy in {_META_FILE}: {exc}"
+            ) from exc
         if hierarchy != demonstrations.hierarchy:
-            raise ValueError("checkpoint hierarchy differs from the demonstrations' hierarchy")
+            raise CheckpointError(
+                f"checkpoint {os.fspath(d)!r}: its hierarchy differs from the demonstrations' hierarchy"
+            )
         if reward_model is None and not meta["default_model"]:
-            raise ValueError("this checkpoint has a custom reward model: pass reward_model=")
+            raise ConfigError(f"checkpoint {os.fspath(d)!r} has a custom reward model: pass reward_model=")
         cfg = meta["config"]
         learner = cls(
             problems,
@@ -555,9 +599,8 @@ class CHIRL:
             device=device,
             warm_start=cfg.get("warm_start", True),
         )
-        state = torch.load(d / "state.pt", map_location=learner.model_device, weights_only=True)
-        learner.model.load_state_dict(state["model"])
-        learner.optimizer.load_state_dict(state["optimizer"])
+        learner.model.load_state_dict(state["model"])  # copies onto the model's device
+        learner.optimizer.load_state_dict(state["optimizer"])  # casts onto the parameters' devices
         learner._warm = {
             hierarchy.context(k): v.numpy().astype(np.float64) for k, v in state.get("warm", {}).items()
         }
@@ -571,6 +614,98 @@ class CHIRL:
             for r in meta["history"]
         ]
         return learner
+
+
+def _count(name: str, value: Any) -> int:
+    """``value`` as an int >= 0 (an epoch count or period), else a CHIRL error naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise CHIRLTypeError(f"{name} must be an int >= 0; got {value!r} ({type(value).__name__})")
+    if value < 0:
+        raise ConfigError(f"{name} must be an int >= 0; got {value!r}")
+    return int(value)
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _sync_directory(d: Path) -> None:
+    """Make the renames into ``d`` durable (POSIX); a no-op where directories cannot be opened."""
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _read_checkpoint(d: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(meta, state)`` of a checkpoint directory, checked to belong together.
+
+    ``state`` is loaded onto the CPU with ``weights_only=True``.
+    """
+    where = f"checkpoint {os.fspath(d)!r}"
+    try:
+        meta = json.loads((d / _META_FILE).read_bytes())
+    except FileNotFoundError:
+        raise CheckpointError(f"{where}: no {_META_FILE} (not a CHIRL checkpoint directory)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{where}: cannot read {_META_FILE}: {exc}") from exc
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    if fmt not in (_META, _META_V1):
+        raise CheckpointError(f"{where} is not a CHIRL checkpoint ({_META_FILE} format {fmt!r})")
+    for key in ("epoch", "history", "config", "hierarchy", "rng", "default_model"):
+        if key not in meta:
+            raise CheckpointError(f"{where}: {_META_FILE} has no {key!r} entry")
+    epoch = meta["epoch"]
+    if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
+        raise CheckpointError(f"{where}: {_META_FILE} epoch must be an int >= 0; got {epoch!r}")
+    if not isinstance(meta["history"], list) or len(meta["history"]) != epoch:
+        n = len(meta["history"]) if isinstance(meta["history"], list) else meta["history"]
+        raise CheckpointError(
+            f"{where}: {_META_FILE} is at epoch {epoch} but holds a history of {n!r} epochs"
+        )
+    try:
+        data = (d / _STATE).read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{where}: no {_STATE} beside {_META_FILE}") from None
+    except OSError as exc:
+        raise CheckpointError(f"{where}: cannot read {_STATE}: {exc}") from exc
+    state: Any = None
+    load_error: Exception | None = None
+    try:
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, KeyError, AttributeError) as exc:
+        load_error = exc
+    if fmt == _META_V1:
+        logger.warning("%s: an old checkpoint without a consistency record; read unchecked", where)
+    else:
+        if isinstance(state, dict) and state.get("epoch") != epoch:
+            raise CheckpointError(
+                f"{where} is inconsistent: {_STATE} holds epoch {state.get('epoch')!r} but {_META_FILE} "
+                f"epoch {epoch} (a save interrupted between its two files, or files of two checkpoints)"
+            )
+        rec = meta.get("state")
+        want = rec.get("sha256") if isinstance(rec, dict) else None
+        got = hashlib.sha256(data).hexdigest()
+        if want != got:
+            raise CheckpointError(
+                f"{where} is inconsistent: {_STATE} has SHA-256 {got[:16]}..., {_META_FILE} (epoch "
+                f"{epoch}) recorded {str(want)[:16]}... (a save interrupted between its two files, or "
+                "files of two checkpoints)"
+            )
+    if load_error is not None:
+        raise CheckpointError(f"{where}: cannot load {_STATE}: {load_error}") from load_error
+    if not isinstance(state, dict) or "model" not in state or "optimizer" not in state:
+        raise CheckpointError(f"{where}: {_STATE} does not hold a model and an optimizer state")
+    return meta, state
 
 
 def _drop_negligible(grads: np.ndarray, dtype: torch.dtype) -> np.ndarray:

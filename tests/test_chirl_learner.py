@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
 import time
 
 import numpy as np
@@ -11,7 +13,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from chirl import CHIRL, Context, RewardModel
+from chirl import CHIRL, CHIRLError, Context, RewardModel
+from chirl._errors import CheckpointError, CHIRLTypeError, ConfigError
 from chirl.metrics import leaf_evd
 from tests._chirl_helpers import goalnav_demos, goalnav_hierarchy, goalnav_problems
 
@@ -75,6 +78,72 @@ def test_checkpoint_and_resume_continue_exactly(goalnav, tmp_path):
     for x, y in zip(resumed.model.parameters(), straight.model.parameters(), strict=True):
         assert torch.equal(x, y)
     assert (tmp_path / "ckpt" / "state.pt").exists() and (tmp_path / "ckpt" / "meta.json").exists()
+
+
+def test_torn_checkpoint_is_refused(goalnav, tmp_path):
+    """A kill between save's two files left epoch-5 weights beside epoch-2 metadata: resume refuses it."""
+    _, probs, demos = goalnav
+    learner = CHIRL(probs, demos, seed=1, eval_every=0)
+    learner.fit(2, progress=False, checkpoint=tmp_path / "ckpt")
+    learner.fit(5, progress=False, checkpoint=tmp_path / "later")
+    shutil.copyfile(tmp_path / "later" / "state.pt", tmp_path / "ckpt" / "state.pt")  # weights replaced only
+    with pytest.raises(
+        CheckpointError, match=r"ckpt'? is inconsistent: state\.pt holds epoch 5 but meta\.json epoch 2"
+    ):
+        CHIRL.resume(tmp_path / "ckpt", probs, demos)
+    # the intact checkpoint still resumes, at its own epoch
+    assert CHIRL.resume(tmp_path / "later", probs, demos).epoch == 5
+
+
+def test_checkpoint_consistency_checks(goalnav, tmp_path):
+    _, probs, demos = goalnav
+    for seed, d in ((1, "a"), (2, "b")):
+        CHIRL(probs, demos, seed=seed, eval_every=0).fit(2, progress=False, checkpoint=tmp_path / d)
+    a = tmp_path / "a"
+    # same epoch, other weights: only the hash can tell
+    shutil.copyfile(tmp_path / "b" / "state.pt", a / "state.pt")
+    with pytest.raises(
+        CheckpointError, match=r"'.*a' is inconsistent: state\.pt has SHA-256 .* meta\.json \(epoch 2\)"
+    ):
+        CHIRL.resume(a, probs, demos)
+    # a truncated weights file
+    data = (tmp_path / "b" / "state.pt").read_bytes()
+    (a / "state.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="inconsistent"):
+        CHIRL.resume(a, probs, demos)
+    # metadata whose history disagrees with its epoch
+    meta = json.loads((tmp_path / "b" / "meta.json").read_text())
+    (a / "state.pt").write_bytes(data)
+    (a / "meta.json").write_text(json.dumps({**meta, "history": meta["history"][:1]}))
+    with pytest.raises(CheckpointError, match="at epoch 2 but holds a history of 1 epochs"):
+        CHIRL.resume(a, probs, demos)
+    (a / "meta.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match=r"cannot read meta\.json"):
+        CHIRL.resume(a, probs, demos)
+    (a / "meta.json").unlink()
+    with pytest.raises(CheckpointError, match=r"no meta\.json"):
+        CHIRL.resume(a, probs, demos)
+    (tmp_path / "b" / "state.pt").unlink()
+    with pytest.raises(CheckpointError, match=r"'.*b': no state\.pt beside meta\.json"):
+        CHIRL.resume(tmp_path / "b", probs, demos)
+    assert issubclass(CheckpointError, CHIRLError) and issubclass(CheckpointError, ValueError)
+
+
+def test_fit_rejects_bad_counts(goalnav):
+    _, probs, demos = goalnav
+    learner = CHIRL(probs, demos, seed=0, eval_every=0)
+    with pytest.raises(ConfigError, match=r"epochs must be an int >= 0; got -1"):
+        learner.fit(-1, progress=False)
+    with pytest.raises(ValueError, match="checkpoint_every must be an int >= 0; got -5"):
+        learner.fit(2, progress=False, checkpoint_every=-5)
+    with pytest.raises(CHIRLTypeError, match=r"epochs must be an int >= 0; got 2.5 \(float\)"):
+        learner.fit(2.5, progress=False)
+    with pytest.raises(TypeError, match="epochs must be an int"):
+        learner.fit(True, progress=False)
+    assert learner.epoch == 0 and not learner.history
+    with pytest.raises(ConfigError, match="eval_every must be an int >= 0; got -1"):
+        CHIRL(probs, demos, eval_every=-1)
+    assert learner.fit(np.int64(1), progress=False).epochs == 1
 
 
 class LinearContextReward(RewardModel):
