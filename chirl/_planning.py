@@ -82,7 +82,7 @@ def _split_ties(model: SMDP, q: np.ndarray) -> np.ndarray:
     scale = TIE_TOLERANCE * (1.0 + np.abs(np.where(avail, q, 0.0)).max())
     pi = (q >= best - scale).astype(np.float64)
     pi[model.terminal] = avail[model.terminal]
-    pi[pi.sum(axis=1) == 0] = 1.0  # rows with no available action (exits): never used
+    pi[pi.sum(axis=1) == 0, 0] = 1.0  # rows with no available action (exits): never used
     return pi / pi.sum(axis=1, keepdims=True)
 
 

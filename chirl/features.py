@@ -46,7 +46,9 @@ class OneHotFeatures:
         chosen = names if variables is None else tuple(variables)
         unknown = [v for v in chosen if v not in names]
         if unknown:
-            raise ConfigError(f"unknown state variable(s) {', '.join(unknown)}; variables: {', '.join(names)}")
+            raise ConfigError(
+                f"unknown state variable(s) {', '.join(unknown)}; variables: {', '.join(names)}"
+            )
         self.space = space
         self.variables = chosen
         self._positions = [names.index(v) for v in chosen]

@@ -632,11 +632,6 @@ def test_true_leaf_rewards_plan_greedy_where_unique(taxi):
     assert len(probs) == 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug in chirl._planning: _split_ties makes the exit rows (no available action) uniform, so "
-    "LearnedPolicy never collapses a leaf to the deterministic form, even when every live row is one-hot",
-)
 def test_true_leaf_rewards_plan_a_deterministic_policy(taxi):
     assert taxi.plan(taxi.true_rewards()).policy.deterministic is True
 

@@ -176,7 +176,7 @@ def plan_cells(
                             trajectories=n,
                             repeat=r,
                             seed=derive_seed(r, m, n),
-                            epochs=int(epochs),
+                            epochs=0 if _learns_nothing(m) else int(epochs),  # a null row trains nothing
                             size=None if size is None else int(size),
                             options=opts,
                         )
@@ -330,7 +330,7 @@ def execute_cell(cell: Cell, fn: CellFunction, threads: int | None = None) -> Ce
         with _thread_limit(threads):
             out = fn(cell)
         result = out if isinstance(out, CellResult) else CellResult.from_mapping(out)
-        if result.epochs != cell.epochs and not (result.epochs == 0 and _learns_nothing(cell.method)):
+        if result.epochs != cell.epochs:
             raise BenchError(
                 f"cell {cell.label()}: asked for {cell.epochs} epochs, the cell trained {result.epochs}"
             )

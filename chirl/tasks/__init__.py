@@ -65,7 +65,9 @@ def make_task(name: str, **options: Any) -> IRLTask:
     opts = {k: v for k, v in options.items() if v is not None}
     bad = [k for k in opts if k not in OPTIONS[name]]
     if bad:
-        raise ConfigError(f"task {name!r} has no option {', '.join(bad)}; options: {', '.join(OPTIONS[name])}")
+        raise ConfigError(
+            f"task {name!r} has no option {', '.join(bad)}; options: {', '.join(OPTIONS[name])}"
+        )
     if "map_seed" in opts:
         opts["seed"] = opts.pop("map_seed")
     return cls(**opts)

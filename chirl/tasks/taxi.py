@@ -17,7 +17,7 @@ Pipelines (leaf-problem kinds):
     termination predicates are knowledge the task graph gives CHIRL and HIRL, and the
     ``constant-hierarchical`` null row shows what it achieves alone (Put ends only on a delivery).
 ``"full"`` (CHIRL without abstraction)
-    the same leaves on full states (500 each).
+    the same leaves on full states (Nav 500, Get 412, Put 104 rows: the active states and exits).
 ``"flat"`` (MaxEnt, DeepMaxEntIRL)
     one reward on the flat 500-state MDP from whole demonstrations, the delivery states absorbing
     with learned rewards (:mod:`chirl.tasks._base`). The paper appends the context label to a flat
@@ -33,8 +33,9 @@ Features: the 4-tuple ``(row, col, passenger, destination)`` one-hot per variabl
 
 True leaf rewards (a state reward received in ``s``; the paper gives none): Nav(t): -1 on every
 cell but the target, 0 at the target; Get: -1 while the passenger waits, 0 once aboard; Put: -1
-while the passenger is aboard, +20 at the delivered exits and -10 at any other exit. Under each,
-the MAXQ expert's leaf policy is optimal (tested). EVD is measured on the flat task under its true
+while the passenger is aboard, +20 at the delivered exits and -10 at any other exit. Planned
+through the task graph they give EVD 0.14 at slip 0.2 (0 without slip): Get's -1 is paid once
+per macro call, so at one state in 100 a longer Nav call looks cheaper than the expert's. EVD is measured on the flat task under its true
 state-action reward; normalised EVD divides by the sum of |R*(s, a)| over available pairs.
 """
 
