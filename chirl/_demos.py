@@ -14,26 +14,59 @@ context's ``mu_D`` / ``nu_D`` (:meth:`Demonstrations.statistics`).
 
 Stacks cannot tell two consecutive calls of the same child apart: consecutive steps
 whose stacks agree down to a frame are taken as one call of that frame.
+
+The ``imitation`` library's trajectories (``imitation.data.types.Trajectory``: ``obs``
+(T+1, ...), ``acts`` (T, ...), ``infos`` (T,) dicts or None, ``terminal``) cross in both
+directions: :meth:`Demonstrations.to_imitation` writes each segment as one trajectory on
+its leaf model with its context in ``infos``, and :meth:`Demonstrations.from_imitation`
+reads those back, or reads flat trajectories with a context label per step (as
+:meth:`Demonstrations.from_arrays`). ``imitation`` is imported only inside
+:meth:`~Demonstrations.to_imitation`, and only when it is installed.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import pickle
+import zipfile
+import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from chirl._errors import ContextError, DemonstrationError
+from chirl._errors import CHIRLTypeError, ContextError, DemonstrationError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._maxent import DemoStatistics, demo_statistics
 from chirl._problems import LeafProblem, problems_by_context
 
-__all__ = ["Demonstrations", "Segment"]
+__all__ = ["Demonstrations", "ImitationTrajectory", "Segment"]
 
 _FORMAT = "chirl.Demonstrations/1"
+
+# the arrays of a demonstrations file: name -> (dimensions, dtype kinds numpy may read it as)
+_ARRAYS: dict[str, tuple[int, str]] = {
+    "format": (0, "U"),
+    "hierarchy": (0, "U"),
+    "labels": (1, "U"),
+    "n_trajectories": (0, "iu"),
+    "seg_context": (1, "iu"),
+    "seg_trajectory": (1, "iu"),
+    "seg_length": (1, "iu"),
+    "states": (1, "iu"),
+    "steps": (1, "iu"),
+    "actions": (1, "iu"),
+}
+
+# keys of the per-step info dicts that Demonstrations.to_imitation writes
+_INFO_CONTEXT, _INFO_TRAJ, _INFO_STEP, _INFO_NEXT = (
+    "context",
+    "chirl_trajectory",
+    "chirl_step",
+    "chirl_next_step",
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,7 +89,39 @@ def _state_index(x: Any) -> int:
     idx = getattr(x, "index", None)
     if isinstance(idx, (int, np.integer)):
         return int(idx)
-    raise TypeError(f"a state must be an int index or an hmdp State; got {x!r}")
+    raise CHIRLTypeError(f"a state must be an int index or an hmdp State; got {x!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class ImitationTrajectory:
+    """Stand-in for ``imitation.data.types.Trajectory`` when ``imitation`` is not installed.
+
+    The same fields, in the same order, with the same checks, so code written against imitation's
+    trajectories reads it unchanged; :meth:`Demonstrations.to_imitation` returns imitation's own
+    class when it can import it.
+    """
+
+    obs: np.ndarray  # [T+1] int64 states (leaf state indices for Demonstrations.to_imitation)
+    acts: np.ndarray  # [T] int64 actions (leaf action indices)
+    infos: np.ndarray | None  # [T] object: one dict per step, or None
+    terminal: bool  # the trajectory ends in a terminal state (not cut short)
+
+    def __post_init__(self) -> None:
+        if len(self.obs) != len(self.acts) + 1:
+            raise DemonstrationError(
+                f"expected one more observation than actions; got {len(self.obs)} observations and "
+                f"{len(self.acts)} actions"
+            )
+        if self.infos is not None and len(self.infos) != len(self.acts):
+            raise DemonstrationError(
+                f"infos, if present, must hold one entry per action; got {len(self.infos)} infos and "
+                f"{len(self.acts)} actions"
+            )
+        if len(self.acts) == 0:
+            raise DemonstrationError("a trajectory needs at least one action")
+
+    def __len__(self) -> int:
+        return len(self.acts)
 
 
 class Demonstrations:
@@ -356,6 +421,122 @@ class Demonstrations:
         out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
         return cls(hierarchy, out, n_trajectories=len(eps))
 
+    # ---- the imitation library's trajectories -------------------------------------------
+    def to_imitation(
+        self, problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem] | None = None
+    ) -> list[Any]:
+        """Each segment as one ``imitation.data.types.Trajectory`` on its leaf model.
+
+        ``imitation`` is imported here when it is installed; otherwise the trajectories are
+        :class:`ImitationTrajectory`, a frozen dataclass with the same fields.
+
+        Parameters
+        ----------
+        problems : leaf problems, optional
+            When given, ``terminal`` says whether the segment ends in a terminal state of its leaf
+            model; without them every ``terminal`` is True (a segment ends where its subtask returned).
+
+        Returns
+        -------
+        list
+            In segment order, one trajectory per segment: ``obs`` (n+1,) int64 leaf states, ``acts``
+            (n,) int64 leaf actions, ``infos`` (n,) object array of dicts ``{"context": label,
+            "chirl_trajectory": source trajectory, "chirl_step": primitive step of the state,
+            "chirl_next_step": primitive step of the next state}``, and ``terminal``.
+            :meth:`from_imitation` reads them back.
+        """
+        traj_cls = _trajectory_class()
+        table = problems_by_context(self.hierarchy, problems) if problems is not None else None
+        out = []
+        for seg in self.segments:
+            n = len(seg)
+            infos = np.empty(n, dtype=object)
+            for t in range(n):
+                infos[t] = {
+                    _INFO_CONTEXT: seg.context.label,
+                    _INFO_TRAJ: int(seg.trajectory),
+                    _INFO_STEP: int(seg.steps[t]),
+                    _INFO_NEXT: int(seg.steps[t + 1]),
+                }
+            terminal = True
+            if table is not None:
+                prob = _problem(table, seg.context, seg.trajectory, int(seg.steps[0]))
+                terminal = bool(prob.model.terminal[int(seg.states[-1])])
+            out.append(
+                traj_cls(obs=seg.states.copy(), acts=seg.actions.copy(), infos=infos, terminal=terminal)
+            )
+        return out
+
+    @classmethod
+    def from_imitation(
+        cls,
+        hierarchy: ContextHierarchy,
+        trajectories: Iterable[Any],
+        problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem],
+        labels: Sequence[Any] | None = None,
+        *,
+        leaf: bool | None = None,
+    ) -> Demonstrations:
+        """Demonstrations from ``imitation`` trajectories (anything with ``obs``, ``acts``, ``infos``).
+
+        Parameters
+        ----------
+        hierarchy : ContextHierarchy
+        trajectories : iterable of imitation.data.types.Trajectory
+            ``obs`` (T+1,) state indices, ``acts`` (T,) actions (indices into the context's leaf
+            actions, or names), ``infos`` (T,) dicts or None.
+        problems : leaf problems
+            One per labelled context.
+        labels : sequence, optional
+            One entry per trajectory: a context label (str or Context) for all its steps, or a list
+            of T labels. Default: each step's ``infos[t]["context"]``.
+        leaf : bool, optional
+            True: ``obs`` are leaf states and each trajectory is one segment of one context (what
+            :meth:`to_imitation` writes; its ``chirl_*`` infos restore the source trajectory and
+            steps). False: ``obs`` are flat states, split where the label changes and mapped into
+            the leaf models as by :meth:`from_arrays`. Default: True when every step's info carries
+            the ``chirl_trajectory`` key that :meth:`to_imitation` writes, else False.
+
+        Raises
+        ------
+        DemonstrationError
+            When a trajectory lacks the fields, a label is missing or not a context, or a trajectory
+            does not fit its leaf model.
+        """
+        trajs = list(trajectories)
+        if labels is not None and len(labels) != len(trajs):
+            raise DemonstrationError(f"from_imitation: {len(labels)} labels for {len(trajs)} trajectories")
+        rows = [_imitation_fields(tr, i) for i, tr in enumerate(trajs)]
+        labs = [
+            _imitation_labels(infos, len(acts), None if labels is None else labels[i], i)
+            for i, (_, acts, infos) in enumerate(rows)
+        ]
+        if leaf is None:
+            leaf = bool(rows) and all(
+                infos is not None and all(isinstance(x, Mapping) and _INFO_TRAJ in x for x in infos)
+                for _, _, infos in rows
+            )
+        if not leaf:
+            return cls.from_arrays(
+                hierarchy,
+                [(obs.tolist(), acts, lab) for (obs, acts, _), lab in zip(rows, labs, strict=True)],
+                problems,
+            )
+        table = problems_by_context(hierarchy, problems)
+        segs: list[Segment] = []
+        for i, ((obs, acts, infos), lab) in enumerate(zip(rows, labs, strict=True)):
+            ctxs = {_context(hierarchy, x, i, t) for t, x in enumerate(lab)}
+            if len(ctxs) != 1:
+                raise DemonstrationError(
+                    f"trajectory {i}: a leaf-level trajectory is one segment of one context; got "
+                    f"{', '.join(sorted(c.label for c in ctxs))}"
+                )
+            ctx = ctxs.pop()
+            traj, steps = _imitation_steps(infos, len(acts), i)
+            prob = _problem(table, ctx, traj, int(steps[0]))
+            segs.append(_make_segment(ctx, list(obs), list(acts), steps, traj, prob, map_states=False))
+        return cls(hierarchy, segs)
+
     # ---- persistence ----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write to an ``.npz`` file (no pickle): hierarchy as JSON, segments as flat arrays."""
@@ -377,32 +558,190 @@ class Demonstrations:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Demonstrations:
-        """Read a file written by :meth:`save`."""
-        with np.load(path, allow_pickle=False) as z:
-            if "format" not in z or str(z["format"]) != _FORMAT:
-                raise DemonstrationError(f"{os.fspath(path)!r} is not a chirl demonstrations file")
-            hierarchy = ContextHierarchy.from_dict(json.loads(str(z["hierarchy"])))
-            labels = [str(x) for x in z["labels"]]
-            if labels != [c.label for c in hierarchy.contexts]:
-                raise DemonstrationError(f"{os.fspath(path)!r}: context labels do not match its hierarchy")
-            lengths = z["seg_length"]
-            st_off = np.concatenate([[0], np.cumsum(lengths + 1)])
-            ac_off = np.concatenate([[0], np.cumsum(lengths)])
-            states, steps, actions = z["states"], z["steps"], z["actions"]
-            segs = [
-                Segment(
-                    hierarchy.contexts[int(c)],
-                    states[st_off[k] : st_off[k + 1]].copy(),
-                    actions[ac_off[k] : ac_off[k + 1]].copy(),
-                    int(tr),
-                    steps[st_off[k] : st_off[k + 1]].copy(),
+        """Read a file written by :meth:`save`.
+
+        Raises
+        ------
+        DemonstrationError
+            When the file is not a demonstrations file, is truncated or corrupt, or its arrays do not
+            fit together: an array missing or of the wrong dtype or shape, a context index outside
+            the hierarchy, a trajectory index outside ``[0, n_trajectories)``, a segment length below
+            1, or segment lengths that do not add up to the lengths of ``states``, ``steps`` and
+            ``actions``. The message names the file and the problem. A missing file raises
+            ``FileNotFoundError``.
+        """
+        where = repr(os.fspath(path))
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "format" not in z.files or z["format"].shape != () or str(z["format"]) != _FORMAT:
+                    raise DemonstrationError(f"{where} is not a chirl demonstrations file")
+                arrays = {name: z[name] for name in _ARRAYS if name in z.files}
+        except (
+            zipfile.BadZipFile,
+            EOFError,
+            KeyError,
+            ValueError,
+            zlib.error,
+            pickle.UnpicklingError,
+        ) as exc:
+            if isinstance(exc, DemonstrationError):
+                raise
+            raise DemonstrationError(
+                f"{where}: not a readable demonstrations file (truncated or corrupt?): "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
+        for name, (ndim, kinds) in _ARRAYS.items():
+            a = arrays.get(name)
+            if a is None:
+                raise DemonstrationError(f"{where}: array {name!r} is missing")
+            if a.ndim != ndim or a.dtype.kind not in kinds:
+                want = "a scalar" if ndim == 0 else "a 1-d array"
+                kind = "string" if kinds == "U" else "integer"
+                raise DemonstrationError(
+                    f"{where}: array {name!r} must be {want} of {kind} dtype; got shape {a.shape}, "
+                    f"dtype {a.dtype}"
                 )
-                for k, (c, tr) in enumerate(zip(z["seg_context"], z["seg_trajectory"], strict=True))
-            ]
-            return cls(hierarchy, segs, n_trajectories=int(z["n_trajectories"]))
+        try:
+            hierarchy = ContextHierarchy.from_dict(json.loads(str(arrays["hierarchy"])))
+        except (json.JSONDecodeError, TypeError, AttributeError, ContextError) as exc:
+            raise DemonstrationError(f"{where}: bad hierarchy description: {exc}") from None
+        labels = [str(x) for x in arrays["labels"]]
+        if labels != [c.label for c in hierarchy.contexts]:
+            raise DemonstrationError(f"{where}: context labels do not match its hierarchy")
+        n_traj = int(arrays["n_trajectories"])
+        ctx_idx, traj_idx, lengths = (
+            arrays[k].astype(np.int64) for k in ("seg_context", "seg_trajectory", "seg_length")
+        )
+        states, steps, actions = (arrays[k].astype(np.int64) for k in ("states", "steps", "actions"))
+        n_seg = ctx_idx.shape[0]
+        if traj_idx.shape[0] != n_seg or lengths.shape[0] != n_seg:
+            raise DemonstrationError(
+                f"{where}: seg_context, seg_trajectory and seg_length must have one entry per segment; "
+                f"got {n_seg}, {traj_idx.shape[0]} and {lengths.shape[0]}"
+            )
+        if n_traj < 0:
+            raise DemonstrationError(f"{where}: n_trajectories must be >= 0; got {n_traj}")
+        _check_indices(where, "seg_context", ctx_idx, hierarchy.n_contexts, "context index")
+        _check_indices(where, "seg_trajectory", traj_idx, n_traj, "trajectory index")
+        bad = np.flatnonzero((lengths < 1) | (lengths > actions.shape[0]))
+        if bad.size:
+            k = int(bad[0])
+            raise DemonstrationError(
+                f"{where}: segment {k} has length {int(lengths[k])}; a segment holds 1 to "
+                f"{actions.shape[0]} actions (the length of 'actions')"
+            )
+        st_off = np.concatenate([[0], np.cumsum(lengths + 1)])
+        ac_off = np.concatenate([[0], np.cumsum(lengths)])
+        for name, arr, off in (
+            ("states", states, st_off),
+            ("steps", steps, st_off),
+            ("actions", actions, ac_off),
+        ):
+            if int(off[-1]) != arr.shape[0]:
+                raise DemonstrationError(
+                    f"{where}: the segment lengths need {int(off[-1])} entries of {name!r}; it has "
+                    f"{arr.shape[0]} (truncated or inconsistent file)"
+                )
+        segs = [
+            Segment(
+                hierarchy.contexts[int(c)],
+                states[st_off[k] : st_off[k + 1]].copy(),
+                actions[ac_off[k] : ac_off[k + 1]].copy(),
+                int(tr),
+                steps[st_off[k] : st_off[k + 1]].copy(),
+            )
+            for k, (c, tr) in enumerate(zip(ctx_idx, traj_idx, strict=True))
+        ]
+        return cls(hierarchy, segs, n_trajectories=n_traj)
 
 
 # ---- helpers ---------------------------------------------------------------------------------
+def _check_indices(where: str, name: str, idx: np.ndarray, n: int, what: str) -> None:
+    bad = np.flatnonzero((idx < 0) | (idx >= n))
+    if bad.size:
+        k = int(bad[0])
+        raise DemonstrationError(f"{where}: {name}[{k}] = {int(idx[k])} is not a {what} in [0, {n})")
+
+
+def _trajectory_class() -> Any:
+    """``imitation.data.types.Trajectory`` when imitation is installed, else :class:`ImitationTrajectory`."""
+    try:
+        from imitation.data.types import Trajectory
+    except ImportError:
+        return ImitationTrajectory
+    return Trajectory
+
+
+def _imitation_fields(tr: Any, i: int) -> tuple[np.ndarray, list[Any], list[Any] | None]:
+    """``(obs, acts, infos)`` of one imitation-style trajectory, checked for length."""
+    try:
+        obs, acts, infos = tr.obs, tr.acts, tr.infos
+    except AttributeError:
+        raise DemonstrationError(
+            f"trajectory {i}: expected an imitation Trajectory (obs, acts, infos, terminal); got "
+            f"{type(tr).__name__}"
+        ) from None
+    obs = np.asarray(obs)
+    if obs.ndim != 1:
+        raise DemonstrationError(
+            f"trajectory {i}: obs must be state indices of shape (T+1,); got shape {obs.shape}"
+        )
+    acts_list = list(np.asarray(acts).tolist()) if isinstance(acts, np.ndarray) else list(acts)
+    if obs.shape[0] != len(acts_list) + 1:
+        raise DemonstrationError(
+            f"trajectory {i}: {obs.shape[0]} observations for {len(acts_list)} actions; need one more"
+        )
+    if not acts_list:
+        raise DemonstrationError(f"trajectory {i}, step 0: empty trajectory (no action)")
+    info_list = None if infos is None else list(infos)
+    if info_list is not None and len(info_list) != len(acts_list):
+        raise DemonstrationError(f"trajectory {i}: {len(info_list)} infos for {len(acts_list)} actions")
+    return obs, acts_list, info_list
+
+
+def _imitation_labels(infos: list[Any] | None, T: int, given: Any, i: int) -> list[Any]:
+    """Return trajectory ``i``'s T context labels: ``given`` (one or T), else ``infos[t]["context"]``."""
+    if given is not None:
+        if isinstance(given, (str, Context)):
+            return [given] * T
+        lab = list(given)
+        if len(lab) != T:
+            raise DemonstrationError(f"trajectory {i}: {len(lab)} labels for {T} actions")
+        return lab
+    if infos is None:
+        raise DemonstrationError(f"trajectory {i}: no infos to read context labels from; pass labels=")
+    out = []
+    for t, x in enumerate(infos):
+        if not isinstance(x, Mapping) or _INFO_CONTEXT not in x:
+            raise DemonstrationError(
+                f"trajectory {i}, step {t}: infos[{t}] has no {_INFO_CONTEXT!r} entry; pass labels="
+            )
+        out.append(x[_INFO_CONTEXT])
+    return out
+
+
+def _imitation_steps(infos: list[Any] | None, T: int, i: int) -> tuple[int, np.ndarray]:
+    """Source trajectory and the (T+1,) primitive steps of a leaf-level trajectory ``i``.
+
+    Read from :meth:`Demonstrations.to_imitation`'s ``chirl_*`` infos where present, else ``(i, 0..T)``.
+    """
+    if infos is None or not all(isinstance(x, Mapping) and _INFO_TRAJ in x for x in infos):
+        return i, np.arange(T + 1, dtype=np.int64)
+    trajs = {x[_INFO_TRAJ] for x in infos}
+    if len(trajs) != 1:
+        raise DemonstrationError(
+            f"trajectory {i}: its infos name several source trajectories {sorted(trajs)}"
+        )
+    try:
+        steps = [int(x[_INFO_STEP]) for x in infos] + [int(infos[-1][_INFO_NEXT])]
+        traj = int(trajs.pop())
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DemonstrationError(f"trajectory {i}: bad {_INFO_STEP}/{_INFO_NEXT} infos: {exc}") from None
+    if traj < 0:
+        raise DemonstrationError(f"trajectory {i}: source trajectory {traj} must be >= 0")
+    return traj, np.asarray(steps, dtype=np.int64)
+
+
 def _states_actions(states: Any, actions: Any, i: int) -> tuple[list[Any], list[Any]]:
     """Trajectory ``i``'s states and actions as lists, one state more than actions."""
     st, ac = list(states), list(actions)

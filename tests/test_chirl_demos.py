@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from chirl import DemonstrationError, Demonstrations, LeafProblem, Segment
+from chirl import CHIRLError, DemonstrationError, Demonstrations, LeafProblem, Segment
+from chirl._demos import ImitationTrajectory
 from hmdp import SMDP
 from tests._chirl_helpers import taxi_hierarchy
 
@@ -231,3 +232,176 @@ def test_segment_level_errors():
     with pytest.raises(DemonstrationError, match="bad context label"):
         Demonstrations.from_segments(h, [("Taxi", [0, 1], [0])])
     assert issubclass(DemonstrationError, ValueError)
+
+
+# ---- corrupt files ------------------------------------------------------------------------------
+def saved_arrays(tmp_path):
+    h = taxi_hierarchy()
+    d = Demonstrations.from_stacks(h, [STACK_TRAJ, STACK_TRAJ], leaf_problems(h))
+    f = tmp_path / "good.npz"
+    d.save(f)
+    with np.load(f) as z:
+        return f, {k: z[k] for k in z.files}
+
+
+def with_changes(arrays, **changes):
+    out = {k: v for k, v in arrays.items() if k not in changes}
+    out.update({k: v for k, v in changes.items() if v is not None})
+    return out
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        (
+            {"seg_context": np.array([-1, 1, 0, 1])},
+            r"seg_context\[0\] = -1 is not a context index in \[0, 10\)",
+        ),
+        (
+            {"seg_context": np.array([0, 10, 0, 1])},
+            r"seg_context\[1\] = 10 is not a context index in \[0, 10\)",
+        ),
+        (
+            {"seg_trajectory": np.array([0, 0, 1, 2])},
+            r"seg_trajectory\[3\] = 2 is not a trajectory index in \[0, 2\)",
+        ),
+        ({"seg_length": np.array([0, 2, 1, 3])}, r"segment 0 has length 0; a segment holds 1 to 8 actions"),
+        (
+            {"seg_length": np.array([1, 2, 1, 1])},
+            r"the segment lengths need 9 entries of 'states'; it has 12",
+        ),
+        (
+            {"seg_length": np.array([1, 2, 1])},
+            r"seg_context, seg_trajectory and seg_length must have one entry per segment; got 4, 4 and 3",
+        ),
+        (
+            {"actions": np.array([0, 0, 1, 0, 0])},
+            r"the segment lengths need 8 entries of 'actions'; it has 5",
+        ),
+        (
+            {"states": np.zeros(10)},
+            r"array 'states' must be a 1-d array of integer dtype; got shape \(10,\), dtype float64",
+        ),
+        (
+            {"steps": np.zeros((2, 5), np.int64)},
+            r"array 'steps' must be a 1-d array of integer dtype; got shape \(2, 5\)",
+        ),
+        ({"n_trajectories": np.array([2])}, r"array 'n_trajectories' must be a scalar of integer dtype"),
+        ({"labels": np.array([1, 2])}, r"array 'labels' must be a 1-d array of string dtype"),
+        ({"steps": None}, r"array 'steps' is missing"),
+        ({"hierarchy": np.array("{not json")}, r"bad hierarchy description"),
+        (
+            {"hierarchy": np.array('{"variables": [["x", []]]}')},
+            r"bad hierarchy description: variable 'x' has no values",
+        ),
+        ({"labels": np.array(["Get"])}, r"context labels do not match its hierarchy"),
+    ],
+)
+def test_load_refuses_inconsistent_arrays(tmp_path, changes, match):
+    _, arrays = saved_arrays(tmp_path)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **with_changes(arrays, **changes))
+    with pytest.raises(DemonstrationError, match=r"bad\.npz'?: " + match) as info:
+        Demonstrations.load(bad)
+    assert isinstance(info.value, ValueError) and isinstance(info.value, CHIRLError)
+
+
+def test_load_refuses_truncated_and_corrupt_files(tmp_path):
+    good, arrays = saved_arrays(tmp_path)
+    assert Demonstrations.load(good).n_pairs() == 8  # the baseline file is fine
+    data = good.read_bytes()
+    cases = {
+        "truncated.npz": data[: len(data) // 2],  # a zip without its central directory
+        "junk.npz": b"these are not the bytes of a zip file" * 4,
+        "empty.npz": b"",
+    }
+    # a flipped stretch inside a compressed member: zlib cannot inflate it
+    member = data.index(b"states.npy") + 40
+    cases["flipped.npz"] = (
+        data[:member] + bytes(b ^ 0xFF for b in data[member : member + 24]) + data[member + 24 :]
+    )
+    for name, content in cases.items():
+        f = tmp_path / name
+        f.write_bytes(content)
+        with pytest.raises(
+            DemonstrationError, match=rf"{name}'?: not a readable demonstrations file|{name}' is not a chirl"
+        ):
+            Demonstrations.load(f)
+    # an uncompressed file cut inside its last member
+    raw = tmp_path / "raw.npz"
+    np.savez(raw, **arrays)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(raw.read_bytes()[:-200])
+    with pytest.raises(DemonstrationError, match=r"cut\.npz'?: not a readable demonstrations file"):
+        Demonstrations.load(cut)
+    with pytest.raises(FileNotFoundError):
+        Demonstrations.load(tmp_path / "missing.npz")
+
+
+# ---- the imitation library's trajectories ---------------------------------------------------------
+def test_imitation_round_trip_with_the_fallback_dataclass():
+    import dataclasses
+
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    d = Demonstrations.from_stacks(h, [STACK_TRAJ, STACK_TRAJ], probs)
+    trajs = d.to_imitation(probs)
+    assert len(trajs) == len(d) == 4
+    if not _has_imitation():
+        assert all(isinstance(t, ImitationTrajectory) for t in trajs)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            trajs[0].terminal = False  # type: ignore[misc]  # frozen, as imitation's
+    get = trajs[0]
+    assert [f.name for f in dataclasses.fields(get)][:4] == ["obs", "acts", "infos", "terminal"]
+    np.testing.assert_array_equal(get.obs, [0, 1, 2])  # leaf states of Get
+    np.testing.assert_array_equal(get.acts, [1, 0])  # Nav(R), pickup
+    assert list(get.infos) == [
+        {"context": "Get", "chirl_trajectory": 0, "chirl_step": 0, "chirl_next_step": 2},
+        {"context": "Get", "chirl_trajectory": 0, "chirl_step": 2, "chirl_next_step": 3},
+    ]
+    assert get.terminal and trajs[1].terminal  # Get ends in passenger-in-taxi, Nav(R) on its target
+    assert all(t.terminal for t in d.to_imitation())  # without problems: a segment ends where it returned
+    back = Demonstrations.from_imitation(h, trajs, probs)  # labels and steps from the infos
+    _same(back, d)
+    # labels given instead of read, and infos without the chirl_* records: flat trajectories
+    flat = Demonstrations.from_imitation(
+        h,
+        [ImitationTrajectory(np.array([0, 1, 2, 5, 4]), np.array([0, 0, 1, 1]), None, False)],
+        probs,
+        labels=[["Get/Nav(R)", "Get/Nav(R)", "Get", "Get/Nav(R)"]],
+    )
+    _same(
+        flat,
+        Demonstrations.from_arrays(
+            h, [([0, 1, 2, 5, 4], [0, 0, 1, 1], ["Get/Nav(R)", "Get/Nav(R)", "Get", "Get/Nav(R)"])], probs
+        ),
+    )
+    one = Demonstrations.from_imitation(h, [trajs[1]], probs, labels=["Get/Nav(R)"])
+    assert [s.context.label for s in one] == ["Get/Nav(R)"]
+    with pytest.raises(DemonstrationError, match="trajectory 0: no infos to read context labels from"):
+        Demonstrations.from_imitation(
+            h, [ImitationTrajectory(np.array([0, 1]), np.array([0]), None, True)], probs
+        )
+    with pytest.raises(DemonstrationError, match="trajectory 0: expected an imitation Trajectory"):
+        Demonstrations.from_imitation(h, [("not", "one")], probs)
+    with pytest.raises(DemonstrationError, match="one more observation than actions"):
+        ImitationTrajectory(np.array([0, 1]), np.array([0, 0]), None, True)
+    with pytest.raises(DemonstrationError, match="1 labels for 2 trajectories"):
+        Demonstrations.from_imitation(h, trajs[:2], probs, labels=["Get"])
+
+
+def _has_imitation():
+    try:
+        import imitation.data.types  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _same(a, b):
+    assert a.n_trajectories == b.n_trajectories and len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.context == y.context and x.trajectory == y.trajectory
+        np.testing.assert_array_equal(x.states, y.states)
+        np.testing.assert_array_equal(x.actions, y.actions)
+        np.testing.assert_array_equal(x.steps, y.steps)
