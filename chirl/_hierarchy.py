@@ -64,11 +64,18 @@ class ContextHierarchy:
         Variables that may end a context path (have an edge to a dummy leaf). Variables without
         children always may. Default: only those. :meth:`from_taskgraph` marks every subtask family,
         since every subtask has its own leaf MDP (Taxi's ``Get`` is a context, and so is ``Get/Nav(R)``).
+    allowed : iterable of context labels, optional
+        Keep only these contexts (labels in any form :meth:`context` reads; each must be a
+        root-to-leaf path with a value per variable). Default: every path with every combination of
+        values. :meth:`from_taskgraph` passes the graph's call paths, so a subtask called with only
+        some bindings of a family yields only those contexts. A list equal to the full set is the
+        same as the default.
 
     Raises
     ------
     ContextError
-        On an empty or duplicated value set, an edge naming an unknown variable, a self loop, a cycle.
+        On an empty or duplicated value set, an edge naming an unknown variable, a self loop, a cycle,
+        an ``allowed`` label that is not a path of the DAG, or an empty ``allowed``.
 
     Examples
     --------
@@ -83,6 +90,7 @@ class ContextHierarchy:
         edges: Iterable[tuple[str, str]] = (),
         *,
         ends: Iterable[str] | None = None,
+        allowed: Iterable[Context | str | Sequence[Any]] | None = None,
     ) -> None:
         items = list(variables.items()) if isinstance(variables, Mapping) else list(variables)
         if not items:
@@ -142,18 +150,33 @@ class ContextHierarchy:
                     raise ContextError(f"ends names unknown variable {n!r}; known: {', '.join(self._values)}")
                 end_set.add(n)
         self._ends = end_set
-        self._contexts = tuple(self._enumerate())
+        self._set_contexts(tuple(self._enumerate()))
+        self._allowed: frozenset[Context] | None = None
+        if allowed is not None:
+            if isinstance(allowed, (str, Context)):
+                raise ContextError(f"allowed must be an iterable of context labels; got {allowed!r}")
+            keep = frozenset(self.context(label) for label in allowed)
+            if not keep:
+                raise ContextError("allowed is empty: a context hierarchy needs at least one context")
+            if len(keep) < len(self._contexts):
+                self._allowed = keep
+                self._set_contexts(tuple(c for c in self._contexts if c in keep))
+
+    def _set_contexts(self, contexts: tuple[Context, ...]) -> None:
+        self._contexts = contexts
         self._index = {c: i for i, c in enumerate(self._contexts)}
         self._by_label = {c.label: c for c in self._contexts}
 
     # ---- construction from a task graph ---------------------------------------------------
     @classmethod
     def from_taskgraph(cls, graph: Any, *, include_root: bool = False) -> ContextHierarchy:
-        """One variable per subtask family of a MAXQ task graph, edges from parent to child family.
+        """One variable per subtask family of a MAXQ task graph, one context per call path.
 
         A parameterized family (Taxi's ``Nav``) gets one value per binding (``R, G, Y, B``); a normal
-        subtask gets a single value, its own name. Every family may end a path, since each subtask
-        has a leaf MDP of its own. The root subtask is the dummy root unless ``include_root``.
+        subtask gets a single value, its own name. Edges go from parent to child family. The contexts
+        are exactly the graph's call paths below the root (all of them, root included, with
+        ``include_root``): every subtask has a leaf MDP of its own, and a family's binding appears
+        under a parent only where that parent calls it (``allowed``), not every combination of values.
 
         Parameters
         ----------
@@ -166,15 +189,24 @@ class ContextHierarchy:
         -------
         ContextHierarchy
             Taxi: variables Get, Put, Nav (4 values), edges Get -> Nav, Put -> Nav, 10 contexts.
+
+        Raises
+        ------
+        ContextError
+            When a subtask has no name, the graph has no subtask below its root, a call path is
+            recursive, or a call path is not a root-to-leaf path of the family DAG (a family called
+            both from the root and from below it).
         """
         subtasks = list(getattr(graph, "subtasks", ()))
         if not subtasks:
             raise ContextError(f"from_taskgraph: {type(graph).__name__} has no subtasks")
         root = getattr(graph, "root", None)
-        root_name = _subtask_name(root) if root is not None else _subtask_name(subtasks[-1])
+        root_task = root if root is not None else subtasks[-1]
+        root_name = _subtask_name(root_task)
         families: dict[str, list[Hashable]] = {}
         edges: list[tuple[str, str]] = []
         by_name = {_subtask_name(t): t for t in subtasks}
+        by_name.setdefault(root_name, root_task)
         for task in subtasks:
             name = _subtask_name(task)
             if name == root_name and not include_root:
@@ -188,16 +220,24 @@ class ContextHierarchy:
             if name == root_name and not include_root:
                 continue
             fam, _ = subtask_family(task)
-            for child in getattr(task, "children", ()):
-                cname = child if isinstance(child, str) else _subtask_name(child)
-                if cname not in by_name:
-                    continue  # a primitive action
+            for cname in _subtask_children(task, by_name):
                 cfam, _ = subtask_family(by_name[cname])
                 if (fam, cfam) not in edges:
                     edges.append((fam, cfam))
         if not families:
             raise ContextError("from_taskgraph: the task graph has no subtask below its root")
-        return cls(list(families.items()), edges, ends=list(families))
+        paths = _call_paths(root_name, by_name)
+        if not include_root:
+            paths = [p[1:] for p in paths if len(p) > 1]
+        allowed = [tuple(subtask_family(by_name[n]) for n in p) for p in paths]
+        hierarchy = cls(list(families.items()), edges, ends=list(families))
+        try:
+            return cls(list(families.items()), edges, ends=list(families), allowed=allowed)
+        except ContextError as exc:
+            raise ContextError(
+                f"from_taskgraph: a call path is not a path of the subtask families' DAG "
+                f"(roots: {', '.join(hierarchy.roots)}): {exc}"
+            ) from None
 
     # ---- structure ------------------------------------------------------------------------
     @property
@@ -336,11 +376,14 @@ class ContextHierarchy:
             for v in vals:
                 if not isinstance(v, (str, int, float, bool)):
                     raise ContextError(f"variable {n!r}: value {v!r} is not JSON-serialisable")
-        return {
+        out: dict[str, Any] = {
             "variables": [[n, list(vals)] for n, vals in self._values.items()],
             "edges": [list(e) for e in self._edges],
             "ends": sorted(self._ends),
         }
+        if self._allowed is not None:
+            out["contexts"] = [c.label for c in self._contexts]
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ContextHierarchy:
@@ -349,9 +392,11 @@ class ContextHierarchy:
             variables = [(str(n), list(vals)) for n, vals in data["variables"]]
             edges = [(str(u), str(v)) for u, v in data.get("edges", [])]
             ends = [str(n) for n in data.get("ends", [])]
-        except (KeyError, TypeError, ValueError) as exc:
+            contexts = data.get("contexts")
+            allowed = None if contexts is None else [str(c) for c in contexts]
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ContextError(f"not a context hierarchy description: {exc}") from exc
-        return cls(variables, edges, ends=ends)
+        return cls(variables, edges, ends=ends, allowed=allowed)
 
     def to_json(self) -> str:
         """:meth:`to_dict` as a JSON string."""
@@ -381,20 +426,31 @@ class ContextHierarchy:
             self._values == other._values
             and set(self._edges) == set(other._edges)
             and self._ends == other._ends
+            and self._allowed == other._allowed
         )
 
     def __hash__(self) -> int:
-        return hash((tuple(self._values.items()), frozenset(self._edges), frozenset(self._ends)))
+        return hash(
+            (tuple(self._values.items()), frozenset(self._edges), frozenset(self._ends), self._allowed)
+        )
 
     def __repr__(self) -> str:
         vs = ", ".join(f"{n}[{len(v)}]" for n, v in self._values.items())
         return f"ContextHierarchy({vs}; {len(self._edges)} edges, {len(self._contexts)} contexts)"
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"variables": list(self._values.items()), "edges": self._edges, "ends": sorted(self._ends)}
+        allowed = None if self._allowed is None else [c.items() for c in self._contexts]
+        return {
+            "variables": list(self._values.items()),
+            "edges": self._edges,
+            "ends": sorted(self._ends),
+            "allowed": allowed,
+        }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["variables"], state["edges"], ends=state["ends"])  # type: ignore[misc]  # rebuild
+        self.__init__(  # type: ignore[misc]  # rebuild
+            state["variables"], state["edges"], ends=state["ends"], allowed=state.get("allowed")
+        )
 
     # ---- internals ------------------------------------------------------------------------
     def _check_variable(self, variable: str) -> None:
@@ -505,6 +561,11 @@ class ContextHierarchy:
         if ctx not in self._index:  # equal values of another type (1 vs 1.0): canonicalise
             vals = tuple(self._values[n][self.value_index(n, v)] for n, v in items)
             ctx = Context(path, vals, self.label(list(zip(path, vals, strict=True))))
+        if ctx not in self._index:  # a path of the DAG whose values this hierarchy leaves out
+            raise ContextError(
+                f"context label {label!r} ({ctx.label}) is not one of this hierarchy's contexts: "
+                f"{', '.join(c.label for c in self._contexts)}"
+            )
         return ctx
 
 
@@ -513,6 +574,31 @@ def _subtask_name(task: Any) -> str:
     if not isinstance(name, str):
         raise ContextError(f"from_taskgraph: subtask {task!r} has no string name")
     return name
+
+
+def _subtask_children(task: Any, by_name: Mapping[str, Any]) -> list[str]:
+    """Names of a subtask's children that are subtasks (primitive actions left out), in order."""
+    out = []
+    for child in getattr(task, "children", ()):
+        cname = child if isinstance(child, str) else _subtask_name(child)
+        if cname in by_name and cname not in out:
+            out.append(cname)
+    return out
+
+
+def _call_paths(root: str, by_name: Mapping[str, Any]) -> list[tuple[str, ...]]:
+    """Every call path from ``root`` (subtask names, root first), depth first in children order."""
+    out: list[tuple[str, ...]] = []
+
+    def walk(path: tuple[str, ...]) -> None:
+        out.append(path)
+        for c in _subtask_children(by_name[path[-1]], by_name):
+            if c in path:
+                raise ContextError(f"from_taskgraph: recursive call path {' -> '.join((*path, c))}")
+            walk((*path, c))
+
+    walk((root,))
+    return out
 
 
 def subtask_family(task: Any) -> tuple[str, Hashable]:

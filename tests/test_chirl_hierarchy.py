@@ -140,3 +140,64 @@ def test_bad_labels(label, match):
 def test_context_error_is_a_value_error():
     with pytest.raises(ValueError):
         taxi_hierarchy().context("nope")
+
+
+def six_call_path_graph():
+    """Root -> A, B; A -> Nav(R), Nav(G); B -> Nav(Y), Nav(B): 6 call paths below the root."""
+    from hmdp.domains import taxi
+    from hmdp.taskgraph import ParameterizedSubtask, Subtask, TaskGraph
+
+    d = taxi.make()
+    loc = dict(d.landmarks)
+    nav = ParameterizedSubtask(
+        "Nav",
+        parameter=("target", list(loc)),
+        children=["north", "south", "east", "west"],
+        terminates=lambda s, t: (s.row, s.col) == loc[t],
+        abstraction=["row", "col"],
+    )
+    a = Subtask(
+        "A", children=["pickup", nav.bind("R"), nav.bind("G")], terminates=lambda s: s.passenger == "taxi"
+    )
+    b = Subtask(
+        "B", children=["dropoff", nav.bind("Y"), nav.bind("B")], terminates=lambda s: s.passenger != "taxi"
+    )
+    return TaskGraph(d.mdp, Subtask("Root", children=[a, b], terminates=lambda s: False))
+
+
+def test_from_taskgraph_builds_only_the_call_paths():
+    g = six_call_path_graph()
+    assert len([p for p in g.paths() if len(p) > 1]) == 6
+    h = ContextHierarchy.from_taskgraph(g)
+    labels = ["A", "A/Nav(R)", "A/Nav(G)", "B", "B/Nav(Y)", "B/Nav(B)"]
+    assert [c.label for c in h.contexts] == labels  # not the 10 of the families' cross product
+    assert h.n_contexts == 6 and h.values("Nav") == ("R", "G", "Y", "B")
+    assert "A/Nav(Y)" not in h
+    with pytest.raises(ContextError, match=r"'A/Nav\(Y\)'.* is not one of this hierarchy's contexts"):
+        h.context("A/Nav(Y)")
+    with pytest.raises(ContextError, match="not one of this hierarchy's contexts"):
+        h.context(("A", "Nav(B)"))
+    # the restriction survives serialisation and pickling, and takes part in equality
+    back = ContextHierarchy.from_dict(h.to_dict())
+    assert back == h and [c.label for c in back.contexts] == labels
+    assert pickle.loads(pickle.dumps(h)) == h
+    full = ContextHierarchy(list(h.variables.items()), h.edges, ends=h.ends)
+    assert full.n_contexts == 10 and full != h
+    with_root = ContextHierarchy.from_taskgraph(g, include_root=True)
+    assert [c.label for c in with_root.contexts] == ["Root", *(f"Root/{x}" for x in labels)]
+
+
+def test_allowed_contexts_validation():
+    h = taxi_hierarchy()
+    # the full set is the same hierarchy as the default (Taxi's from_taskgraph keeps its serial form)
+    same = ContextHierarchy(h.variables.items(), h.edges, ends=h.ends, allowed=TAXI_LABELS)
+    assert same == h and "contexts" not in same.to_dict()
+    few = ContextHierarchy(h.variables.items(), h.edges, ends=h.ends, allowed=["Put/Nav(B)", "Get"])
+    assert [c.label for c in few.contexts] == ["Get", "Put/Nav(B)"]  # hierarchy order, not the list's
+    assert few.context(1).label == "Put/Nav(B)"
+    with pytest.raises(ContextError, match="allowed is empty"):
+        ContextHierarchy(h.variables.items(), h.edges, ends=h.ends, allowed=[])
+    with pytest.raises(ContextError, match="not a root-to-leaf path"):
+        ContextHierarchy(h.variables.items(), h.edges, ends=h.ends, allowed=["Nav(R)"])
+    with pytest.raises(ContextError, match="iterable of context labels"):
+        ContextHierarchy(h.variables.items(), h.edges, ends=h.ends, allowed="Get")
