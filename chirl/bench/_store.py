@@ -5,7 +5,11 @@ line followed by ``flush`` and ``os.fsync``, by the one process that drives the 
 only compute). A kill can therefore leave at most a partial *last* line, with no newline at its
 end; :meth:`ResultStore.repair` truncates it away before a resumed sweep appends, and the cell
 it belonged to runs again. Any other malformed line is corruption and raises
-:class:`~chirl.bench.BenchError` rather than being dropped silently.
+:class:`~chirl.bench.BenchError` rather than being dropped silently: a header other than
+:data:`COLUMNS`, a row of another width, a field of the wrong type (an integer column that
+does not hold a non-negative integer, a float column that does not parse, ``options`` that
+is not a JSON object, an empty ``method`` or ``domain``), bytes that are not UTF-8, or a line
+the CSV reader cannot parse. The message names the file and the line.
 
 A lock (``fcntl.flock`` on ``DIR/.results.lock``) keeps two sweeps from appending to one
 directory at the same time.
@@ -15,8 +19,10 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import logging
 import os
+import re
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -55,6 +61,49 @@ COLUMNS: tuple[str, ...] = (
 
 KEY_COLUMNS: tuple[str, ...] = ("domain", "size", "method", "trajectories", "repeat", "epochs", "options")
 """Columns that identify a cell (:attr:`chirl.bench.Cell.key`, in this order)."""
+
+
+_INT_COLUMNS: tuple[str, ...] = ("trajectories", "repeat", "seed", "epochs")
+_OPTIONAL_INT_COLUMNS: tuple[str, ...] = ("size",)  # empty: the domain's default
+_FLOAT_COLUMNS: tuple[str, ...] = (
+    "evd",
+    "evd_normalized",
+    "evd_random",
+    "evd_fraction",
+    "nll",
+    "seconds_per_epoch",
+    "seconds",
+    "success_rate",
+)
+_NONEMPTY_COLUMNS: tuple[str, ...] = ("method", "domain")
+_INT = re.compile(r"[0-9]+")
+
+
+def _bad_field(row: dict[str, str]) -> str | None:
+    """Describe the first field of ``row`` that has the wrong type; None when every field is fine."""
+    for c in _NONEMPTY_COLUMNS:
+        if not row[c]:
+            return f"column {c!r} is empty"
+    for c in (*_INT_COLUMNS, *_OPTIONAL_INT_COLUMNS):
+        v = row[c]
+        if not (_INT.fullmatch(v) or (c in _OPTIONAL_INT_COLUMNS and v == "")):
+            want = "a non-negative integer" + (" or empty" if c in _OPTIONAL_INT_COLUMNS else "")
+            return f"column {c!r} must be {want}; got {v!r}"
+    for c in _FLOAT_COLUMNS:
+        v = row[c]
+        if v == "":
+            continue  # written by no version of append, read as NaN by chirl.plots
+        try:
+            float(v)
+        except ValueError:
+            return f"column {c!r} must be a number (or nan); got {v!r}"
+    try:
+        opts = json.loads(row["options"])
+    except json.JSONDecodeError:
+        opts = None
+    if not isinstance(opts, dict):
+        return f"column 'options' must be a JSON object; got {row['options']!r}"
+    return None
 
 
 def _fmt(x: float) -> str:
@@ -117,27 +166,51 @@ class ResultStore:
             return []
         data = self.path.read_bytes()
         data = data[: data.rfind(b"\n") + 1]
-        return self.parse(data.decode(), source=str(self.path))
+        return self.parse(data, source=str(self.path))
 
     @staticmethod
-    def parse(text: str, *, source: str = "results.csv") -> list[dict[str, str]]:
-        """Rows of a results file's text (without a partial last line); checks the header and widths."""
+    def parse(text: str | bytes, *, source: str = "results.csv") -> list[dict[str, str]]:
+        """Rows of a results file's text or bytes (without a partial last line), validated.
+
+        Checks the header, each row's width and each field's type (see the module docstring);
+        bytes must be UTF-8. Raises :class:`~chirl.bench.BenchError` naming ``source`` and the line.
+        """
+        if isinstance(text, bytes):
+            raw = text
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                line = raw[: exc.start].count(b"\n") + 1
+                raise BenchError(
+                    f"{source}, line {line}: not UTF-8 text (byte {raw[exc.start : exc.start + 1]!r} "
+                    f"at offset {exc.start}); the file is corrupt"
+                ) from None
         if not text:
             return []
-        reader = csv.reader(io.StringIO(text))
-        header = next(reader, None)
-        if header is None:
-            return []
-        if tuple(header) != COLUMNS:
-            raise BenchError(
-                f"{source}: header {header!r} is not this harness's columns {list(COLUMNS)!r}; "
-                "write the sweep to a fresh directory"
-            )
-        rows = []
-        for i, rec in enumerate(reader, start=2):
-            if len(rec) != len(COLUMNS):
-                raise BenchError(f"{source}, line {i}: {len(rec)} fields, expected {len(COLUMNS)}: {rec!r}")
-            rows.append(dict(zip(COLUMNS, rec, strict=True)))
+        reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+        try:
+            header = next(reader, None)
+            if header is None:
+                return []
+            if tuple(header) != COLUMNS:
+                raise BenchError(
+                    f"{source}: header {header!r} is not this harness's columns {list(COLUMNS)!r}; "
+                    "write the sweep to a fresh directory"
+                )
+            rows = []
+            for rec in reader:
+                line = reader.line_num
+                if len(rec) != len(COLUMNS):
+                    raise BenchError(
+                        f"{source}, line {line}: {len(rec)} fields, expected {len(COLUMNS)}: {rec!r}"
+                    )
+                row = dict(zip(COLUMNS, rec, strict=True))
+                bad = _bad_field(row)
+                if bad is not None:
+                    raise BenchError(f"{source}, line {line}: {bad}")
+                rows.append(row)
+        except csv.Error as exc:
+            raise BenchError(f"{source}, line {reader.line_num}: unreadable CSV: {exc}") from None
         return rows
 
     def done(self) -> set[tuple[str, ...]]:

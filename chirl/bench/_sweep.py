@@ -6,6 +6,13 @@ One code path for every backend: the pending cells go through ``joblib.Parallel`
 dask.distributed's joblib backend (``joblib.parallel_config(backend="dask")``). Results come
 back to this process as they complete and each is appended to the results file at once, so
 every completed cell survives an interruption and a rerun resumes with the remaining ones.
+
+No loky worker outlives the sweep that started it. Each worker runs a daemon thread that
+checks once a second whether its parent (this process) is still there and ends the worker
+when it is not, so a ``kill -9`` of the sweep leaves nothing running after a second or two
+(loky's own idle timeout would keep them for minutes); idle workers also exit after
+:data:`IDLE_WORKER_TIMEOUT` seconds; and when the sweep ends, normally, on an error or on
+``KeyboardInterrupt``, the worker pool is shut down with its workers killed.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ import json
 import logging
 import os
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack
@@ -32,9 +40,15 @@ from chirl.bench._cells import (
 )
 from chirl.bench._store import ResultStore
 
-__all__ = ["SweepReport", "run_sweep"]
+__all__ = ["IDLE_WORKER_TIMEOUT", "SweepReport", "run_sweep"]
 
 logger = logging.getLogger(__name__)
+
+IDLE_WORKER_TIMEOUT = 10.0
+"""Seconds a loky worker waits for a new cell before it exits (loky's default: 300)."""
+
+PARENT_CHECK_SECONDS = 1.0
+"""How often a loky worker checks that the sweep process that started it is alive."""
 
 
 @dataclass(frozen=True)
@@ -175,7 +189,15 @@ def _backend(stack: ExitStack, jobs: int, scheduler: Any, timeout: float) -> tup
         if jobs == 1:
             return 1, "sequential"
         n = (os.cpu_count() or 1) if jobs == -1 else jobs
-        stack.enter_context(joblib.parallel_config(backend="loky"))
+        stack.enter_context(
+            joblib.parallel_config(
+                backend="loky",
+                idle_worker_timeout=IDLE_WORKER_TIMEOUT,
+                initializer=_exit_with_parent,
+                initargs=(os.getpid(),),
+            )
+        )
+        stack.callback(_shutdown_local_workers)  # runs on normal exit, errors and KeyboardInterrupt
         return n, "loky"
     try:
         from distributed import Client
@@ -196,6 +218,32 @@ def _backend(stack: ExitStack, jobs: int, scheduler: Any, timeout: float) -> tup
     n = sum(client.nthreads().values()) or 1
     logger.info("Dask cluster at %s: %d worker threads", client.scheduler.address, n)
     return n, "dask"
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Loky worker initializer: end this worker as soon as process ``parent`` is gone.
+
+    A daemon thread compares ``os.getppid()`` with ``parent`` every :data:`PARENT_CHECK_SECONDS`;
+    when the sweep process dies (even by SIGKILL, which runs no cleanup) the worker is re-parented
+    and exits at once with ``os._exit``, whatever cell it is running.
+    """
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(PARENT_CHECK_SECONDS)
+
+    threading.Thread(target=watch, name="chirl-bench-parent-watch", daemon=True).start()
+
+
+def _shutdown_local_workers() -> None:
+    """Shut down joblib's loky worker pool and kill its workers (no-op when there is none)."""
+    from joblib.externals.loky import reusable_executor
+
+    executor = getattr(reusable_executor, "_executor", None)  # the pool joblib's loky backend reuses
+    if executor is not None:
+        executor.shutdown(wait=True, kill_workers=True)
 
 
 def _outcomes(
