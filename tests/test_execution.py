@@ -136,6 +136,25 @@ def test_execution_errors() -> None:
         execute(g, object(), 0)
 
 
+def test_rng_must_be_a_generator_an_int_or_none(det) -> None:
+    from hmdp import HMDPError, ModelError
+
+    _, g, hs, _ = det
+    for bad in ("x", 1.5, True, [1, 2], np.random.SeedSequence(0)):
+        with pytest.raises(
+            ModelTypeError, match=r"rng must be a numpy Generator, an int seed or None; got"
+        ) as info:
+            execute(g, hs.policy, rng=bad)
+        assert isinstance(info.value, TypeError) and isinstance(info.value, HMDPError)
+    with pytest.raises(ModelError, match=r"rng must be an int seed >= 0.*got -1"):
+        execute(g, hs.policy, rng=-1)
+    a = execute(g, hs.policy, rng=np.int64(5))  # the accepted kinds all run, and agree
+    b = execute(g, hs.policy, rng=5)
+    assert a.states == b.states
+    assert execute(g, hs.policy, rng=None).length >= 0
+    assert execute(g, hs.policy, rng=np.random.default_rng(5)).states == a.states
+
+
 def test_undiscounted_policy_that_never_ends_is_refused() -> None:
     mdp, _ = corridor()
     mdp1 = mdp.replace(gamma=1.0)

@@ -167,6 +167,29 @@ def test_unknown_abstraction_variable(taxi5):
         TaskGraph(taxi5.mdp, root)
 
 
+def test_abstraction_given_as_a_plain_string():
+    # a str is a sequence of letters; it must not be read as the variables 'r', 'o', 'w'
+    with pytest.raises(
+        TaskGraphError,
+        match=r"subtask 'Nav': abstraction must be a list of variable names \(or None\), not a plain "
+        r"string; got 'row': pass \['row'\]",
+    ):
+        Subtask("Nav", children=MOVES, terminates=lambda s: False, abstraction="row")
+    with pytest.raises(
+        TaskGraphError, match=r"subtask 'Nav': abstraction must be a list .*not a plain string"
+    ):
+        ParameterizedSubtask(
+            "Nav", parameter=("t", ["R"]), children=MOVES, terminates=lambda s, t: False, abstraction="row"
+        )
+    with pytest.raises(
+        TaskGraphError, match=r"abstraction must be a list of variable names \(or None\); got 3"
+    ):
+        Subtask("Nav", children=MOVES, terminates=lambda s: False, abstraction=3)
+    assert Subtask("Nav", children=MOVES, terminates=lambda s: False, abstraction=["row"]).abstraction == (
+        "row",
+    )
+
+
 def test_predicate_raises_or_returns_non_bool(taxi5):
     boom = Subtask("Boom", children=["north"], terminates=lambda s: s.nope == 1)
     with pytest.raises(TaskGraphError, match=r"subtask 'Boom': termination predicate raised AttributeError"):

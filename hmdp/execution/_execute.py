@@ -62,6 +62,19 @@ def _check_max_steps(max_steps: Any) -> int:
     return int(max_steps)
 
 
+def _check_rng(rng: Any) -> RNG:
+    """``rng`` as given when it is a numpy Generator, an int >= 0 or None; else a clear error naming it."""
+    if rng is None or isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, bool) or not isinstance(rng, (int, np.integer)):
+        raise ModelTypeError(
+            f"rng must be a numpy Generator, an int seed or None; got {rng!r} ({type(rng).__name__})"
+        )
+    if rng < 0:
+        raise ModelError(f"rng must be an int seed >= 0 (or a numpy Generator, or None); got {rng}")
+    return int(rng)
+
+
 def _sample(cum: np.ndarray, u: float) -> int:
     """Index of the first cumulative weight above ``u`` (gymnasium's categorical rule)."""
     k = int(np.searchsorted(cum, u, side="right"))
@@ -179,7 +192,7 @@ def execute(
         actions are its action indices (gymnasium's ``Taxi-v4`` for ``taxi.make(size=5)``,
         or :func:`hmdp.envs.make_env`). ``execute`` calls ``env.reset(seed=rng)`` and then
         steps the environment itself until it terminates or truncates or the root returns.
-    rng : numpy Generator, int or None
+    rng : numpy Generator, int >= 0 or None
         Seed of the model simulation and of a stochastic policy's choices; with ``env``, also
         the seed passed to ``env.reset`` (a Generator draws one). Same seed, same episode.
     max_steps : int
@@ -198,10 +211,16 @@ def execute(
         When the policy picks a child the caller does not have, a subtask that is not
         callable (the current state is in its terminal set), an unavailable action, or when
         the episode runs past ``max_steps`` (the partial episode is attached as ``.episode``).
+    ModelTypeError
+        When ``graph``, ``policy``, ``max_steps`` or ``rng`` has the wrong kind (``rng='x'``):
+        a :class:`TypeError`.
+    ModelError
+        When ``max_steps`` or an int ``rng`` is negative.
     """
     mdp = _check_graph(graph)
     _check_policy(policy)
     max_steps = _check_max_steps(max_steps)
+    rng = _check_rng(rng)
     S, A = mdp.n_states, mdp.n_actions
     gen: np.random.Generator | None = None  # the model's sampler (None when an env steps)
     if env is None:

@@ -123,7 +123,12 @@ def _check_children(name: str, children: Any) -> tuple[Any, ...]:
 def _check_abstraction(name: str, abstraction: Any) -> tuple[str, ...] | None:
     if abstraction is None:
         return None
-    if isinstance(abstraction, str) or not isinstance(abstraction, Sequence):
+    if isinstance(abstraction, str):
+        raise TaskGraphError(
+            f"subtask {name!r}: abstraction must be a list of variable names (or None), not a plain "
+            f"string; got {abstraction!r}: pass [{abstraction!r}] to keep that one variable"
+        )
+    if not isinstance(abstraction, Sequence):
         raise TaskGraphError(
             f"subtask {name!r}: abstraction must be a list of variable names (or None); got {abstraction!r}"
         )
