@@ -36,7 +36,8 @@ cell but the target, 0 at the target; Get: -1 while the passenger waits, 0 once 
 while the passenger is aboard, +20 at the delivered exits and -10 at any other exit. Planned
 through the task graph they give EVD 0.14 at slip 0.2 (0 without slip): Get's -1 is paid once
 per macro call, so at one state in 100 a longer Nav call looks cheaper than the expert's. EVD is
-measured on the flat task under its true state-action reward; normalised EVD divides by the sum of |R*(s, a)| over available pairs.
+measured on the flat task under its true state-action reward; normalised EVD divides by the sum
+of |R*(s, a)| over available pairs.
 """
 
 from __future__ import annotations
