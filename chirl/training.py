@@ -28,9 +28,11 @@ from pathlib import Path
 from typing import Any
 
 from chirl._errors import ConfigError
+from chirl.baselines import METHODS as LEARNERS
+from chirl.baselines import make_learner
 from chirl.tasks import CONSTANTS, OPTIONS, TaskCache
 
-__all__ = ["DOMAIN_OPTIONS", "METHODS", "NULL_METHODS", "train"]
+__all__ = ["DOMAIN_OPTIONS", "KINDS", "METHODS", "NULL_METHODS", "train"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,13 +47,10 @@ NULL_METHODS: dict[str, str | None] = {
 }
 
 
-def _methods() -> dict[str, str | None]:
-    from chirl.baselines import METHODS as LEARNERS
+#: the leaf-problem kind of every method (None: the random policy, planned on nothing)
+KINDS: dict[str, str | None] = {**{m: kind for m, (_, kind) in LEARNERS.items()}, **NULL_METHODS}
 
-    return {**{m: kind for m, (_, kind) in LEARNERS.items()}, **NULL_METHODS}
-
-
-METHODS: tuple[str, ...] = ("chirl", "chirl-noabs", "hirl", "deepirl", "maxent", *NULL_METHODS)
+METHODS: tuple[str, ...] = tuple(KINDS)
 """Every method of ``chirl train`` / ``chirl bench``: the learners, then the null rows."""
 
 _DEFAULT_TASKS = TaskCache()  # the command line's own: one process, one run
@@ -125,9 +124,7 @@ def train(
         ``evd``, ``evd_random``, ``evd_fraction``, ``evd_normalized``, ``success_rate``,
         ``mean_return``, ``seconds_per_epoch``, ``epochs``, ``final_nll``, the run's settings and sizes.
     """
-    from chirl.baselines import make_learner
-
-    kinds = _methods()
+    kinds = KINDS
     if method not in kinds:
         raise ConfigError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
     for name, val, lo in (
@@ -183,13 +180,7 @@ def train(
     ev = task.evaluate(learner.rewards(), kind, episodes=int(episodes), rng=int(seed))
     eval_seconds = time.perf_counter() - t1
     result: dict[str, Any] = {
-        "domain": domain,
-        "method": method,
-        "kind": kind,
-        "trajectories": int(trajectories),
-        "seed": int(seed),
-        **ev.as_dict(),
-        "episodes": int(episodes),
+        **_head(domain, method, kind, trajectories, seed, ev, episodes),
         "seconds_per_epoch": float(res.seconds_per_epoch) if res.epochs else float("nan"),
         "epochs": int(res.epochs),
         "final_nll": float(learner.history[-1].nll) if learner.history else float("nan"),
@@ -210,6 +201,21 @@ def train(
     if out is not None:
         _write_outputs(Path(out), learner, demos, result)
     return _clean(result)
+
+
+def _head(
+    domain: str, method: str, kind: str | None, trajectories: int, seed: int, ev: Any, episodes: int
+) -> dict[str, Any]:
+    """Return the keys every run's result starts with: the run's identity and its evaluation."""
+    return {
+        "domain": domain,
+        "method": method,
+        "kind": kind,
+        "trajectories": int(trajectories),
+        "seed": int(seed),
+        **ev.as_dict(),
+        "episodes": int(episodes),
+    }
 
 
 def _check_out(out: str | os.PathLike[str] | None) -> None:
@@ -271,13 +277,7 @@ def _null_row(
         constant = min(trials, key=lambda t: t[0].evd)[1]
         ev = task.evaluate(task.constant_rewards(kind, constant), kind, episodes=int(episodes), rng=int(seed))
     result: dict[str, Any] = {
-        "domain": domain,
-        "method": method,
-        "kind": kind,
-        "trajectories": int(trajectories),
-        "seed": int(seed),
-        **ev.as_dict(),
-        "episodes": int(episodes),
+        **_head(domain, method, kind, trajectories, seed, ev, episodes),
         "seconds_per_epoch": 0.0,
         "epochs": 0,
         "final_nll": math.nan,

@@ -22,7 +22,6 @@ from chirl.tasks._base import (
     IRLTask,
     SharedModelTask,
     absorbing_model,
-    uniform_policy,
 )
 from chirl.tasks.goalnav import GoalNavTask
 from chirl.tasks.jctnav import JctNavTask
@@ -44,7 +43,6 @@ __all__ = [
     "TaxiTask",
     "absorbing_model",
     "make_task",
-    "uniform_policy",
 ]
 
 TASKS: dict[str, type[IRLTask]] = {"goalnav": GoalNavTask, "jctnav": JctNavTask, "taxi": TaxiTask}

@@ -53,7 +53,6 @@ __all__ = [
     "check_count",
     "optimal_policy",
     "rng_of",
-    "uniform_policy",
 ]
 
 #: the constant rewards a ``constant-*`` null row tries (the best EVD is reported)
@@ -303,13 +302,6 @@ class IRLTask(abc.ABC):
         return f"{type(self).__name__}({self.domain!r}, {self.hierarchy.n_contexts} contexts)"
 
 
-def uniform_policy(mdp: TabularMDP) -> np.ndarray:
-    """Return the uniform policy over each state's available actions, shape (S, A)."""
-    avail = np.asarray(mdp.available, dtype=np.float64).copy()
-    avail[avail.sum(axis=1) == 0] = 1.0
-    return avail / avail.sum(axis=1, keepdims=True)
-
-
 class SharedModelTask(IRLTask):
     """A task whose contexts share one flat model and differ only in the true state reward.
 
@@ -402,7 +394,9 @@ class SharedModelTask(IRLTask):
         self, *, episodes: int = 200, rng: int | np.random.Generator | None = 0
     ) -> Evaluation:
         """Score the uniform random policy over primitive actions."""
-        pi = uniform_policy(self._model)
+        from chirl.metrics import random_policy
+
+        pi = random_policy(self._model)
         return self.score(np.broadcast_to(pi, (len(self._contexts), *pi.shape)), episodes=episodes, rng=rng)
 
     def score(

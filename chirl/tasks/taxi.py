@@ -62,7 +62,6 @@ from chirl.tasks._base import (
     absorbing_model,
     check_count,
     rng_of,
-    uniform_policy,
 )
 from hmdp.execution import rollouts
 
@@ -270,7 +269,9 @@ class TaxiTask(IRLTask):
         self, *, episodes: int = 200, rng: int | np.random.Generator | None = 0
     ) -> Evaluation:
         """Score the uniform random policy over the six primitive actions on the flat task."""
-        return self.score_flat(uniform_policy(self.mdp), episodes=episodes, rng=rng)
+        from chirl.metrics import random_policy
+
+        return self.score_flat(random_policy(self.mdp), episodes=episodes, rng=rng)
 
     def score_flat(
         self, policy: np.ndarray, *, episodes: int = 200, rng: int | np.random.Generator | None = 0
