@@ -485,11 +485,43 @@ class CHIRL:
             rewards={c.label: r for c, r in self.rewards().items()},
         )
 
-    def nll(self) -> dict[Context, float]:
-        """NLL of each trained context's demonstrations under the current rewards."""
+    def nll(self, demonstrations: Demonstrations | None = None) -> dict[Context, float]:
+        """NLL of demonstrations under the current rewards, per context.
+
+        Parameters
+        ----------
+        demonstrations : Demonstrations, optional
+            Default: the training demonstrations (scaled as in training, ``scale``), one entry per
+            trained context. Given, e.g. held-out demonstrations: their summed NLL
+            ``-sum log pi(a | s)`` (unscaled) for every context with a leaf problem and at least one
+            demonstrated pair.
+
+        Returns
+        -------
+        dict Context -> float
+
+        Raises
+        ------
+        DemonstrationError
+            When given demonstrations hold a context without a leaf problem here.
+        """
         opts = {"tol": 1e-8, **self.config["solver_options"]}
-        rs = self.rewards(self.trained_contexts)
-        return {c: maxent_step(self.problems[c].model, rs[c], self.stats[c], **opts).nll for c in rs}
+        if demonstrations is None:
+            stats = {c: self.stats[c] for c in self.trained_contexts}
+        else:
+            if not isinstance(demonstrations, Demonstrations):
+                raise CHIRLTypeError(
+                    f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}"
+                )
+            missing = sorted(c.label for c in set(demonstrations.contexts) if c not in self.problems)
+            if missing:
+                raise DemonstrationError(
+                    f"demonstrations of context(s) {', '.join(missing)} have no leaf problem"
+                )
+            every = {c: demonstrations.statistics(p) for c, p in self.problems.items()}
+            stats = {c: st for c, st in every.items() if st.n_pairs > 0}
+        rs = self.rewards(list(stats))
+        return {c: maxent_step(self.problems[c].model, rs[c], stats[c], **opts).nll for c in rs}
 
     # ---- checkpoints -----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> Path:

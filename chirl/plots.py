@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from chirl.bench._cells import BenchError
-from chirl.bench._store import ResultStore
+from chirl.bench._store import ResultStore, typed_row
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -83,19 +83,6 @@ METRIC_LABELS = {
     "success_rate": "success rate",
 }
 
-_INT_COLUMNS = ("trajectories", "repeat", "seed", "epochs")
-_FLOAT_COLUMNS = (
-    "evd",
-    "evd_normalized",
-    "evd_random",
-    "evd_fraction",
-    "nll",
-    "seconds_per_epoch",
-    "seconds",
-    "success_rate",
-)
-
-
 # ---- reading -------------------------------------------------------------------------------------
 def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
     """Rows of one or more sweeps, typed: ints, floats, ``size`` an int (the domain default when blank).
@@ -118,14 +105,10 @@ def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, An
         path = p / ResultStore.FILENAME if p.is_dir() else p
         if not path.exists():
             raise BenchError(f"no results file at {os.fspath(path)!r}")
-        data = path.read_bytes()
-        for raw in ResultStore.parse(data[: data.rfind(b"\n") + 1].decode(), source=str(path)):
-            row: dict[str, Any] = dict(raw)
-            for c in _INT_COLUMNS:
-                row[c] = int(raw[c])
-            for c in _FLOAT_COLUMNS:
-                row[c] = float(raw[c]) if raw[c] else math.nan
-            row["size"] = int(raw["size"]) if raw["size"] else DEFAULT_SIZES.get(raw["domain"], 0)
+        for raw in ResultStore.read(path):
+            row = typed_row(raw)
+            if row["size"] is None:
+                row["size"] = DEFAULT_SIZES.get(row["domain"], 0)
             key = tuple(
                 row[c] for c in ("domain", "size", "method", "trajectories", "repeat", "epochs", "options")
             )

@@ -78,6 +78,7 @@ def train(
     l1: float | None = None,
     l2: float | None = None,
     episodes: int = 200,
+    heldout: int = 0,
     eval_every: int = 0,
     out: str | os.PathLike[str] | None = None,
     progress: bool = False,
@@ -103,6 +104,10 @@ def train(
         Default: the paper's values for the domain (appendix table).
     episodes : int
         Episodes executed for the success rate.
+    heldout : int
+        Held-out expert trajectories (drawn from a seed stream of their own, so the training
+        trajectories do not change) whose NLL under the learned reward is reported as
+        ``heldout_nll``, per demonstrated pair; 0: none. ``chirl tune`` selects on it.
     eval_every : int
         Record the flat-task EVD in the history every ``eval_every`` epochs (0: only at the end).
     out : path, optional
@@ -122,7 +127,8 @@ def train(
     -------
     dict
         ``evd``, ``evd_random``, ``evd_fraction``, ``evd_normalized``, ``success_rate``,
-        ``mean_return``, ``seconds_per_epoch``, ``epochs``, ``final_nll``, the run's settings and sizes.
+        ``mean_return``, ``seconds_per_epoch``, ``epochs``, ``final_nll``, ``heldout_nll`` (NaN when
+        ``heldout`` is 0 or for a null row), the run's settings and sizes.
     """
     kinds = KINDS
     if method not in kinds:
@@ -131,6 +137,7 @@ def train(
         ("trajectories", trajectories, 1),
         ("epochs", epochs, 0),
         ("episodes", episodes, 0),
+        ("heldout", heldout, 0),
     ):
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise ConfigError(f"{name} must be an int >= {lo}; got {val!r}")
@@ -179,12 +186,15 @@ def train(
     t1 = time.perf_counter()
     ev = task.evaluate(learner.rewards(), kind, episodes=int(episodes), rng=int(seed))
     eval_seconds = time.perf_counter() - t1
+    heldout_nll, heldout_pairs = _heldout_nll(task, learner, kind, int(heldout), int(seed))
     result: dict[str, Any] = {
         **_head(domain, method, kind, trajectories, seed, ev, episodes),
         "seconds_per_epoch": float(res.seconds_per_epoch) if res.epochs else float("nan"),
         "epochs": int(res.epochs),
         "final_nll": float(learner.history[-1].nll) if learner.history else float("nan"),
         "first_nll": float(learner.history[0].nll) if learner.history else float("nan"),
+        "heldout_nll": heldout_nll,
+        "heldout_pairs": heldout_pairs,
         "n_pairs": int(demos.n_pairs()),
         "n_segments": len(demos),
         "expert_success": float(trajs.reached.mean()),
@@ -201,6 +211,23 @@ def train(
     if out is not None:
         _write_outputs(Path(out), learner, demos, result)
     return _clean(result)
+
+
+#: mixed into the seed of held-out trajectories so they never repeat the training ones
+_HELDOUT_STREAM = 0x48454C44  # "HELD"
+
+
+def _heldout_nll(task: Any, learner: Any, kind: str, n: int, seed: int) -> tuple[float, int]:
+    """Return the NLL per pair of ``n`` fresh expert trajectories under the learned reward, and the pairs."""
+    if n == 0:
+        return math.nan, 0
+    import numpy as np
+
+    trajs = task.expert_trajectories(n, np.random.default_rng([seed, _HELDOUT_STREAM]))
+    demos = task.demonstrations(trajs, kind)
+    pairs = int(demos.n_pairs())
+    total = float(sum(learner.nll(demos).values()))
+    return (total / pairs if pairs else math.nan), pairs
 
 
 def _head(
@@ -282,6 +309,8 @@ def _null_row(
         "epochs": 0,
         "final_nll": math.nan,
         "first_nll": math.nan,
+        "heldout_nll": math.nan,
+        "heldout_pairs": 0,
         "constant": constant,
         "n_pairs": 0,
         "n_segments": 0,

@@ -245,7 +245,7 @@ def test_corrupt_results_are_refused(tmp_path: Path) -> None:
     path = tmp_path / "results.csv"
     lines = path.read_text().splitlines(keepends=True)
     path.write_text("".join([lines[0], lines[1], "a,b,c\n", *lines[2:]]))
-    with pytest.raises(BenchError, match="line 3: 3 fields, expected 22"):
+    with pytest.raises(BenchError, match="line 3: 3 fields, expected 23"):
         run_sweep(cells, tmp_path, fake_cell, progress=False)
     path.write_text("x,y\n1,2\n")
     with pytest.raises(BenchError, match=r"header .* is not this harness's columns"):

@@ -22,7 +22,7 @@ from chirl.bench._cells import (
     resolve_cell_function,
 )
 from chirl.bench._cli import QUICK, QuickSettings, add_bench_arguments, parse_int_list, run_bench
-from chirl.bench._store import COLUMNS, KEY_COLUMNS, ResultStore
+from chirl.bench._store import COLUMNS, KEY_COLUMNS, ResultStore, typed_row
 from chirl.bench._sweep import SweepReport, run_sweep
 from chirl.bench._train import check_cell, train_cell
 
@@ -49,4 +49,5 @@ __all__ = [
     "run_bench",
     "run_sweep",
     "train_cell",
+    "typed_row",
 ]

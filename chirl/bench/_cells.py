@@ -195,6 +195,7 @@ class CellResult:
     evd_random: float = math.nan  # EVD of the uniform random policy
     evd_fraction: float = math.nan  # evd / evd_random (scale-free)
     nll: float = math.nan  # demonstration negative log-likelihood under the learned reward
+    heldout_nll: float = math.nan  # NLL per pair of held-out demonstrations (chirl tune selects on it)
     success_rate: float = math.nan  # fraction of evaluation episodes reaching the goal
     extra: dict[str, float] = field(default_factory=dict)  # anything else the cell function measured
 
@@ -204,7 +205,7 @@ class CellResult:
         missing = [k for k in ("evd", "seconds_per_epoch", "epochs") if k not in out]
         if missing:
             raise BenchError(f"cell result lacks {', '.join(missing)}; got keys {sorted(out)!r}")
-        known = {"evd_normalized", "evd_random", "evd_fraction", "nll", "success_rate"}
+        known = {"evd_normalized", "evd_random", "evd_fraction", "nll", "heldout_nll", "success_rate"}
         vals = {k: _float(out[k]) for k in known if k in out and out[k] is not None}
         if "evd_fraction" not in vals and "evd_random" in vals and vals["evd_random"] > 0:
             vals["evd_fraction"] = _float(out["evd"]) / vals["evd_random"]

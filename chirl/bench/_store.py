@@ -21,15 +21,17 @@ import csv
 import io
 import json
 import logging
+import math
 import os
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from chirl.bench._cells import BenchError, CellOutcome
 
-__all__ = ["COLUMNS", "KEY_COLUMNS", "ResultStore"]
+__all__ = ["COLUMNS", "KEY_COLUMNS", "ResultStore", "typed_row"]
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +48,7 @@ COLUMNS: tuple[str, ...] = (
     "evd_random",
     "evd_fraction",
     "nll",
+    "heldout_nll",
     "seconds_per_epoch",
     "seconds",
     "success_rate",
@@ -71,6 +74,7 @@ _FLOAT_COLUMNS: tuple[str, ...] = (
     "evd_random",
     "evd_fraction",
     "nll",
+    "heldout_nll",
     "seconds_per_epoch",
     "seconds",
     "success_rate",
@@ -104,6 +108,19 @@ def _bad_field(row: dict[str, str]) -> str | None:
     if not isinstance(opts, dict):
         return f"column 'options' must be a JSON object; got {row['options']!r}"
     return None
+
+
+def typed_row(row: Mapping[str, str]) -> dict[str, Any]:
+    """A validated row with typed fields: int columns as int, float columns as float (blank: NaN),
+    ``size`` as int or None (blank: the domain's default grid), the rest as strings."""
+    out: dict[str, Any] = dict(row)
+    for c in _INT_COLUMNS:
+        out[c] = int(row[c])
+    for c in _OPTIONAL_INT_COLUMNS:
+        out[c] = int(row[c]) if row[c] else None
+    for c in _FLOAT_COLUMNS:
+        out[c] = float(row[c]) if row[c] else math.nan
+    return out
 
 
 def _fmt(x: float) -> str:
@@ -164,9 +181,13 @@ class ResultStore:
         """All complete rows (strings), in file order; a partial last line is ignored, not removed."""
         if not self.path.exists():
             return []
-        data = self.path.read_bytes()
-        data = data[: data.rfind(b"\n") + 1]
-        return self.parse(data, source=str(self.path))
+        return self.read(self.path)
+
+    @classmethod
+    def read(cls, path: str | os.PathLike[str]) -> list[dict[str, str]]:
+        """Validated rows (strings) of the results file at ``path``; a partial last line is ignored."""
+        data = Path(path).read_bytes()
+        return cls.parse(data[: data.rfind(b"\n") + 1], source=os.fspath(path))
 
     @staticmethod
     def parse(text: str | bytes, *, source: str = "results.csv") -> list[dict[str, str]]:
@@ -244,6 +265,7 @@ class ResultStore:
             _fmt(r.evd_random),
             _fmt(r.evd_fraction),
             _fmt(r.nll),
+            _fmt(r.heldout_nll),
             _fmt(r.seconds_per_epoch),
             _fmt(outcome.seconds),
             _fmt(r.success_rate),

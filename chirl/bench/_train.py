@@ -4,7 +4,8 @@ A cell's ``size`` is the domain's grid side (``--size``). JctNav's road map is d
 (``map_seed`` = the repeat, unless the cell's options fix it). The options are split between the
 domain (:data:`chirl.training.DOMAIN_OPTIONS`: ``slip``, ``terminals``, ``map_seed``, ``gamma``), the
 learner's hyper-parameters (``lr``, ``l1``, ``l2``; default the paper's for the domain), the
-evaluation (``episodes``, default 200) and further learner keyword arguments
+evaluation (``episodes``, default 200; ``heldout``, held-out trajectories whose NLL per pair is the
+``heldout_nll`` column, default 0: none) and further learner keyword arguments
 (``learner_options``, a mapping). The task of a (domain, options) pair is built once per worker
 process and reused by every cell that worker runs.
 
@@ -25,7 +26,7 @@ from chirl.bench._cells import BenchError, Cell, CellResult
 
 __all__ = ["TRAIN_OPTIONS", "check_cell", "train_cell"]
 
-TRAIN_OPTIONS = ("lr", "l1", "l2", "episodes", "device", "learner_options")
+TRAIN_OPTIONS = ("lr", "l1", "l2", "episodes", "heldout", "device", "learner_options")
 """Cell options passed to :func:`chirl.training.train` itself (the rest go to the domain)."""
 
 
@@ -112,7 +113,7 @@ def _warm_up(cell: Cell, domain_opts: dict[str, Any], train_opts: dict[str, Any]
     key = (cell.domain, cell.method, repr(sorted(domain_opts.items())))
     if key in _WARMED:
         return
-    opts = {k: v for k, v in train_opts.items() if k != "episodes"}
+    opts = {k: v for k, v in train_opts.items() if k not in ("episodes", "heldout")}
     train(
         cell.domain,
         method=cell.method,
