@@ -9,6 +9,7 @@
                 [--size N] [--slip P] [--terminals K] [--rules R] [--map-seed M] [--device DEV]
                 [--no-progress]
     chirl bench DOMAIN --methods ... --trajectories ... --repeats R --out DIR   (see chirl.bench)
+    chirl tune DOMAIN --method M --grid lr=1e-3,1e-2 [--grid l1=...] --out DIR   (see chirl.bench)
     chirl plot DIR [DIR ...] [--out IMGDIR]                                     (see chirl.plots)
 
 ``train`` builds the task (:mod:`chirl.tasks`), draws ``N`` expert trajectories with seed
@@ -81,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     else:
         b = sub.add_parser("bench", help="sweep learners over data sizes and repeats (chirl.bench)")
         add_bench_arguments(b)
+        from chirl.bench import add_tune_arguments
+
+        tu = sub.add_parser(
+            "tune", help="grid-search hyper-parameters on held-out demonstration NLL (chirl.bench)"
+        )
+        add_tune_arguments(tu)
         from chirl.plots import add_plot_arguments
 
         pl = sub.add_parser("plot", help="the paper's figures from sweep results (chirl.plots)")
@@ -114,12 +121,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
-    if a.command in ("bench", "plot"):
-        from chirl.bench import run_bench
+    if a.command in ("bench", "tune", "plot"):
+        from chirl.bench import run_bench, run_tune
         from chirl.plots import run_plot
 
+        run = {"bench": run_bench, "tune": run_tune, "plot": run_plot}[a.command]
         try:
-            return int(run_bench(a) if a.command == "bench" else run_plot(a))
+            return int(run(a))
         except CHIRLError as exc:
             print(f"chirl {a.command}: error: {exc}", file=sys.stderr)
             return 2

@@ -83,6 +83,7 @@ METRIC_LABELS = {
     "success_rate": "success rate",
 }
 
+
 # ---- reading -------------------------------------------------------------------------------------
 def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
     """Rows of one or more sweeps, typed: ints, floats, ``size`` an int (the domain default when blank).

@@ -6,7 +6,8 @@ A sweep is every cell ``(method, domain, grid size, trajectories, repeat)`` of a
 where it stopped), and runs them in this process, on joblib worker processes, or on a Dask
 cluster through dask.distributed's joblib backend, all on one code path. One cell is one call of
 a cell function (:class:`CellFunction`); the default, :func:`train_cell`, is the training code of
-``chirl train``. Figures are drawn from the CSV alone by :mod:`chirl.plots`.
+``chirl train``. :func:`tune` (``chirl tune``) grid-searches hyper-parameters on the same harness,
+selecting on held-out demonstration NLL. Figures are drawn from the CSV alone by :mod:`chirl.plots`.
 """
 
 from chirl.bench._cells import (
@@ -25,6 +26,17 @@ from chirl.bench._cli import QUICK, QuickSettings, add_bench_arguments, parse_in
 from chirl.bench._store import COLUMNS, KEY_COLUMNS, ResultStore, typed_row
 from chirl.bench._sweep import SweepReport, run_sweep
 from chirl.bench._train import check_cell, train_cell
+from chirl.bench._tune import (
+    TUNABLE,
+    TunePoint,
+    TuneResult,
+    add_tune_arguments,
+    load_tuned,
+    parse_grid,
+    run_tune,
+    summarize_tune,
+    tune,
+)
 
 __all__ = [
     "COLUMNS",
@@ -36,9 +48,15 @@ __all__ = [
     "CellOutcome",
     "CellResult",
     "QuickSettings",
+    "TUNABLE",
+    "TunePoint",
+    "TuneResult",
     "ResultStore",
     "SweepReport",
     "add_bench_arguments",
+    "add_tune_arguments",
+    "load_tuned",
+    "parse_grid",
     "check_cell",
     "derive_seed",
     "execute_cell",
@@ -48,6 +66,9 @@ __all__ = [
     "resolve_cell_function",
     "run_bench",
     "run_sweep",
+    "run_tune",
+    "summarize_tune",
     "train_cell",
+    "tune",
     "typed_row",
 ]

@@ -118,6 +118,7 @@ def plan_cells(
     *,
     sizes: Sequence[int | None] = (None,),
     options: Mapping[str, Any] | None = None,
+    method_options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[Cell]:
     """Every cell of a sweep, in the order a sequential sweep runs them.
 
@@ -138,6 +139,9 @@ def plan_cells(
         Grid sides of a scalable domain; ``(None,)``: the domain's default only.
     options : mapping, optional
         Extra keyword options passed to every cell (JSON-serialisable values).
+    method_options : mapping method -> mapping, optional
+        Options of one method's cells only, over ``options`` (e.g. its tuned hyper-parameters,
+        ``chirl bench --tuned``).
 
     Returns
     -------
@@ -158,11 +162,18 @@ def plan_cells(
         raise BenchError(f"epochs must be >= 1; got {epochs!r}")
     if not sizes or any(s is not None and int(s) < 1 for s in sizes):
         raise BenchError(f"sizes must be integers >= 1 (or None); got {list(sizes)!r}")
-    opts = tuple(sorted((options or {}).items()))
-    try:
-        json.dumps(dict(opts))
-    except TypeError as exc:
-        raise BenchError(f"cell options must be JSON-serialisable; got {dict(opts)!r}") from exc
+    per_method = dict(method_options or {})
+    unknown = sorted(set(per_method) - set(methods))
+    if unknown:
+        raise BenchError(f"method options for {unknown!r}, which are not among the methods {list(methods)!r}")
+    opts_of: dict[str, tuple[tuple[str, Any], ...]] = {}
+    for m in methods:
+        opts = tuple(sorted({**(options or {}), **per_method.get(m, {})}.items()))
+        try:
+            json.dumps(dict(opts))
+        except TypeError as exc:
+            raise BenchError(f"cell options must be JSON-serialisable; got {dict(opts)!r}") from exc
+        opts_of[m] = opts
     ns = list(dict.fromkeys(int(n) for n in trajectories))
     cells = []
     for size in dict.fromkeys(sizes):
@@ -178,7 +189,7 @@ def plan_cells(
                             seed=derive_seed(r, m, n),
                             epochs=0 if _learns_nothing(m) else int(epochs),  # a null row trains nothing
                             size=None if size is None else int(size),
-                            options=opts,
+                            options=opts_of[m],
                         )
                     )
     return cells

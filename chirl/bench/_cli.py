@@ -22,7 +22,7 @@ from typing import Any
 from chirl.bench._cells import BenchError, plan_cells
 from chirl.bench._sweep import run_sweep
 
-__all__ = ["QUICK", "QuickSettings", "add_bench_arguments", "parse_int_list", "run_bench"]
+__all__ = ["QUICK", "QuickSettings", "add_bench_arguments", "option_argument", "parse_int_list", "run_bench"]
 
 logger = logging.getLogger(__name__)
 
@@ -116,6 +116,18 @@ def _option(text: str) -> tuple[str, Any]:
     return k.strip(), val
 
 
+def option_argument(p: argparse.ArgumentParser) -> None:
+    """Add the repeatable ``--option KEY=VALUE`` (a JSON value, else a string) to a parser."""
+    p.add_argument(
+        "--option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra option passed to every cell (JSON value), e.g. --option slip=0.1; repeatable",
+    )
+
+
 def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     """Add ``chirl bench``'s arguments to a (sub-command) parser."""
     p.add_argument("domain", help="domain name: taxi, goalnav, jctnav")
@@ -143,13 +155,14 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
         "--scheduler", default=None, help="run the cells on a Dask cluster at this address (tcp://host:8786)"
     )
     p.add_argument("--quick", action="store_true", help="few data sizes, 3 repeats, few epochs")
+    option_argument(p)
     p.add_argument(
-        "--option",
-        type=_option,
+        "--tuned",
         action="append",
         default=[],
-        metavar="KEY=VALUE",
-        help="extra option passed to every cell (JSON value), e.g. --option lr=0.05; repeatable",
+        metavar="DIR",
+        help="train each method with the values chirl tune chose for it (a tune --out directory "
+        "or its chosen.json); repeatable",
     )
     p.add_argument(
         "--cell",
@@ -168,7 +181,21 @@ def run_bench(a: argparse.Namespace) -> int:
     epochs = a.epochs if a.epochs is not None else (QUICK.epochs if a.quick else FULL_EPOCHS)
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     sizes: Sequence[int | None] = a.sizes or [None]
-    cells = plan_cells(a.domain, methods, trajectories, repeats, epochs, sizes=sizes, options=dict(a.option))
+    tuned: dict[str, dict[str, float]] = {}
+    for src in a.tuned:
+        from chirl.bench._tune import load_tuned
+
+        tuned.update(load_tuned(src, a.domain))
+    cells = plan_cells(
+        a.domain,
+        methods,
+        trajectories,
+        repeats,
+        epochs,
+        sizes=sizes,
+        options=dict(a.option),
+        method_options={m: v for m, v in tuned.items() if m in methods},
+    )
     if a.cell is None:
         from chirl.bench._train import check_cell
 

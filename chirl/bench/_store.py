@@ -111,8 +111,11 @@ def _bad_field(row: dict[str, str]) -> str | None:
 
 
 def typed_row(row: Mapping[str, str]) -> dict[str, Any]:
-    """A validated row with typed fields: int columns as int, float columns as float (blank: NaN),
-    ``size`` as int or None (blank: the domain's default grid), the rest as strings."""
+    """Return a validated row with typed fields.
+
+    Int columns become int, float columns float (blank: NaN), ``size`` int or None (blank: the
+    domain's default grid); the rest stay strings.
+    """
     out: dict[str, Any] = dict(row)
     for c in _INT_COLUMNS:
         out[c] = int(row[c])
@@ -185,7 +188,7 @@ class ResultStore:
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> list[dict[str, str]]:
-        """Validated rows (strings) of the results file at ``path``; a partial last line is ignored."""
+        """Return the validated rows (strings) of the results file at ``path``, less a partial last line."""
         data = Path(path).read_bytes()
         return cls.parse(data[: data.rfind(b"\n") + 1], source=os.fspath(path))
 
