@@ -8,14 +8,23 @@ with one module per variable composed along each context's path, context-labelle
 :mod:`hmdp.solvers`) over per-context *leaf problems* (:func:`taskgraph_problems`,
 :func:`flat_problems`). :func:`plan` turns learned leaf rewards into a hierarchical
 policy executed by call and return (:func:`evaluate_policy`). Metrics live in
-:mod:`chirl.metrics`; baselines in :mod:`chirl.baselines`.
+:mod:`chirl.metrics`; baselines in :mod:`chirl.baselines`; the benchmark tasks in
+:mod:`chirl.tasks`; one training run in :mod:`chirl.training`; sweeps and tuning in
+:mod:`chirl.bench`. Every error is a :class:`CHIRLError` (and the builtin ``ValueError`` or
+``TypeError`` that fits). The MaxEnt gradient itself (``chirl._maxent``) is internal.
 """
 
 from chirl._demos import Demonstrations, Segment
-from chirl._errors import CHIRLError, ContextError, DemonstrationError
+from chirl._errors import (
+    CheckpointError,
+    CHIRLError,
+    CHIRLTypeError,
+    ConfigError,
+    ContextError,
+    DemonstrationError,
+)
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._learner import CHIRL, EpochRecord, TrainingResult
-from chirl._maxent import DemoStatistics, MaxEntStep, demo_statistics, maxent_step
 from chirl._planning import ExecutionReport, LearnedPolicy, PlanResult, evaluate_policy, plan
 from chirl._problems import LeafProblem, flat_problems, taskgraph_problems
 from chirl._reward import BatchedMLP, MLPFactory, ModularReward, ModuleFactory, RewardModel
@@ -24,10 +33,12 @@ __all__ = [
     "CHIRL",
     "BatchedMLP",
     "CHIRLError",
+    "CHIRLTypeError",
+    "CheckpointError",
+    "ConfigError",
     "Context",
     "ContextError",
     "ContextHierarchy",
-    "DemoStatistics",
     "DemonstrationError",
     "Demonstrations",
     "EpochRecord",
@@ -35,17 +46,14 @@ __all__ = [
     "LeafProblem",
     "LearnedPolicy",
     "MLPFactory",
-    "MaxEntStep",
     "ModularReward",
     "ModuleFactory",
     "PlanResult",
     "RewardModel",
     "Segment",
     "TrainingResult",
-    "demo_statistics",
     "evaluate_policy",
     "flat_problems",
-    "maxent_step",
     "plan",
     "taskgraph_problems",
 ]

@@ -600,12 +600,7 @@ class CHIRL:
         """
         d = Path(path)
         meta, state = _read_checkpoint(d)
-        try:
-            hierarchy = ContextHierarchy.from_dict(meta["hierarchy"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CheckpointError(
-                f"checkpoint {os.fspath(d)!r}: bad hierarchy in {_META_FILE}: {exc}"
-            ) from exc
+        hierarchy = checkpoint_hierarchy(d, meta)
         if hierarchy != demonstrations.hierarchy:
             raise CheckpointError(
                 f"checkpoint {os.fspath(d)!r}: its hierarchy differs from the demonstrations' hierarchy"
@@ -646,6 +641,14 @@ class CHIRL:
             for r in meta["history"]
         ]
         return learner
+
+
+def checkpoint_hierarchy(d: Path, meta: Mapping[str, Any]) -> ContextHierarchy:
+    """Return the context hierarchy recorded in a checkpoint's ``meta.json`` (CheckpointError if bad)."""
+    try:
+        return ContextHierarchy.from_dict(meta["hierarchy"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {os.fspath(d)!r}: bad hierarchy in {_META_FILE}: {exc}") from exc
 
 
 def _count(name: str, value: Any) -> int:

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from chirl._errors import CHIRLTypeError, ConfigError
 from hmdp import SMDP, TabularMDP
 
 _SMALL = 50_000  # state-action pairs below which soft VI runs on one thread
@@ -71,7 +72,7 @@ def _as_smdp(model: SMDP | TabularMDP) -> SMDP:
         return model.to_smdp()
     if isinstance(model, SMDP):
         return model
-    raise TypeError(f"model must be an hmdp.SMDP or TabularMDP; got {type(model).__name__}")
+    raise CHIRLTypeError(f"model must be an hmdp.SMDP or TabularMDP; got {type(model).__name__}")
 
 
 def demo_statistics(
@@ -95,7 +96,7 @@ def demo_statistics(
     m = _as_smdp(model)
     S, A = m.n_states, m.n_actions
     if len(states) != len(actions):
-        raise ValueError(f"{len(states)} state sequences for {len(actions)} action sequences")
+        raise ConfigError(f"{len(states)} state sequences for {len(actions)} action sequences")
     if states:
         s = np.concatenate(
             [np.asarray(x, dtype=np.int64)[: len(a)] for x, a in zip(states, actions, strict=True)]
@@ -116,7 +117,7 @@ def state_reward_model(model: SMDP | TabularMDP, rewards: np.ndarray) -> SMDP:
     m = _as_smdp(model)
     r = np.ascontiguousarray(rewards, dtype=np.float64)
     if r.shape != (m.n_states,):
-        raise ValueError(f"rewards must have shape ({m.n_states},); got {r.shape}")
+        raise ConfigError(f"rewards must have shape ({m.n_states},); got {r.shape}")
     return dataclasses.replace(
         m,
         rewards=np.ascontiguousarray(np.where(m.available, r[:, None], 0.0)),
@@ -169,10 +170,10 @@ def maxent_step(
     m = _as_smdp(model)
     r = np.ascontiguousarray(rewards, dtype=np.float64)
     if r.shape != (m.n_states,):
-        raise ValueError(f"rewards must have shape ({m.n_states},); got {r.shape}")
+        raise ConfigError(f"rewards must have shape ({m.n_states},); got {r.shape}")
     if not np.all(np.isfinite(r)):
         s = int(np.flatnonzero(~np.isfinite(r))[0])
-        raise ValueError(f"reward of leaf state {s} is {r[s]!r}")
+        raise ConfigError(f"reward of leaf state {s} is {r[s]!r}")
     if "n_threads" not in solver_options and m.n_states * m.n_actions < _SMALL:
         solver_options = {**solver_options, "n_threads": 1}  # thread start-up dominates small sweeps
     if values0 is not None:

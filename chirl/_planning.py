@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from chirl._errors import ConfigError
+from chirl._errors import ConfigError, ContextError
 from chirl._hierarchy import Context
 from chirl._maxent import state_reward_model
 from chirl._problems import LeafProblem, _exit_keys, leaf_rewards_to_abstract
@@ -214,12 +214,14 @@ def plan(
         label = key.label if isinstance(key, Context) else str(key)
         p = by_label.get(label)
         if p is None:
-            raise KeyError(f"no leaf problem for context {label!r}")
+            raise ContextError(f"no leaf problem for context {label!r}")
         if p.path is None or p.solution is None:
-            raise ValueError(f"context {label!r}: plan() needs task-graph leaf problems (taskgraph_problems)")
+            raise ConfigError(
+                f"context {label!r}: plan() needs task-graph leaf problems (taskgraph_problems)"
+            )
         arr = np.ascontiguousarray(r, dtype=np.float64)
         if arr.shape != (p.n_states,):
-            raise ValueError(f"context {label!r}: reward must have shape ({p.n_states},); got {arr.shape}")
+            raise ConfigError(f"context {label!r}: reward must have shape ({p.n_states},); got {arr.shape}")
         path_rewards[p.path] = leaf_rewards_to_abstract(p.solution, arr)
     S_flat = graph.mdp.n_states
     abstraction = any(int(p.solution.projection.size) != S_flat for p in probs if p.solution is not None)

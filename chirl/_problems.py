@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from chirl._errors import ContextError
+from chirl._errors import CHIRLTypeError, ConfigError, ContextError
 from chirl._hierarchy import Context, ContextHierarchy
 from hmdp import SMDP, TabularMDP
 
@@ -54,28 +54,28 @@ class LeafProblem:
     def __post_init__(self) -> None:
         S = self.model.n_states
         if not isinstance(self.model, SMDP):
-            raise TypeError(f"LeafProblem.model must be an hmdp.SMDP; got {type(self.model).__name__}")
+            raise CHIRLTypeError(f"LeafProblem.model must be an hmdp.SMDP; got {type(self.model).__name__}")
         if self.features.ndim != 2 or self.features.shape[0] != S:
-            raise ValueError(
+            raise ConfigError(
                 f"context {self.context.label!r}: features must have shape ({S}, d); got "
                 f"{self.features.shape}"
             )
         if len(self.actions) != self.model.n_actions:
-            raise ValueError(
+            raise ConfigError(
                 f"context {self.context.label!r}: {len(self.actions)} action names for "
                 f"{self.model.n_actions} actions"
             )
         if self.state_map is not None:
             sm = self.state_map
             if sm.ndim != 1 or (sm.size and (sm.max() >= S or sm.min() < -1)):
-                raise ValueError(f"context {self.context.label!r}: state_map must map into [-1, {S})")
+                raise ConfigError(f"context {self.context.label!r}: state_map must map into [-1, {S})")
         for name, arr in (
             ("true_reward", self.true_reward),
             ("initial", self.initial),
             ("representatives", self.representatives),
         ):
             if arr is not None and arr.shape != (S,):
-                raise ValueError(
+                raise ConfigError(
                     f"context {self.context.label!r}: {name} must have shape ({S},); got {arr.shape}"
                 )
 
@@ -95,12 +95,16 @@ class LeafProblem:
         return self.model.n_actions
 
     def action_index(self, action: str | int) -> int:
-        """Index of a leaf action given by name or index; raises ``KeyError`` when unknown."""
+        """Index of a leaf action given by name or index; raises :class:`ConfigError` when unknown."""
         if isinstance(action, (int, np.integer)) and not isinstance(action, bool):
             if 0 <= int(action) < len(self.actions):
                 return int(action)
-            raise KeyError(action)
-        return self.actions.index(action)  # ValueError when unknown
+        elif action in self.actions:
+            return self.actions.index(action)
+        known = ", ".join(self.actions)
+        raise ConfigError(
+            f"context {self.context.label!r}: {action!r} is not a leaf action; actions: {known}"
+        )
 
     def start_distribution(self) -> np.ndarray:
         """Return ``initial``, or uniform over the non-terminal leaf states."""
@@ -118,7 +122,7 @@ def problems_by_context(
     out: dict[Context, LeafProblem] = {}
     for p in items:
         if not isinstance(p, LeafProblem):
-            raise TypeError(f"expected LeafProblem; got {type(p).__name__}")
+            raise CHIRLTypeError(f"expected LeafProblem; got {type(p).__name__}")
         ctx = hierarchy.context(p.context)
         if ctx in out:
             raise ContextError(f"two leaf problems for context {ctx.label!r}")
@@ -288,7 +292,7 @@ def taskgraph_problems(
         keys = _exit_keys(sol)
         exit_abs = np.asarray(proj.project(keys), dtype=np.int64) if keys.size else np.zeros(0, np.int64)
         if np.unique(exit_abs).size != exit_abs.size:
-            raise ValueError(f"subtask {sol.name!r}: two exits share an abstract state")
+            raise ConfigError(f"subtask {sol.name!r}: two exits share an abstract state")
         exit_row = np.full(int(proj.size), -1, dtype=np.int64)
         exit_row[exit_abs] = n + np.arange(exit_abs.size)
         abs_of = np.asarray(proj.project(all_idx), dtype=np.int64)

@@ -29,7 +29,7 @@ from typing import Any, Protocol, cast, runtime_checkable
 import torch
 from torch import nn
 
-from chirl._errors import ContextError
+from chirl._errors import CHIRLTypeError, ConfigError, ContextError
 from chirl._hierarchy import Context, ContextHierarchy
 
 __all__ = ["BatchedMLP", "ModularReward", "ModuleFactory", "RewardModel", "default_device"]
@@ -74,7 +74,7 @@ def _feature_batch(features: torch.Tensor, n_contexts: int, in_features: int) ->
     if x.dim() == 2:
         x = x.unsqueeze(0).expand(n_contexts, -1, -1)
     if x.dim() != 3 or x.shape[0] != n_contexts or x.shape[2] != in_features:
-        raise ValueError(
+        raise ConfigError(
             f"features must have shape (n, {in_features}) or ({n_contexts}, n, {in_features}); "
             f"got {tuple(features.shape)}"
         )
@@ -157,9 +157,9 @@ class BatchedMLP(nn.Module):
     def __init__(self, n_values: int, sizes: Sequence[int], *, activation: str = "relu", final: bool = False):
         super().__init__()
         if len(sizes) < 2 or any(int(s) < 1 for s in sizes):
-            raise ValueError(f"BatchedMLP needs at least (in, out) positive sizes; got {tuple(sizes)}")
+            raise ConfigError(f"BatchedMLP needs at least (in, out) positive sizes; got {tuple(sizes)}")
         if activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r}; known: {', '.join(_ACTIVATIONS)}")
+            raise ConfigError(f"unknown activation {activation!r}; known: {', '.join(_ACTIVATIONS)}")
         self.n_values = int(n_values)
         self.sizes = tuple(int(s) for s in sizes)
         self.activation = activation
@@ -307,7 +307,7 @@ class ModularReward(RewardModel):
     ) -> None:
         super().__init__()
         if not isinstance(hierarchy, ContextHierarchy):
-            raise TypeError(f"hierarchy must be a ContextHierarchy; got {type(hierarchy).__name__}")
+            raise CHIRLTypeError(f"hierarchy must be a ContextHierarchy; got {type(hierarchy).__name__}")
         self.hierarchy = hierarchy
         self.in_features = int(in_features)
         self.width = int(width)

@@ -35,7 +35,6 @@ linear and monolithic models (shared by every context), only the context's own n
 from __future__ import annotations
 
 import itertools
-import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -45,8 +44,9 @@ import torch
 from torch import nn
 
 from chirl._demos import Demonstrations
+from chirl._errors import CHIRLTypeError, ConfigError
 from chirl._hierarchy import Context, ContextHierarchy
-from chirl._learner import CHIRL, Evaluator
+from chirl._learner import CHIRL, Evaluator, _read_checkpoint, checkpoint_hierarchy
 from chirl._problems import LeafProblem
 from chirl._reward import (
     BatchedMLP,
@@ -79,9 +79,9 @@ class _ContextInput(RewardModel):
 
     def _setup(self, hierarchy: ContextHierarchy, in_features: int) -> None:
         if not isinstance(hierarchy, ContextHierarchy):
-            raise TypeError(f"hierarchy must be a ContextHierarchy; got {type(hierarchy).__name__}")
+            raise CHIRLTypeError(f"hierarchy must be a ContextHierarchy; got {type(hierarchy).__name__}")
         if isinstance(in_features, bool) or not isinstance(in_features, int) or in_features < 1:
-            raise ValueError(f"in_features must be a positive int; got {in_features!r}")
+            raise ConfigError(f"in_features must be a positive int; got {in_features!r}")
         self.hierarchy = hierarchy
         self.in_features = int(in_features)
         self.n_contexts = hierarchy.n_contexts
@@ -147,7 +147,7 @@ def _mlp(sizes: Sequence[int], activation: str) -> nn.Sequential:
         "leaky_relu": nn.LeakyReLU,
     }
     if activation not in acts:
-        raise ValueError(f"unknown activation {activation!r}; known: {', '.join(acts)}")
+        raise ConfigError(f"unknown activation {activation!r}; known: {', '.join(acts)}")
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(itertools.pairwise(sizes)):
         layers.append(nn.Linear(a, b))
@@ -253,7 +253,7 @@ def _in_features(problems: Iterable[LeafProblem] | Mapping[Context, LeafProblem]
     items = list(problems.values()) if isinstance(problems, Mapping) else list(problems)
     dims = {int(p.features.shape[1]) for p in items}
     if len(dims) != 1:
-        raise ValueError(f"leaf problems have different feature dimensions {sorted(dims)}")
+        raise ConfigError(f"leaf problems have different feature dimensions {sorted(dims)}")
     return dims.pop()
 
 
@@ -311,10 +311,11 @@ class _Baseline(CHIRL):
     ) -> CHIRL:
         """Rebuild the learner from a checkpoint of :meth:`save` (a fresh model of the saved shape)."""
         if reward_model is None:
-            meta = json.loads((Path(path) / "meta.json").read_text())
+            d = Path(path)
+            meta, _ = _read_checkpoint(d)  # checked: a bad or mixed checkpoint is a CheckpointError
             cfg = meta["config"]
             reward_model = cls.build_model(
-                ContextHierarchy.from_dict(meta["hierarchy"]),
+                checkpoint_hierarchy(d, meta),
                 int(meta["in_features"]),
                 seed=int(cfg["seed"]),
                 device=device,
@@ -394,6 +395,6 @@ def make_learner(
     """
     entry = METHODS.get(method)
     if entry is None:
-        raise ValueError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
+        raise ConfigError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
     cls = entry[0]
     return cls(problems, demonstrations, **options)

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from chirl._errors import ConfigError
 from chirl._maxent import DemoStatistics, _as_smdp, demo_statistics, state_reward_model
 from chirl._problems import LeafProblem
 from hmdp import SMDP, TabularMDP
@@ -59,7 +60,7 @@ def _true_model(model: SMDP | TabularMDP, true_reward: np.ndarray) -> tuple[SMDP
         import dataclasses
 
         return dataclasses.replace(m, rewards=np.ascontiguousarray(np.where(m.available, r, 0.0))), False
-    raise ValueError(
+    raise ConfigError(
         f"true_reward must have shape ({m.n_states},) or ({m.n_states}, {m.n_actions}); got {r.shape}"
     )
 
@@ -102,7 +103,7 @@ def evd(
     from hmdp.solvers import policy_evaluation, value_iteration
 
     if sum(x is not None for x in (policy, learned_reward, values)) != 1:
-        raise ValueError("give exactly one of policy=, learned_reward=, values=")
+        raise ConfigError("give exactly one of policy=, learned_reward=, values=")
     m = _as_smdp(model)
     if true_reward is None:
         true_m, is_state = m, False
@@ -119,16 +120,16 @@ def evd(
     else:
         nu0 = np.asarray(initial, dtype=np.float64)
         if nu0.shape != (m.n_states,):
-            raise ValueError(f"initial must have shape ({m.n_states},); got {nu0.shape}")
+            raise ConfigError(f"initial must have shape ({m.n_states},); got {nu0.shape}")
     nt = 1 if m.n_states * m.n_actions < 50_000 else None  # thread start-up dominates small sweeps
     v_star = np.asarray(value_iteration(true_m, tol=tol, n_threads=nt).values)
     if values is not None:
         v_pi = np.asarray(values, dtype=np.float64)
         if v_pi.shape != (m.n_states,):
-            raise ValueError(f"values must have shape ({m.n_states},); got {v_pi.shape}")
+            raise ConfigError(f"values must have shape ({m.n_states},); got {v_pi.shape}")
         if not np.all(np.isfinite(v_pi[nu0 > 0])):
             s = int(np.flatnonzero((nu0 > 0) & ~np.isfinite(v_pi))[0])
-            raise ValueError(f"values is {v_pi[s]!r} at start state {s}")
+            raise ConfigError(f"values is {v_pi[s]!r} at start state {s}")
         v_pi = np.where(nu0 > 0, v_pi, 0.0)
     else:
         if learned_reward is not None:
@@ -157,7 +158,7 @@ def evd(
 def leaf_evd(problem: LeafProblem, learned_reward: np.ndarray, *, tol: float = 1e-10) -> EVD:
     """EVD of a context on its own leaf model, under ``problem.true_reward`` from its start distribution."""
     if problem.true_reward is None:
-        raise ValueError(f"context {problem.context.label!r} has no true reward")
+        raise ConfigError(f"context {problem.context.label!r} has no true reward")
     return evd(
         problem.model,
         problem.true_reward,
@@ -217,7 +218,7 @@ def _as_points(x: Any) -> np.ndarray:
     if a.ndim == 1:
         a = a[:, None]
     if a.ndim != 2 or a.shape[0] == 0:
-        raise ValueError(f"a trajectory must be a non-empty (n, k) array of points; got shape {a.shape}")
+        raise ConfigError(f"a trajectory must be a non-empty (n, k) array of points; got shape {a.shape}")
     return a
 
 
@@ -248,7 +249,7 @@ def mhd(a: Any, b: Any, *, paired: bool | None = None) -> float:
     is_set_a = isinstance(a, (list, tuple)) and len(a) > 0 and np.ndim(a[0]) >= 1 and not np.isscalar(a[0])
     is_set_b = isinstance(b, (list, tuple)) and len(b) > 0 and np.ndim(b[0]) >= 1 and not np.isscalar(b[0])
     if is_set_a != is_set_b:
-        raise ValueError("mhd: give two trajectories or two sets of trajectories")
+        raise ConfigError("mhd: give two trajectories or two sets of trajectories")
     if not is_set_a:
         return _mhd_points(_as_points(a), _as_points(b))
     A = [_as_points(x) for x in a]
@@ -257,6 +258,6 @@ def mhd(a: Any, b: Any, *, paired: bool | None = None) -> float:
         paired = len(A) == len(B)
     if paired:
         if len(A) != len(B):
-            raise ValueError(f"mhd(paired=True) needs sets of equal size; got {len(A)} and {len(B)}")
+            raise ConfigError(f"mhd(paired=True) needs sets of equal size; got {len(A)} and {len(B)}")
         return float(np.mean([_mhd_points(x, y) for x, y in zip(A, B, strict=True)]))
     return _mhd_points(np.concatenate(A), np.concatenate(B))

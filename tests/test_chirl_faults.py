@@ -15,15 +15,8 @@ from chirl.bench import BenchError
 from tests._chirl_helpers import goalnav_demos, goalnav_hierarchy, goalnav_problems
 
 ROOT = Path(__file__).resolve().parent.parent
-# modules whose every raise is one of chirl's errors (they subclass ValueError / TypeError as fits)
-CHECKED = [
-    "chirl/_errors.py",
-    "chirl/_learner.py",
-    "chirl/_demos.py",
-    "chirl/_hierarchy.py",
-    "chirl/bench/_store.py",
-    "chirl/bench/_sweep.py",
-]
+# every chirl module: each raise is one of chirl's errors (they subclass ValueError / TypeError as fits)
+CHECKED = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "chirl").rglob("*.py"))
 BUILTINS = {
     "ValueError",
     "TypeError",

@@ -174,7 +174,7 @@ def test_custom_reward_model_on_the_same_path(goalnav):
     learner.model.zero_grad()
     g = np.zeros(25 + h.n_contexts)
     rs = learner.rewards()
-    from chirl import maxent_step
+    from chirl._maxent import maxent_step
 
     for c in learner.trained_contexts:
         step = maxent_step(learner.problems[c].model, rs[c], learner.stats[c], tol=1e-10)
@@ -211,7 +211,7 @@ def test_repeated_feature_rows_are_evaluated_once(goalnav):
     rs = learner.rewards(ctxs)
     for b, c in enumerate(ctxs):
         np.testing.assert_allclose(rs[c], full[b].numpy(), rtol=0, atol=1e-12)
-    from chirl import maxent_step
+    from chirl._maxent import maxent_step
 
     g = np.zeros(5 + h.n_contexts)
     for c in ctxs:
@@ -299,7 +299,7 @@ def test_dropping_negligible_entries_keeps_the_float32_gradient(goalnav, monkeyp
     """The learner's float32 parameter gradient with occupancy differences spanning 1e-70 to 1
     agrees with the float64 one of the undropped differences to float32 rounding."""
     import chirl._learner as learner_module
-    from chirl import maxent_step as real_step
+    from chirl._maxent import maxent_step as real_step
 
     _, probs, demos = goalnav
     rng = np.random.default_rng(3)

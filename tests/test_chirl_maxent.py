@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from chirl import demo_statistics, maxent_step
+from chirl._maxent import demo_statistics, maxent_step
 from chirl.metrics import nll as nll_metric
 from hmdp import SMDP, TabularMDP
 

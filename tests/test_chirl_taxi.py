@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chirl import CHIRL, ContextHierarchy, Demonstrations, maxent_step
+from chirl import CHIRL, ContextHierarchy, Demonstrations
+from chirl._maxent import maxent_step
 from chirl._planning import evaluate_policy, plan
 from chirl._problems import leaf_rewards_to_abstract, taskgraph_problems
 from chirl.metrics import hierarchical_evd
