@@ -5,7 +5,8 @@
     chirl train {taxi,goalnav,jctnav} --trajectories N --epochs E
                 [--method {chirl,chirl-noabs,hirl,deepirl,maxent,random,constant-flat,constant-hierarchical}]
                 [--seed S] [--json] [--out DIR]
-                [--lr LR] [--l1 L1] [--l2 L2] [--episodes 200] [--eval-every K]
+                [--lr LR] [--l1 L1] [--l2 L2] [--episodes 200] [--heldout H] [--eval-every K]
+                [--contexts-per-epoch K]
                 [--size N] [--slip P] [--terminals K] [--rules R] [--map-seed M] [--device DEV]
                 [--no-progress]
     chirl bench DOMAIN --methods ... --trajectories ... --repeats R --out DIR   (see chirl.bench)
@@ -60,6 +61,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--l1", type=float, default=None, help="l1 weight (default: the paper's)")
     t.add_argument("--l2", type=float, default=None, help="l2 weight (default: the paper's)")
     t.add_argument("--episodes", type=int, default=200, help="episodes for the success rate (default 200)")
+    t.add_argument(
+        "--heldout", type=int, default=0, help="held-out trajectories scored as heldout_nll (default 0: none)"
+    )
+    t.add_argument(
+        "--contexts-per-epoch",
+        type=int,
+        default=None,
+        help="contexts sampled per epoch (Algorithm 1 samples 1; default: every context every epoch)",
+    )
     t.add_argument(
         "--eval-every", type=int, default=0, help="record the EVD every K epochs (default: end only)"
     )
@@ -150,11 +160,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             l1=a.l1,
             l2=a.l2,
             episodes=a.episodes,
+            heldout=a.heldout,
             eval_every=a.eval_every,
             out=a.out,
             progress=not a.no_progress and not a.json and sys.stderr.isatty(),
             device=a.device,
             domain_options=opts,
+            learner_options=(
+                {} if a.contexts_per_epoch is None else {"contexts_per_epoch": a.contexts_per_epoch}
+            ),
         )
     except (CHIRLError, ValueError, TypeError) as exc:
         print(f"chirl train: error: {exc}", file=sys.stderr)

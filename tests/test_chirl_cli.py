@@ -176,3 +176,22 @@ def test_taxi_end_to_end_evd_bound():
     # recorded: evd_fraction 0.27 up to epoch 50, 0.002 at 70, 0.0 from 90 on; success 1.0 (seeds 0, 1)
     assert r["evd_fraction"] <= 0.05 and r["success_rate"] >= 0.99
     assert r["contexts"] == 10 and r["leaf_states"]["Get/Nav(R)"] == 25
+
+
+def test_train_one_context_per_epoch_and_heldout(tmp_path, capsys):
+    """``--contexts-per-epoch 1`` is Algorithm 1's sampling; ``--heldout`` scores fresh trajectories."""
+    out = tmp_path / "run"
+    argv = ["train", "goalnav", "--trajectories", "8", "--epochs", "6", "--episodes", "0", "--json"]
+    code, text, _ = run(capsys, *argv, "--contexts-per-epoch", "1", "--heldout", "4", "--out", str(out))
+    assert code == 0
+    r = json.loads(text)
+    assert r["heldout_pairs"] > 0 and r["heldout_nll"] > 0
+    task = make_task("goalnav")
+    learner = CHIRL.resume(
+        out / "checkpoint", task.problems("abstract"), Demonstrations.load(out / "demonstrations.npz")
+    )
+    assert learner.config["contexts_per_epoch"] == 1
+    assert [len(h.contexts) for h in learner.history] == [1] * 6
+    assert len({h.contexts for h in learner.history}) > 1  # sampled, not always the same context
+    code, text, _ = run(capsys, *argv)
+    assert code == 0 and json.loads(text)["heldout_nll"] is None  # none asked for
