@@ -79,6 +79,7 @@ METRIC_LABELS = {
     "evd_normalized": "EVD / |R*|_1",
     "evd_fraction": "EVD / EVD(random)",
     "nll": "NLL",
+    "heldout_nll": "held-out NLL per pair",
     "seconds_per_epoch": "seconds per epoch",
     "success_rate": "success rate",
 }
@@ -537,7 +538,7 @@ def _fmt(mean: float, sd: float) -> str:
 
 def summary_tables(
     rows: Sequence[Mapping[str, Any]],
-    metrics: Sequence[str] = ("evd", "success_rate", "seconds_per_epoch"),
+    metrics: Sequence[str] = ("evd", "evd_normalized", "success_rate", "heldout_nll", "seconds_per_epoch"),
 ) -> str:
     """Markdown tables of the rows, one per (domain, grid side) and metric.
 
@@ -550,7 +551,8 @@ def summary_tables(
         Typed rows (:func:`load_results`); per (domain, size, method) only the largest epoch
         count is kept, as in the figures.
     metrics : sequence of str
-        Float columns tabulated.
+        Float columns tabulated (the null rows, which train nothing, are left out of
+        ``seconds_per_epoch`` and ``heldout_nll``; a metric no row has is left out).
 
     Returns
     -------
@@ -569,7 +571,10 @@ def summary_tables(
         every = sorted({r["method"] for r in sel}, key=lambda m: (order.index(m) if m in order else 99, m))
         epochs = sorted({r["epochs"] for r in sel if r["method"] not in NULL_METHODS}) or [0]
         for metric in metrics:
-            methods = [m for m in every if metric != "seconds_per_epoch" or m not in NULL_METHODS]
+            learned_only = metric in ("seconds_per_epoch", "heldout_nll")
+            methods = [m for m in every if not learned_only or m not in NULL_METHODS]
+            if not any(math.isfinite(r[metric]) for r in sel if r["method"] in methods):
+                continue
             by = series(sel, metric)
             title = DOMAIN_TITLES.get(domain, domain)
             ep = "/".join(map(str, epochs))
