@@ -10,8 +10,30 @@ any size::
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
+The other way round, :func:`from_gymnasium` turns a toy-text environment's transition
+table ``env.unwrapped.P`` into a :class:`~hmdp.TabularMDP` whose values equal value
+iteration on ``P`` at every state of the environment.
+
 gymnasium is an optional extra (``pip install hmdp-chirl[gym]``): this module imports
 without it and loads it on first use.
+
+Done per transition
+-------------------
+``P[s][a]`` lists ``(p, s', r, done)``; value iteration on it is
+
+    V(s) = max_a sum p (r + gamma (1 - done) V(s')),
+
+so ``done`` belongs to the *transition*: the same ``s'`` may be entered by a done and
+by a not-done transition, and ``s'`` keeps a value of its own (Taxi-v4: the delivered
+state ``(taxi at B, passenger at B, destination B)`` is worth ``-1 + 20 gamma`` in ``P``,
+pick up and deliver again, yet the delivery entering it ends the episode). A terminal
+state of ours has value 0, so it can stand for ``s'`` only where ``P`` itself gives 0: a
+state whose every transition is done with reward 0 (FrozenLake's holes and goal). Where
+some done transition enters any other state, :func:`from_gymnasium` doubles the space
+with a first variable ``episode`` in ``("running", "ended")``: states ``0 .. S-1`` are
+gymnasium's, in its own index order, and a done transition into ``s'`` enters the
+terminal copy ``S + s'`` instead. The copies are entered only by done transitions, so
+the first ``S`` values are exactly those of ``P``.
 """
 
 from __future__ import annotations
@@ -19,12 +41,21 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from hmdp._mdp import TabularMDP
+import numpy as np
+import scipy.sparse as sp
+
+from hmdp._errors import ModelError, ModelTypeError
+from hmdp._mdp import TabularMDP, _gym_space_and_actions
+from hmdp._space import FactoredSpace
 
 if TYPE_CHECKING:
     from hmdp._gym_env import TabularEnv
 
-__all__ = ["TabularEnv", "make_env"]
+__all__ = ["EPISODE", "EPISODE_VALUES", "TabularEnv", "from_gymnasium", "gymnasium_states", "make_env"]
+
+#: name and values of the variable :func:`from_gymnasium` puts first when it adds ended copies
+EPISODE = "episode"
+EPISODE_VALUES: tuple[str, str] = ("running", "ended")
 
 
 def _gym_module() -> Any:
@@ -74,6 +105,119 @@ def make_env(
         invalid_reward=invalid_reward,
         render_mode=render_mode,
     )
+
+
+def from_gymnasium(env: Any, gamma: float) -> TabularMDP:
+    """Build the exact model of a gymnasium toy-text environment from ``env.unwrapped.P``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An environment whose unwrapped form has the transition table ``P`` (Taxi-v4,
+        FrozenLake-v1, CliffWalking-v1, ...): ``P[s][a]`` a list of
+        ``(probability, next_state, reward, done)``.
+    gamma : float
+        Discount.
+
+    Returns
+    -------
+    TabularMDP
+        ``S`` states (gymnasium's) when every done transition enters a state that ``P``
+        values at 0 (every transition out of it done with reward 0; those states are
+        terminal); otherwise ``2 S`` states, the first variable ``episode`` marking the
+        terminal copies entered by done transitions (module docstring). Either way
+        state ``s < S`` is gymnasium's state ``s`` and its value is that of value
+        iteration on ``P``. Taxi gets its factored space (row, col, passenger,
+        destination) and action names; grid worlds with ``nrow/ncol`` or ``shape`` get
+        (row, col). ``initial`` is ``initial_state_distrib`` where the environment has one.
+
+    Raises
+    ------
+    ModelTypeError
+        If the environment has no transition table ``P``.
+    ModelError
+        If ``P`` is ragged or names states outside ``0 .. S-1``.
+
+    Notes
+    -----
+    gymnasium's ``fickle_passenger`` Taxi changes the destination inside ``step()``,
+    outside ``P``: the model is then not the whole environment (use
+    :func:`hmdp.domains.taxi.make` with ``fickle=True`` for a true MDP).
+    """
+    u = getattr(env, "unwrapped", env)
+    P = getattr(u, "P", None)
+    if not isinstance(P, dict) or not P:
+        raise ModelTypeError(
+            f"from_gymnasium needs an environment with a transition table env.unwrapped.P; "
+            f"{type(u).__name__} has none"
+        )
+    S = len(P)
+    A = len(P[0])
+    entries: list[tuple[int, int, float, float, bool]] = []  # (row s*A + a, s', p, r, done)
+    for s in range(S):
+        if s not in P or len(P[s]) != A:
+            have = "no entry" if s not in P else f"{len(P[s])} actions"
+            raise ModelError(f"env.P[{s}] has {have}; expected {A} actions")
+        for a in range(A):
+            for p, s2, r, done in P[s][a]:
+                entries.append((s * A + a, int(s2), float(p), float(r), bool(done)))
+    rows = np.array([e[0] for e in entries], dtype=np.int64)  # [n]
+    cols = np.array([e[1] for e in entries], dtype=np.int64)  # [n]
+    probs = np.array([e[2] for e in entries], dtype=np.float64)  # [n]
+    rew = np.array([e[3] for e in entries], dtype=np.float64)  # [n]
+    done = np.array([e[4] for e in entries], dtype=bool)  # [n]
+    bad = (cols < 0) | (cols >= S)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ModelError(
+            f"env.P[{rows[k] // A}][{rows[k] % A}] names next state {cols[k]}, outside 0 .. {S - 1}"
+        )
+    src = rows // A
+    # P values a state at 0 under every policy iff each of its transitions is done and pays 0:
+    # only such a state can be one of our terminal states (value 0) as it stands.
+    lively = np.zeros(S, dtype=bool)  # [S] some transition out of s continues or pays
+    np.logical_or.at(lively, src, ~done | (rew != 0.0))
+    inert = ~lively
+    rsum = np.bincount(rows, weights=probs * rew, minlength=S * A)  # [S*A]
+    space, actions = _gym_space_and_actions(u, S, A)
+    init = getattr(u, "initial_state_distrib", None)
+    initial = None if init is None else np.asarray(init, dtype=np.float64).ravel() / np.sum(init)
+    live = probs > 0
+    redirect = done & live & ~inert[cols]  # [n] done transitions into states P values on their own
+    if not redirect.any():
+        T = sp.csr_matrix((probs, (rows, cols)), shape=(S * A, S))
+        return TabularMDP(
+            T, rsum.reshape(S, A), gamma, terminal=inert, initial=initial, space=space, actions=actions
+        )
+    # Ended copies: episode is the first variable, so index S + s' is the copy of s' and the
+    # first S indices keep gymnasium's order.
+    big = FactoredSpace([(EPISODE, EPISODE_VALUES), *((v.name, v.values) for v in space.variables)])
+    cols2 = np.where(redirect, cols + S, cols)
+    T = sp.csr_matrix((probs, (rows, cols2)), shape=(2 * S * A, 2 * S))
+    R = np.zeros((2 * S, A))
+    R[:S] = rsum.reshape(S, A)
+    terminal = np.concatenate([inert, np.ones(S, dtype=bool)])
+    init2 = None if initial is None else np.concatenate([initial, np.zeros(S)])
+    return TabularMDP(T, R, gamma, terminal=terminal, initial=init2, space=big, actions=actions)
+
+
+def gymnasium_states(mdp: TabularMDP) -> int:
+    """Count the leading states of ``mdp`` that are an environment's observations.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+
+    Returns
+    -------
+    int
+        ``mdp.n_states // 2`` for a model from :func:`from_gymnasium` with ended copies
+        (its first variable is ``episode``), ``mdp.n_states`` otherwise.
+    """
+    first = mdp.space.variables[0]
+    if first.name == EPISODE and first.values == EPISODE_VALUES and mdp.n_states % 2 == 0:
+        return mdp.n_states // 2
+    return mdp.n_states
 
 
 def __getattr__(name: str) -> Any:

@@ -372,6 +372,47 @@ def test_execute_on_tabular_env_with_start_state(rainy) -> None:
         execute(g, hs.policy, start_state=17, env=gymnasium.make("Taxi-v4"), rng=0)
 
 
+def test_env_whose_spaces_do_not_match_the_model_is_refused(det) -> None:
+    gym = pytest.importorskip("gymnasium")
+    from hmdp import ModelError
+
+    _, g, hs, _ = det
+    lake = gym.make("FrozenLake-v1")
+    with pytest.raises(
+        ModelError,
+        match=r"FrozenLakeEnv's observation space Discrete\(16\) does not match.*"
+        r"500 states, 6 actions\); expected Discrete\(500\)",
+    ):
+        execute(g, hs.policy, env=lake, rng=0)
+    wrong_actions = gym.make("Taxi-v4")
+    wrong_actions.action_space = gym.spaces.Discrete(4)
+    with pytest.raises(ModelError, match=r"action space Discrete\(4\) does not match"):
+        execute(g, hs.policy, env=wrong_actions, rng=0)
+    boxed = gym.make("Taxi-v4")
+    boxed.observation_space = gym.spaces.Box(0, 1, shape=(2,))
+    with pytest.raises(ModelTypeError, match="needs a Discrete observation space"):
+        execute(g, hs.policy, env=boxed, rng=0)
+
+
+def test_exact_gymnasium_model_drives_gymnasiums_env() -> None:
+    """A graph on from_gymnasium's exact model (1000 states) executes in the 500-state env."""
+    gym = pytest.importorskip("gymnasium")
+    from hmdp.domains import taxi_graph
+    from hmdp.envs import from_gymnasium
+
+    env = gym.make("Taxi-v4")
+    mdp = from_gymnasium(env, 0.95)
+    assert mdp.n_states == 1000
+    flat = value_iteration(mdp, tol=1e-10).values
+    g = taxi_graph.build(mdp, taxi.landmarks(5, 4))
+    hs = solve_hierarchy(g, abstraction=False)
+    for seed in range(5):
+        ep = execute(g, hs.policy, env=env, rng=seed)
+        assert ep.terminated and ep.discounted_return(0.95) == pytest.approx(
+            flat[ep.states[0].index], abs=1e-9
+        )
+
+
 def test_call_records_are_calls(det) -> None:
     _, g, hs, _ = det
     ep = execute(g, hs.policy, start_state=(0, 0, "Y", "B"))

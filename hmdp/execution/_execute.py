@@ -212,10 +212,12 @@ def execute(
         callable (the current state is in its terminal set), an unavailable action, or when
         the episode runs past ``max_steps`` (the partial episode is attached as ``.episode``).
     ModelTypeError
-        When ``graph``, ``policy``, ``max_steps`` or ``rng`` has the wrong kind (``rng='x'``):
-        a :class:`TypeError`.
+        When ``graph``, ``policy``, ``max_steps`` or ``rng`` has the wrong kind (``rng='x'``),
+        or ``env`` lacks ``Discrete`` observation and action spaces: a :class:`TypeError`.
     ModelError
-        When ``max_steps`` or an int ``rng`` is negative.
+        When ``max_steps`` or an int ``rng`` is negative, or ``env``'s spaces do not match
+        ``graph.mdp`` (``Discrete(S)`` observations, ``Discrete(A)`` actions), checked
+        before ``env.reset``.
     """
     mdp = _check_graph(graph)
     _check_policy(policy)
@@ -231,6 +233,7 @@ def execute(
         else:
             s = mdp.state_index(start_state)
     else:
+        _check_env(env, mdp)
         s = _reset_env(env, start_state, rng, mdp)
         choose_rng = np.random.default_rng(rng)
     stochastic = not getattr(policy, "deterministic", True)
@@ -340,6 +343,35 @@ def _obs_index(obs: Any, S: int) -> int:
     if not 0 <= int(obs) < S:
         raise ExecutionError(f"env observation {int(obs)} is not a state index of graph.mdp (S = {S})")
     return int(obs)
+
+
+def _check_env(env: Any, mdp: TabularMDP) -> None:
+    """Refuse an env whose spaces are not ``Discrete(S)`` observations and ``Discrete(A)`` actions.
+
+    Without this a mismatched env runs anyway: FrozenLake's first observation 0 is
+    Taxi's delivered state 0, and a Taxi graph returned a 0-step "terminated" episode.
+    A model from :func:`hmdp.envs.from_gymnasium` with ended copies has ``2 S`` states
+    for the env's ``S`` observations.
+    """
+    from hmdp.envs import gymnasium_states  # lazy: hmdp.envs imports the execution package's users
+
+    where = type(getattr(env, "unwrapped", env)).__name__
+    for what, space, sizes in (
+        ("observation", getattr(env, "observation_space", None), {mdp.n_states, gymnasium_states(mdp)}),
+        ("action", getattr(env, "action_space", None), {mdp.n_actions}),
+    ):
+        n = getattr(space, "n", None)
+        if isinstance(n, np.ndarray) and n.shape == ():
+            n = n.item()
+        if space is None or isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise ModelTypeError(f"execute(env=...) needs a Discrete {what} space; {where} has {space!r}")
+        start = int(getattr(space, "start", 0))
+        want = " or ".join(f"Discrete({k})" for k in sorted(sizes))
+        if int(n) not in sizes or start != 0:
+            raise ModelError(
+                f"execute(env=...): {where}'s {what} space {space!r} does not match graph.mdp "
+                f"({mdp.n_states} states, {mdp.n_actions} actions); expected {want}"
+            )
 
 
 def _reset_env(env: Any, start_state: Any, rng: RNG, mdp: TabularMDP) -> int:
