@@ -12,6 +12,13 @@ Taxi appendix: "we just record the starting position and termination position").
 A :class:`Demonstrations` holds the segments in leaf terms and yields each
 context's ``mu_D`` / ``nu_D`` (:meth:`Demonstrations.statistics`).
 
+A segment may carry per-pair *weights* (``Segment.weights``; None: every pair counts 1). The
+statistics are then weighted sums, ``counts(s, a) = sum_t w_t 1{s_t = s, a_t = a}``: the expected
+counts of demonstrations whose contexts were inferred (:func:`chirl.infer_contexts`, the E-step
+of :meth:`chirl.CHIRL.fit_unlabelled`), on which the MaxEnt NLL and its exact gradient are the
+weighted ones (:mod:`chirl._maxent`). Weights are saved with the demonstrations; files written
+before weights existed load as unweighted.
+
 Stacks cannot tell two consecutive calls of the same child apart: consecutive steps
 whose stacks agree down to a frame are taken as one call of that frame.
 
@@ -59,6 +66,8 @@ _ARRAYS: dict[str, tuple[int, str]] = {
     "steps": (1, "iu"),
     "actions": (1, "iu"),
 }
+# optional arrays: name -> (dimensions, dtype kinds); a file without them is read as before
+_OPTIONAL: dict[str, tuple[int, str]] = {"weights": (1, "f")}
 
 # keys of the per-step info dicts that Demonstrations.to_imitation writes
 _INFO_CONTEXT, _INFO_TRAJ, _INFO_STEP, _INFO_NEXT = (
@@ -78,9 +87,15 @@ class Segment:
     actions: np.ndarray  # [n] int64 leaf actions (primitive or macro)
     trajectory: int  # index of the source trajectory
     steps: np.ndarray  # [n+1] int64 primitive step of the source trajectory at each state
+    weights: np.ndarray | None = None  # [n] float64 weight of each pair (None: every pair weighs 1)
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
+
+    @property
+    def weight(self) -> float:
+        """Sum of the pairs' weights (the number of pairs when unweighted)."""
+        return float(len(self)) if self.weights is None else float(self.weights.sum())
 
 
 def _state_index(x: Any) -> int:
@@ -150,6 +165,8 @@ class Demonstrations:
                     f"trajectory {seg.trajectory}, step {int(seg.steps[0])}: empty segment of context "
                     f"{seg.context.label!r} (no state-action pair)"
                 )
+            if seg.weights is not None:
+                _check_weights(seg.weights, len(seg), seg.trajectory, int(seg.steps[0]), seg.context.label)
         seen = max((s.trajectory for s in self.segments), default=-1) + 1
         self.n_trajectories = int(n_trajectories) if n_trajectories is not None else seen
 
@@ -180,11 +197,23 @@ class Demonstrations:
         ctx = self.hierarchy.context(context)
         return sum(len(s) for s in self.segments if s.context == ctx)
 
+    def total_weight(self, context: Context | str | None = None) -> float:
+        """Sum the pair weights (of one context, or all); equals :meth:`n_pairs` when unweighted."""
+        if context is None:
+            return float(sum(s.weight for s in self.segments))
+        ctx = self.hierarchy.context(context)
+        return float(sum(s.weight for s in self.segments if s.context == ctx))
+
+    @property
+    def weighted(self) -> bool:
+        """Whether any segment carries pair weights."""
+        return any(s.weights is not None for s in self.segments)
+
     def subset(self, trajectories: Iterable[int]) -> Demonstrations:
         """Select the segments of some source trajectories (renumbered from 0 in the given order)."""
         order = {int(t): i for i, t in enumerate(trajectories)}
         segs = [
-            Segment(s.context, s.states, s.actions, order[s.trajectory], s.steps)
+            Segment(s.context, s.states, s.actions, order[s.trajectory], s.steps, s.weights)
             for s in self.segments
             if s.trajectory in order
         ]
@@ -204,7 +233,8 @@ class Demonstrations:
         segs = [s for s in self.segments if s.context == ctx]
         for s in segs:
             _check_segment(s, problem)
-        return demo_statistics(problem.model, [s.states for s in segs], [s.actions for s in segs])
+        weights = [s.weights for s in segs] if any(s.weights is not None for s in segs) else None
+        return demo_statistics(problem.model, [s.states for s in segs], [s.actions for s in segs], weights)
 
     def validate(self, problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem]) -> None:
         """Check every segment against its context's leaf problem."""
@@ -219,9 +249,10 @@ class Demonstrations:
             _check_segment(s, p)
 
     def __repr__(self) -> str:
+        weight = f", total weight {self.total_weight():.6g}" if self.weighted else ""
         return (
             f"Demonstrations({self.n_trajectories} trajectories, {len(self.segments)} segments, "
-            f"{self.n_pairs()} pairs, {len(self.contexts)} contexts)"
+            f"{self.n_pairs()} pairs{weight}, {len(self.contexts)} contexts)"
         )
 
     # ---- construction ---------------------------------------------------------------------
@@ -232,6 +263,7 @@ class Demonstrations:
         segments: Iterable[tuple[Any, Sequence[Any], Sequence[Any]]],
         *,
         problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem] | None = None,
+        weights: Sequence[Any] | None = None,
     ) -> Demonstrations:
         """Demonstrations from leaf-level segments ``(context label, states, actions)``.
 
@@ -243,10 +275,16 @@ class Demonstrations:
             trajectory ``i`` of the error messages.
         problems : leaf problems, optional
             When given, action names are resolved and every segment is validated against its leaf.
+        weights : sequence, optional
+            One entry per segment: a float array (n,) of pair weights, a number (every pair of the
+            segment), or None (weight 1). Default: unweighted.
         """
         table = problems_by_context(hierarchy, problems) if problems is not None else None
+        items = list(segments)
+        if weights is not None and len(weights) != len(items):
+            raise DemonstrationError(f"from_segments: {len(weights)} weights for {len(items)} segments")
         out = []
-        for i, item in enumerate(segments):
+        for i, item in enumerate(items):
             try:
                 label, states, actions = item
             except (TypeError, ValueError) as exc:
@@ -259,7 +297,12 @@ class Demonstrations:
                 raise DemonstrationError(f"trajectory {i}, step 0: empty segment of context {ctx.label!r}")
             steps = np.arange(len(st), dtype=np.int64)
             prob = _problem(table, ctx, i, 0) if table is not None else None
-            out.append(_make_segment(ctx, st, ac, steps, i, prob, map_states=False))
+            seg = _make_segment(ctx, st, ac, steps, i, prob, map_states=False)
+            w = None if weights is None else weights[i]
+            if w is not None:
+                arr = np.asarray(w, dtype=np.float64) if np.ndim(w) else np.full(len(ac), w, dtype=np.float64)
+                seg = Segment(seg.context, seg.states, seg.actions, seg.trajectory, seg.steps, arr)
+            out.append(seg)
         return cls(hierarchy, out, n_trajectories=len(out))
 
     @classmethod
@@ -539,11 +582,14 @@ class Demonstrations:
 
     # ---- persistence ----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write to an ``.npz`` file (no pickle): hierarchy as JSON, segments as flat arrays."""
+        """Write to an ``.npz`` file (no pickle): hierarchy as JSON, segments as flat arrays.
+
+        Weighted demonstrations add a ``weights`` array (one entry per pair, 1 for the pairs of
+        unweighted segments); unweighted ones write no such array, as before weights existed.
+        """
         labels = [c.label for c in self.hierarchy.contexts]
         segs = self.segments
-        np.savez_compressed(
-            path,
+        arrays: dict[str, np.ndarray] = dict(
             format=np.array(_FORMAT),
             hierarchy=np.array(self.hierarchy.to_json()),
             labels=np.array(labels, dtype=str),
@@ -555,6 +601,11 @@ class Demonstrations:
             steps=np.concatenate([s.steps for s in segs]) if segs else np.zeros(0, np.int64),
             actions=np.concatenate([s.actions for s in segs]) if segs else np.zeros(0, np.int64),
         )
+        if self.weighted:
+            arrays["weights"] = np.concatenate(
+                [np.ones(len(s)) if s.weights is None else s.weights for s in segs]
+            ).astype(np.float64)
+        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as arrays
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Demonstrations:
@@ -575,7 +626,7 @@ class Demonstrations:
             with np.load(path, allow_pickle=False) as z:
                 if "format" not in z.files or z["format"].shape != () or str(z["format"]) != _FORMAT:
                     raise DemonstrationError(f"{where} is not a chirl demonstrations file")
-                arrays = {name: z[name] for name in _ARRAYS if name in z.files}
+                arrays = {name: z[name] for name in (*_ARRAYS, *_OPTIONAL) if name in z.files}
         except (
             zipfile.BadZipFile,
             EOFError,
@@ -599,6 +650,13 @@ class Demonstrations:
                 kind = "string" if kinds == "U" else "integer"
                 raise DemonstrationError(
                     f"{where}: array {name!r} must be {want} of {kind} dtype; got shape {a.shape}, "
+                    f"dtype {a.dtype}"
+                )
+        for name, (ndim, kinds) in _OPTIONAL.items():
+            a = arrays.get(name)
+            if a is not None and (a.ndim != ndim or a.dtype.kind not in kinds):
+                raise DemonstrationError(
+                    f"{where}: array {name!r} must be a 1-d array of float dtype; got shape {a.shape}, "
                     f"dtype {a.dtype}"
                 )
         try:
@@ -642,6 +700,25 @@ class Demonstrations:
                     f"{where}: the segment lengths need {int(off[-1])} entries of {name!r}; it has "
                     f"{arr.shape[0]} (truncated or inconsistent file)"
                 )
+        weights = arrays.get("weights")
+        if weights is not None:
+            if weights.shape[0] != actions.shape[0]:
+                raise DemonstrationError(
+                    f"{where}: 'weights' has {weights.shape[0]} entries for {actions.shape[0]} pairs "
+                    "(truncated or inconsistent file)"
+                )
+            if not np.all(np.isfinite(weights)) or (weights < 0).any():
+                k = int(np.flatnonzero(~np.isfinite(weights) | (weights < 0))[0])
+                raise DemonstrationError(
+                    f"{where}: weights[{k}] = {weights[k]!r} is not a finite number >= 0"
+                )
+
+        def seg_weights(k: int) -> np.ndarray | None:
+            if weights is None:
+                return None
+            w = weights[ac_off[k] : ac_off[k + 1]].astype(np.float64)
+            return None if np.all(w == 1.0) else w
+
         segs = [
             Segment(
                 hierarchy.contexts[int(c)],
@@ -649,6 +726,7 @@ class Demonstrations:
                 actions[ac_off[k] : ac_off[k + 1]].copy(),
                 int(tr),
                 steps[st_off[k] : st_off[k + 1]].copy(),
+                seg_weights(k),
             )
             for k, (c, tr) in enumerate(zip(ctx_idx, traj_idx, strict=True))
         ]
@@ -656,6 +734,23 @@ class Demonstrations:
 
 
 # ---- helpers ---------------------------------------------------------------------------------
+def _check_weights(w: Any, n: int, i: int, step: int, label: str) -> None:
+    """Refuse pair weights that are not ``n`` finite numbers >= 0 (DemonstrationError naming the segment)."""
+    arr = np.asarray(w)
+    if arr.shape != (n,) or arr.dtype.kind not in "fiu":
+        raise DemonstrationError(
+            f"trajectory {i}, step {step}: weights of the segment of context {label!r} must be a float "
+            f"array of shape ({n},); got shape {arr.shape}, dtype {arr.dtype}"
+        )
+    bad = np.flatnonzero(~np.isfinite(arr) | (arr < 0))
+    if bad.size:
+        k = int(bad[0])
+        raise DemonstrationError(
+            f"trajectory {i}, step {step}: weight {arr[k]!r} of pair {k} in the segment of context "
+            f"{label!r} is not a finite number >= 0"
+        )
+
+
 def _check_indices(where: str, name: str, idx: np.ndarray, n: int, what: str) -> None:
     bad = np.flatnonzero((idx < 0) | (idx >= n))
     if bad.size:

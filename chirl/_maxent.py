@@ -8,11 +8,12 @@ appendix; DESIGN.md)
     Q(s, a) = R(s) + sum_s' W(s, a, s') V(s'),   V(s) = log sum_a exp Q(s, a),
     pi(a | s) = exp(Q(s, a) - V(s)),             V(s) = R(s) at a terminal state.
 
-The demonstrations' negative log-likelihood is ``L_D = - sum_t log pi(a_t | s_t)`` and
-its exact gradient is
+The demonstrations' negative log-likelihood is ``L_D = - sum_t w_t log pi(a_t | s_t)``
+(``w_t = 1`` unless the demonstrations are weighted, e.g. expected counts of inferred
+contexts) and its exact gradient is
 
     dL_D / dR = mu_R - mu_D,
-    mu_D(s) = #{t : s_t = s},   nu_D(s) = mu_D(s) - sum_t W(s_t, a_t, s),
+    mu_D(s) = sum_t w_t 1{s_t = s},   nu_D(s) = mu_D(s) - sum_t w_t W(s_t, a_t, s),
     mu_R = nu_D (I - P_pi)^-1,  P_pi(s, s') = sum_a pi(a | s) W(s, a, s'),
 
 ``mu_R`` computed by :func:`hmdp.solvers.occupancy` from the signed start ``nu_D``
@@ -43,13 +44,19 @@ class DemoStatistics:
     counts: np.ndarray  # [S, A] float64: number of demonstrated pairs (s, a)
     mu: np.ndarray  # [S] float64: mu_D(s), number of demonstrated pairs at s
     nu: np.ndarray  # [S] float64: nu_D(s) = mu_D(s) - sum_t W(s_t, a_t, s) (signed start of Propagate)
-    n_pairs: int  # total number of pairs
+    n_pairs: int  # total number of pairs (whatever their weights)
     n_segments: int  # number of demonstration segments
+    weight: float | None = None  # sum of the pairs' weights (None: unweighted, every pair counts 1)
 
     def scaled(self, factor: float) -> DemoStatistics:
         """All counts multiplied by ``factor`` (e.g. ``1 / n_segments`` for per-trajectory averages)."""
         return DemoStatistics(
-            self.counts * factor, self.mu * factor, self.nu * factor, self.n_pairs, self.n_segments
+            self.counts * factor,
+            self.mu * factor,
+            self.nu * factor,
+            self.n_pairs,
+            self.n_segments,
+            self.weight,
         )
 
 
@@ -76,9 +83,17 @@ def _as_smdp(model: SMDP | TabularMDP) -> SMDP:
 
 
 def demo_statistics(
-    model: SMDP | TabularMDP, states: Sequence[np.ndarray], actions: Sequence[np.ndarray]
+    model: SMDP | TabularMDP,
+    states: Sequence[np.ndarray],
+    actions: Sequence[np.ndarray],
+    weights: Sequence[np.ndarray | None] | None = None,
 ) -> DemoStatistics:
     """``mu_D``, ``nu_D`` and pair counts of demonstration segments on a leaf model.
+
+    With ``weights`` every count is a weighted sum: ``counts(s, a) = sum_t w_t 1{s_t = s, a_t = a}``
+    (expected counts, e.g. from :func:`chirl.infer_contexts`), and so are ``mu_D`` and ``nu_D``;
+    the NLL ``-sum_t w_t log pi(a_t | s_t)`` and its gradient ``mu_R - mu_D`` stay exact, since
+    both are linear in the counts.
 
     Parameters
     ----------
@@ -88,6 +103,9 @@ def demo_statistics(
         Leaf-state indices of each segment; only the first ``n_i`` (those with an action) count.
     actions : sequence of int arrays, each shape (n_i,)
         Leaf-action indices.
+    weights : sequence of float arrays (n_i,) or None, optional
+        Per-pair weights of each segment (finite, >= 0); None, or a None entry: every pair
+        weighs 1.
 
     Returns
     -------
@@ -97,6 +115,8 @@ def demo_statistics(
     S, A = m.n_states, m.n_actions
     if len(states) != len(actions):
         raise ConfigError(f"{len(states)} state sequences for {len(actions)} action sequences")
+    if weights is not None and len(weights) != len(actions):
+        raise ConfigError(f"{len(weights)} weight sequences for {len(actions)} action sequences")
     if states:
         s = np.concatenate(
             [np.asarray(x, dtype=np.int64)[: len(a)] for x, a in zip(states, actions, strict=True)]
@@ -104,11 +124,28 @@ def demo_statistics(
         a = np.concatenate([np.asarray(x, dtype=np.int64) for x in actions])
     else:
         s = a = np.zeros(0, dtype=np.int64)
-    counts = np.bincount(s * A + a, minlength=S * A).astype(np.float64)
+    w: np.ndarray | None = None
+    if weights is not None and any(x is not None for x in weights):
+        parts = []
+        for k, (x, acts) in enumerate(zip(weights, actions, strict=True)):
+            n = len(acts)
+            arr = np.ones(n) if x is None else np.asarray(x, dtype=np.float64)
+            if arr.shape != (n,) or not np.all(np.isfinite(arr)) or (arr < 0).any():
+                raise ConfigError(
+                    f"weights of segment {k} must be {n} finite numbers >= 0; got {np.asarray(x)!r}"
+                )
+            parts.append(arr)
+        w = np.concatenate(parts) if parts else np.zeros(0)
+    counts = np.bincount(s * A + a, weights=w, minlength=S * A).astype(np.float64)
     mu = counts.reshape(S, A).sum(axis=1)
     nu = mu - m.weight_matrix().T @ counts
     return DemoStatistics(
-        counts.reshape(S, A), mu, np.asarray(nu, dtype=np.float64), int(s.size), len(states)
+        counts.reshape(S, A),
+        mu,
+        np.asarray(nu, dtype=np.float64),
+        int(s.size),
+        len(states),
+        None if w is None else float(w.sum()),
     )
 
 
