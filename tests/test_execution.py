@@ -189,7 +189,9 @@ def test_unavailable_primitive_raises() -> None:
         available=avail,
         actions=["go", "wait"],
     )
-    g = TaskGraph(mdp, Subtask("Root", children=["go", "wait"], terminates=lambda s: False))
+    # state 1 can only wait (never terminates): this graph tests the executor, not the builder
+    root = Subtask("Root", children=["go", "wait"], terminates=lambda s: False, must_terminate=False)
+    g = TaskGraph(mdp, root)
     pol = TablePolicy(g, {"Root": lambda s: "go"})
     with pytest.raises(ExecutionError, match=r"action 'go' at State\(x=1\).*not available"):
         execute(g, pol, 1)

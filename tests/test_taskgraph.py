@@ -111,7 +111,8 @@ def test_shared_subtask_and_names_as_children(taxi5):
         children=MOVES,
         terminates=lambda s, t: (s.row, s.col) == GYM_LOC[t],
     )
-    hub = Subtask("Hub", children=[nav], terminates=lambda s: s.passenger == "taxi")
+    # Hub only moves, so it never gets the passenger aboard: a non-terminating subtask by design here
+    hub = Subtask("Hub", children=[nav], terminates=lambda s: s.passenger == "taxi", must_terminate=False)
     root = Subtask("Root", children=[hub, "pickup", "dropoff", "Go"], terminates=lambda s: False)
     g2 = TaskGraph(taxi5.mdp, root)
     assert g2["Root"].children == ("Hub", "pickup", "dropoff", "Go(R)", "Go(B)")
@@ -200,7 +201,8 @@ def test_predicate_raises_or_returns_non_bool(taxi5):
     ):
         TaskGraph(taxi5.mdp, num)
     vec = Subtask("Vec", children=["north"], terminates=lambda c: c.row == 0, vectorized=True)
-    assert TaskGraph(taxi5.mdp, Subtask("Root", children=[vec, "south"], terminates=lambda s: False))
+    root = Subtask("Root", children=[vec, "south"], terminates=lambda s: False, must_terminate=False)
+    assert TaskGraph(taxi5.mdp, root)  # it only moves: a root that never returns, accepted on request
     bad = Subtask("Vec", children=["north"], terminates=lambda c: (c.row == 0)[:10], vectorized=True)
     with pytest.raises(
         TaskGraphError,
@@ -247,6 +249,60 @@ def test_unreachable_terminal_set():
         r"any active state by its primitive actions \(flip\)",
     ):
         TaskGraph(mdp, t)
+
+
+def _cannot_finish(mdp: TabularMDP, terminal: np.ndarray, actions: list[str]) -> np.ndarray:
+    """Reference: states that cannot enter ``terminal`` by ``actions``, by a dense fixed point."""
+    T = mdp.transitions.toarray().reshape(mdp.n_states, mdp.n_actions, mdp.n_states)
+    idx = [mdp.actions.index(a) for a in actions]
+    can = terminal.copy()
+    while True:
+        grow = can | (T[:, idx, :][:, :, can].sum(axis=2) > 0).any(axis=1)
+        if (grow == can).all():
+            return ~can
+        can = grow
+
+
+def test_termination_unreachable_from_some_states_is_an_error():
+    mdp = line_mdp(terminal_end=False)
+    # moving left reaches x == 0 and y == 1 only from y == 1: the y == 0 row is stuck for ever
+    term = lambda s: s.x == 0 and s.y == 1  # noqa: E731
+    ref = _cannot_finish(mdp, np.array([term(mdp.space.state(i)) for i in range(mdp.n_states)]), ["left"])
+    assert np.flatnonzero(ref).tolist() == [0, 2, 4, 6]  # (x, y=0) for every x
+    with pytest.raises(
+        TaskGraphError,
+        match=r"subtask 'Left': from active state 0 State\(x=0, y=0\) its terminal set cannot be reached "
+        r"under any policy of its primitives \(left\); 4 such states reachable from mdp.initial.*"
+        r"must_terminate=False",
+    ):
+        TaskGraph(mdp, Subtask("Left", children=["left"], terminates=term))
+    # the opt-out builds it; the solve then gives never returning its value, -1 / (1 - gamma)
+    from hmdp.solvers import solve_hierarchy
+
+    g = TaskGraph(mdp, Subtask("Left", children=["left"], terminates=term, must_terminate=False))
+    hs = solve_hierarchy(g, abstraction=False)
+    assert hs.value(mdp.space.state(4)) == pytest.approx(-1 / (1 - 0.9))
+
+
+def test_predicate_that_never_fires_is_an_error_at_build_time(taxi5):
+    """The issue's case: Nav(t) whose target is off the grid only ends at the MDP's terminal states."""
+    nav = ParameterizedSubtask(
+        "Nav", parameter=("t", ["R", "X"]), children=MOVES,
+        terminates=lambda s, t: (s.row, s.col) == {**GYM_LOC, "X": (9, 9)}[t],
+    )  # fmt: skip
+    root = Subtask("Root", children=[nav, "pickup", "dropoff"], terminates=lambda s: False)
+    with pytest.raises(
+        TaskGraphError, match=r"subtask 'Nav\(X\)': from active state 1 State\(row=0, col=0.*400 such states"
+    ):
+        TaskGraph(taxi5.mdp, root)
+    off = ParameterizedSubtask(
+        "Nav", parameter=("t", ["R", "X"]), children=MOVES, must_terminate=False,
+        terminates=lambda s, t: (s.row, s.col) == {**GYM_LOC, "X": (9, 9)}[t],
+    )  # fmt: skip
+    g = TaskGraph(taxi5.mdp, Subtask("Root", children=[off, "pickup", "dropoff"], terminates=lambda s: False))
+    assert not g["Nav(X)"].spec.must_terminate and not g["Nav(R)"].spec.must_terminate  # per family
+    with pytest.raises(TaskGraphError, match=r"subtask 'Nav': must_terminate must be a bool; got 1"):
+        Subtask("Nav", children=MOVES, terminates=lambda s: False, must_terminate=1)  # type: ignore[arg-type]
 
 
 def test_no_callable_child():

@@ -12,7 +12,10 @@ predicates in numpy time) and validates the result. Every error is a
   shape, non-finite);
 - a subtask whose terminal set (own predicate or the MDP's terminal states) is empty, or
   cannot be entered from any of its active states by its primitive actions (unreachable
-  under every policy), or that has an active state where no child can be called.
+  under every policy), or that has an active state where no child can be called;
+- a subtask with an active state, reachable from ``mdp.initial``, from which its
+  terminal set cannot be reached by any policy of its primitives (unless the definition
+  says ``must_terminate=False``).
 """
 
 from __future__ import annotations
@@ -156,6 +159,7 @@ class TaskGraph:
         self.root: BoundSubtask = bound[root.name]
         for t in self.subtasks:
             self._validate_reachable(t)
+        self._validate_termination()
         self._columns = None  # free the decoded columns
         self._states = None
 
@@ -394,6 +398,44 @@ class TaskGraph:
                 f"it is unreachable under every "
                 f"policy"
             )
+
+    def _validate_termination(self) -> None:
+        """Refuse a subtask with a reachable active state from which it can never end.
+
+        Entering the terminal set from SOME active state (:meth:`_validate_reachable`) is
+        not enough: from an active state that cannot reach it the solve returns the value of
+        never returning (-1/(1-gamma) in Taxi) and only ``execute`` notices, at ``max_steps``.
+        What a subtask can do is over-approximated by every primitive of its subtree, so an
+        error here is certain. Only states reachable from ``mdp.initial`` count.
+        """
+        from hmdp.taskgraph._kernels import can_terminate
+
+        todo = [t for t in self.subtasks if getattr(t.spec, "must_terminate", True)]
+        T = self.mdp.transitions
+        S, A = self.mdp.n_states, self.mdp.n_actions
+        for lo in range(0, len(todo), 64):  # one bit per subtask in a uint64
+            chunk = todo[lo : lo + 64]
+            ok = np.zeros(S, dtype=np.uint64)
+            active = np.zeros(S, dtype=np.uint64)
+            actions = np.zeros(A, dtype=np.uint64)
+            for i, t in enumerate(chunk):
+                bit = np.uint64(1 << i)
+                ok[t.terminal] |= bit
+                active[~t.terminal] |= bit
+                actions[[self._actions[a] for a in t.primitives]] |= bit
+            can_terminate(T.indptr, T.indices, T.data, A, active, actions, ok)
+            reach = self.reachable
+            for i, t in enumerate(chunk):
+                stuck = reach & ((ok >> np.uint64(i)) & np.uint64(1) == 0)
+                if stuck.any():
+                    s0 = int(np.flatnonzero(stuck)[0])
+                    raise TaskGraphError(
+                        f"subtask {t.name!r}: from active {_describe(self.mdp.space, s0)} its terminal set "
+                        f"cannot be reached under any policy of its primitives ({', '.join(t.primitives)}); "
+                        f"{int(stuck.sum())} such states reachable from mdp.initial. Fix its termination "
+                        f"predicate or children, or pass must_terminate=False to accept a subtask that "
+                        f"need not return"
+                    )
 
     # ---- model helpers (used by hmdp.abstraction and the hierarchical solver) ------------------------
     def primitive_index(self, name: str) -> int:

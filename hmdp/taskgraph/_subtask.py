@@ -154,6 +154,12 @@ def _check_behaviour(
     return terminates, pseudo_reward, _check_abstraction(name, abstraction), bool(vectorized)
 
 
+def _check_flag(name: str, what: str, value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TaskGraphError(f"subtask {name!r}: {what} must be a bool; got {value!r}")
+    return bool(value)
+
+
 class Subtask:
     """A MAXQ subtask ``<T_i, A_i, R_i>``.
 
@@ -174,6 +180,11 @@ class Subtask:
         reaching a terminal state of this subtask. It shapes this subtask's own policy only.
     vectorized : bool
         Whether ``terminates`` and ``pseudo_reward`` take :class:`Columns`.
+    must_terminate : bool
+        When true (the default) :class:`~hmdp.taskgraph.TaskGraph` refuses the subtask if
+        some active state reachable from ``mdp.initial`` cannot reach its terminal set
+        under any policy of its primitives: there the solve would return the value of
+        never returning. ``False`` accepts such a subtask (a subtask meant to run for ever).
     """
 
     def __init__(
@@ -185,12 +196,14 @@ class Subtask:
         abstraction: Sequence[str] | None = None,
         pseudo_reward: PseudoReward | None = None,
         vectorized: bool = False,
+        must_terminate: bool = True,
     ) -> None:
         self.name = _check_name(name, "subtask")
         self.children: tuple[Any, ...] = _check_children(name, children)
         self.terminates, self.pseudo_reward, self.abstraction, self.vectorized = _check_behaviour(
             name, terminates, pseudo_reward, abstraction, vectorized
         )
+        self.must_terminate: bool = _check_flag(name, "must_terminate", must_terminate)
         # set by ParameterizedSubtask.bind
         self.family: str = name
         self.parameter: tuple[str, Hashable] | None = None
@@ -233,7 +246,7 @@ class ParameterizedSubtask:
         Family name; bindings are named ``f"{name}({value})"``.
     parameter : (str, sequence)
         Parameter name and its values.
-    children, terminates, abstraction, pseudo_reward, vectorized
+    children, terminates, abstraction, pseudo_reward, vectorized, must_terminate
         As for :class:`Subtask`; ``terminates`` and ``pseudo_reward`` take the parameter
         value as a second argument.
     """
@@ -248,6 +261,7 @@ class ParameterizedSubtask:
         abstraction: Sequence[str] | None = None,
         pseudo_reward: PseudoReward | None = None,
         vectorized: bool = False,
+        must_terminate: bool = True,
     ) -> None:
         self.name = _check_name(name, "subtask")
         if not isinstance(parameter, tuple) or len(parameter) != 2 or not isinstance(parameter[0], str):
@@ -270,6 +284,7 @@ class ParameterizedSubtask:
         self.terminates, self.pseudo_reward, self.abstraction, self.vectorized = _check_behaviour(
             name, terminates, pseudo_reward, abstraction, vectorized
         )
+        self.must_terminate: bool = _check_flag(name, "must_terminate", must_terminate)
         self._bindings: dict[Hashable, Subtask] = {}
 
     @property
@@ -301,6 +316,7 @@ class ParameterizedSubtask:
                 abstraction=self.abstraction,
                 pseudo_reward=self.pseudo_reward,
                 vectorized=self.vectorized,
+                must_terminate=self.must_terminate,
             )
             hit.name = f"{self.name}({value})"
             hit.family = self.name
