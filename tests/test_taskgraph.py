@@ -272,7 +272,7 @@ def test_termination_unreachable_from_some_states_is_an_error():
     with pytest.raises(
         TaskGraphError,
         match=r"subtask 'Left': from active state 0 State\(x=0, y=0\) its terminal set cannot be reached "
-        r"under any policy of its primitives \(left\); 4 such states reachable from mdp.initial.*"
+        r"under any policy of its primitives \(left\); 4 such states where it may run.*"
         r"must_terminate=False",
     ):
         TaskGraph(mdp, Subtask("Left", children=["left"], terminates=term))

@@ -13,9 +13,9 @@ predicates in numpy time) and validates the result. Every error is a
 - a subtask whose terminal set (own predicate or the MDP's terminal states) is empty, or
   cannot be entered from any of its active states by its primitive actions (unreachable
   under every policy), or that has an active state where no child can be called;
-- a subtask with an active state, reachable from ``mdp.initial``, from which its
-  terminal set cannot be reached by any policy of its primitives (unless the definition
-  says ``must_terminate=False``).
+- a subtask that may run (called from the states reachable from ``mdp.initial``) in a
+  state from which its terminal set cannot be reached by any policy of its primitives
+  (unless the definition says ``must_terminate=False``).
 """
 
 from __future__ import annotations
@@ -400,42 +400,52 @@ class TaskGraph:
             )
 
     def _validate_termination(self) -> None:
-        """Refuse a subtask with a reachable active state from which it can never end.
+        """Refuse a subtask that may be running in a state from which it can never end.
 
         Entering the terminal set from SOME active state (:meth:`_validate_reachable`) is
         not enough: from an active state that cannot reach it the solve returns the value of
         never returning (-1/(1-gamma) in Taxi) and only ``execute`` notices, at ``max_steps``.
-        What a subtask can do is over-approximated by every primitive of its subtree, so an
-        error here is certain. Only states reachable from ``mdp.initial`` count.
+        Where a subtask may run is found top down (the root on the states reachable from
+        ``mdp.initial``, a child wherever a parent may run and the child is active, closed
+        under the subtask's primitives), so a child meant for some states only (the
+        tutorial's ``Nav(goal)``, called once the door is open) is checked there only. What
+        a subtask can do is over-approximated by every primitive of its subtree.
         """
-        from hmdp.taskgraph._kernels import can_terminate
+        from hmdp.taskgraph._kernels import can_terminate, running
 
-        todo = [t for t in self.subtasks if getattr(t.spec, "must_terminate", True)]
+        subs = self.subtasks
         T = self.mdp.transitions
         S, A = self.mdp.n_states, self.mdp.n_actions
-        for lo in range(0, len(todo), 64):  # one bit per subtask in a uint64
-            chunk = todo[lo : lo + 64]
-            ok = np.zeros(S, dtype=np.uint64)
-            active = np.zeros(S, dtype=np.uint64)
-            actions = np.zeros(A, dtype=np.uint64)
-            for i, t in enumerate(chunk):
-                bit = np.uint64(1 << i)
-                ok[t.terminal] |= bit
-                active[~t.terminal] |= bit
-                actions[[self._actions[a] for a in t.primitives]] |= bit
-            can_terminate(T.indptr, T.indices, T.data, A, active, actions, ok)
-            reach = self.reachable
-            for i, t in enumerate(chunk):
-                stuck = reach & ((ok >> np.uint64(i)) & np.uint64(1) == 0)
-                if stuck.any():
-                    s0 = int(np.flatnonzero(stuck)[0])
-                    raise TaskGraphError(
-                        f"subtask {t.name!r}: from active {_describe(self.mdp.space, s0)} its terminal set "
-                        f"cannot be reached under any policy of its primitives ({', '.join(t.primitives)}); "
-                        f"{int(stuck.sum())} such states reachable from mdp.initial. Fix its termination "
-                        f"predicate or children, or pass must_terminate=False to accept a subtask that "
-                        f"need not return"
-                    )
+        if len(subs) > 64:  # one bit per subtask in a uint64: check the root alone
+            subs = (self.root,)
+        bit_of = {t.name: np.uint64(1 << i) for i, t in enumerate(subs)}
+        ok = np.zeros(S, dtype=np.uint64)
+        active = np.zeros(S, dtype=np.uint64)
+        actions = np.zeros(A, dtype=np.uint64)
+        children = np.zeros(len(subs), dtype=np.uint64)
+        for i, t in enumerate(subs):
+            bit = bit_of[t.name]
+            ok[t.terminal] |= bit
+            active[~t.terminal] |= bit
+            actions[[self._actions[a] for a in t.primitives]] |= bit
+            for c in t.subtask_children:
+                children[i] |= bit_of.get(c, np.uint64(0))
+        run = np.where(self.reachable & ~self.root.terminal, bit_of[self.root.name], np.uint64(0))
+        running(T.indptr, T.indices, T.data, A, active, actions, children, run)
+        can_terminate(T.indptr, T.indices, T.data, A, active, actions, ok)
+        for t in subs:
+            if not getattr(t.spec, "must_terminate", True):
+                continue
+            bit = bit_of[t.name]
+            stuck = ((run & bit) != 0) & ((ok & bit) == 0)
+            if stuck.any():
+                s0 = int(np.flatnonzero(stuck)[0])
+                raise TaskGraphError(
+                    f"subtask {t.name!r}: from active {_describe(self.mdp.space, s0)} its terminal set "
+                    f"cannot be reached under any policy of its primitives ({', '.join(t.primitives)}); "
+                    f"{int(stuck.sum())} such states where it may run. Fix its termination predicate or "
+                    f"children, or pass must_terminate=False to accept a subtask that need not return"
+                )
 
     # ---- model helpers (used by hmdp.abstraction and the hierarchical solver) ------------------------
     def primitive_index(self, name: str) -> int:

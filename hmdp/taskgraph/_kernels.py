@@ -46,3 +46,51 @@ def can_terminate(indptr, indices, data, n_actions, active, actions, out):  # pr
                 out[s] |= got
                 changed = True
     return sweeps
+
+
+@njit(cache=True)
+def running(indptr, indices, data, n_actions, active, actions, children, out):  # pragma: no cover - jitted
+    """Grow ``out`` (uint64 [S], bit i: subtask i may be running in s) to its fixed point.
+
+    On entry ``out`` holds the root's bit on its start states. A subtask running in
+    ``s`` may call each child ``j`` active there (``children[i]``, uint64 [n]: the bits
+    of i's children), and its primitives (``actions[a]`` as in :func:`can_terminate`) carry
+    it to every successor where it is still active. Forward and backward sweeps
+    alternate until nothing changes; returns their number.
+    """
+    n_states = out.shape[0]
+    n_sub = children.shape[0]
+    one = np.uint64(1)
+    sweeps = 0
+    changed = True
+    while changed:
+        changed = False
+        forward = sweeps % 2 == 0
+        sweeps += 1
+        for i in range(n_states):
+            s = i if forward else n_states - 1 - i
+            r = out[s]
+            if r == 0:
+                continue
+            calls = np.uint64(0)
+            for b in range(n_sub):
+                if (r >> np.uint64(b)) & one:
+                    calls |= children[b]
+            new = calls & active[s] & ~r
+            if new != 0:
+                r |= new
+                out[s] = r
+                changed = True
+            for a in range(n_actions):
+                m = r & actions[a]
+                if m == 0:
+                    continue
+                row = s * n_actions + a
+                for k in range(indptr[row], indptr[row + 1]):
+                    if data[k] > 0.0:
+                        j = indices[k]
+                        add = m & active[j] & ~out[j]
+                        if add != 0:
+                            out[j] |= add
+                            changed = True
+    return sweeps

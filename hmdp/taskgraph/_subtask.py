@@ -182,9 +182,9 @@ class Subtask:
         Whether ``terminates`` and ``pseudo_reward`` take :class:`Columns`.
     must_terminate : bool
         When true (the default) :class:`~hmdp.taskgraph.TaskGraph` refuses the subtask if
-        some active state reachable from ``mdp.initial`` cannot reach its terminal set
-        under any policy of its primitives: there the solve would return the value of
-        never returning. ``False`` accepts such a subtask (a subtask meant to run for ever).
+        it may run (called on the way from ``mdp.initial``) in a state that cannot reach its
+        terminal set under any policy of its primitives: there the solve would return the
+        value of never returning. ``False`` accepts such a subtask (a subtask meant to run for ever).
     """
 
     def __init__(
