@@ -81,7 +81,8 @@ def test_from_taskgraph_matches_explicit_taxi():
 
 
 def test_from_taskgraph_on_real_taxi_graph():
-    taxi = pytest.importorskip("hmdp.domains.taxi")
+    from hmdp.domains import taxi  # hmdp is a dependency of chirl: an import error must fail, not skip
+
     d = taxi.make()
     g = d.graph if d.graph is not None else taxi_graph(d.mdp, d.landmarks)
     h = ContextHierarchy.from_taskgraph(g)

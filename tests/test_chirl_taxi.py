@@ -10,12 +10,10 @@ from chirl._maxent import maxent_step
 from chirl._planning import evaluate_policy, plan
 from chirl._problems import leaf_rewards_to_abstract, taskgraph_problems
 from chirl.metrics import hierarchical_evd
+from hmdp import execution, solvers
+from hmdp.domains import taxi
 from tests._chirl_helpers import taxi_features, taxi_graph
 from tests.test_chirl_hierarchy import TAXI_LABELS
-
-taxi = pytest.importorskip("hmdp.domains.taxi")
-solvers = pytest.importorskip("hmdp.solvers")
-execution = pytest.importorskip("hmdp.execution")
 
 
 @pytest.fixture(scope="module")

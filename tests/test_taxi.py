@@ -7,7 +7,6 @@ import functools
 import math
 import pickle
 import re
-import time
 
 import numpy as np
 import pytest
@@ -398,12 +397,10 @@ def test_gamma_one_is_accepted_taxi_terminates_properly():
 
 # ---- scale -----------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_taxi_50x50_16_terminals_builds_in_seconds():
-    t0 = time.perf_counter()
+def test_taxi_50x50_16_terminals_builds():
+    # its build time is measured in benchmarks/, not asserted here
     mdp = taxi.make(size=50, terminals=16).mdp
-    elapsed = time.perf_counter() - t0
     assert mdp.n_states == 680_000 and mdp.n_actions == 6
-    assert elapsed < 20.0  # ~2 s on an idle core; generous for a loaded 2-core machine
 
 
 # ---- rules="dietterich": Dietterich's (2000) and the CHIRL paper's reward rules ----------------------
