@@ -41,6 +41,9 @@ __all__ = ["DOMAINS", "DomainEntry", "build_parser", "main"]
 
 logger = logging.getLogger("hmdp.cli")
 
+#: the sweep solve_hierarchy uses for every subtask (it takes no method)
+_HIERARCHY_METHOD = "gauss-seidel"
+
 
 # ---- domains ---------------------------------------------------------------------------------------
 def _taxi_args(p: argparse.ArgumentParser) -> None:
@@ -102,7 +105,10 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--max-iter", type=int, default=10_000, help="most value iteration sweeps (default 10000)")
     g.add_argument(
-        "--method", choices=("jacobi", "gauss-seidel"), default="jacobi", help="sweep (default jacobi)"
+        "--method",
+        choices=("jacobi", "gauss-seidel"),
+        default=None,
+        help="sweep of flat value iteration (default jacobi); hierarchical solves sweep gauss-seidel only",
     )
     g.add_argument("--samples", type=int, default=5, help="sample start states to show (default 5)")
     h = p.add_argument_group("hierarchy")
@@ -131,22 +137,35 @@ def build_parser() -> argparse.ArgumentParser:
     """Build the ``hmdp`` argument parser (sub-commands: ``solve <domain>``)."""
     parser = argparse.ArgumentParser(prog="hmdp", description="Hierarchical MDP planning toolkit.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level on stderr")
+    # -v after the sub-command too (hmdp solve taxi -v); SUPPRESS keeps a leading -v from being reset
+    verbose = argparse.ArgumentParser(add_help=False)
+    verbose.add_argument(
+        "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log at INFO level on stderr"
+    )
     verbs = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     solve = verbs.add_parser(
-        "solve", help="build a domain and solve it", description="Build a domain and solve it."
+        "solve",
+        help="build a domain and solve it",
+        description="Build a domain and solve it.",
+        parents=[verbose],
     )
     doms = solve.add_subparsers(dest="domain", metavar="DOMAIN", required=True)
     for name, entry in DOMAINS.items():
-        p = doms.add_parser(name, help=entry.help, description=f"Solve {entry.help}.")
+        p = doms.add_parser(name, help=entry.help, description=f"Solve {entry.help}.", parents=[verbose])
         entry.add_arguments(p)
         _solver_args(p)
         p.set_defaults(handler=_solve)
     graph = verbs.add_parser(
-        "graph", help="print a domain's task graph", description="Print a domain's MAXQ task graph."
+        "graph",
+        help="print a domain's task graph",
+        description="Print a domain's MAXQ task graph.",
+        parents=[verbose],
     )
     gdoms = graph.add_subparsers(dest="domain", metavar="DOMAIN", required=True)
     for name, entry in DOMAINS.items():
-        p = gdoms.add_parser(name, help=entry.help, description=f"Print the task graph of {entry.help}.")
+        p = gdoms.add_parser(
+            name, help=entry.help, description=f"Print the task graph of {entry.help}.", parents=[verbose]
+        )
         entry.add_arguments(p)
         p.add_argument("--gamma", type=float, default=0.95, help="discount (default 0.95)")
         p.add_argument("--dot", action="store_true", help="Graphviz dot source instead of the text tree")
@@ -269,6 +288,15 @@ def _solve(a: argparse.Namespace) -> int:
 
     from hmdp.solvers import value_iteration
 
+    hierarchical = (a.domain in _HIERARCHICAL_DEFAULT) if a.hierarchical is None else a.hierarchical
+    if hierarchical and a.method not in (None, _HIERARCHY_METHOD):
+        # solve_hierarchy sweeps every subtask Gauss-Seidel; say so rather than report a method not run
+        from hmdp._errors import HMDPError
+
+        raise HMDPError(
+            f"--method {a.method} applies to flat value iteration only; solve_hierarchy sweeps "
+            f"{_HIERARCHY_METHOD} (drop --method, or add --flat)"
+        )
     show = not a.no_progress
     t0 = time.perf_counter()
     with _Progress(f"building {a.domain}", enabled=show):
@@ -279,6 +307,7 @@ def _solve(a: argparse.Namespace) -> int:
     hierarchical = (a.domain in _HIERARCHICAL_DEFAULT) if a.hierarchical is None else a.hierarchical
     if hierarchical:
         return _solve_hierarchical(a, domain, build_s)
+    a.method = a.method or "jacobi"
 
     t0 = time.perf_counter()
     with _SweepProgress(f"value iteration ({mdp.n_states:,} states)", tol=a.tol, enabled=show) as bar:
@@ -388,7 +417,7 @@ def _solve_hierarchical(a: argparse.Namespace, domain: Any, build_s: float) -> i
         "domain": domain.name,
         "params": dict(domain.params),
         "solver": "solve_hierarchy",
-        "method": "gauss-seidel",
+        "method": _HIERARCHY_METHOD,
         "abstraction": abstraction,
         "states": mdp.n_states,
         "actions": mdp.n_actions,
@@ -512,6 +541,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except HMDPError as exc:
         print(f"hmdp: error: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # the reader went away (hmdp ... | head): no traceback; point stdout at devnull so the
+        # interpreter's final flush does not raise again (the recipe of Python's signal docs)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by the pipe
 
 
 if __name__ == "__main__":  # pragma: no cover

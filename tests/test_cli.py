@@ -264,3 +264,36 @@ def test_rules_option_reaches_the_model(capsys):
         main(["solve", "taxi", "--rules", "maxq"])
     assert exc.value.code == 2
     assert "invalid choice: 'maxq'" in capsys.readouterr().err
+
+
+def test_verbose_is_accepted_after_the_subcommand():
+    parser = build_parser()
+    for argv in (["-v", "solve", "taxi"], ["solve", "-v", "taxi"], ["solve", "taxi", "--size", "6", "-v"]):
+        assert parser.parse_args(argv).verbose is True, argv
+    assert parser.parse_args(["graph", "taxi", "--verbose"]).verbose is True
+    assert parser.parse_args(["solve", "taxi"]).verbose is False
+
+
+def test_method_is_refused_for_hierarchical_solves(capsys):
+    assert main(["solve", "taxi", "--method", "jacobi", "--json", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "hmdp: error: --method jacobi applies to flat value iteration only; solve_hierarchy sweeps " in err
+    assert "gauss-seidel" in err
+    # what the JSON reports is what ran: gauss-seidel, given or not
+    assert run_json(capsys, "taxi", "--samples", "0")["method"] == "gauss-seidel"
+    assert run_json(capsys, "taxi", "--method", "gauss-seidel", "--samples", "0")["method"] == "gauss-seidel"
+    assert run_json(capsys, "goalnav", "--samples", "0")["method"] == "jacobi"  # flat default unchanged
+
+
+def test_closed_stdout_ends_without_a_traceback():
+    """`hmdp ... | head`: the reader is gone before we write."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hmdp", "solve", "goalnav", "--json", "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
