@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from chirl._errors import CHIRLError
 from chirl.bench._cells import BenchError
 from chirl.bench._store import ResultStore, typed_row
 
@@ -40,6 +41,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = [
+    "PlotError",
     "METHOD_STYLE",
     "Series",
     "add_plot_arguments",
@@ -52,6 +54,11 @@ __all__ = [
     "series",
     "summary_tables",
 ]
+
+
+class PlotError(CHIRLError, ValueError):
+    """Nothing to plot (no rows, too few grid sides), an unknown metric, or matplotlib missing."""
+
 
 logger = logging.getLogger(__name__)
 
@@ -106,8 +113,12 @@ def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, An
         p = Path(src)
         path = p / ResultStore.FILENAME if p.is_dir() else p
         if not path.exists():
-            raise BenchError(f"no results file at {os.fspath(path)!r}")
-        for raw in ResultStore.read(path):
+            raise PlotError(f"no results file at {os.fspath(path)!r}")
+        try:
+            raws = ResultStore.read(path)
+        except BenchError as exc:  # a corrupt file: the store's message names the file and line
+            raise PlotError(str(exc)) from None
+        for raw in raws:
             row = typed_row(raw)
             if row["size"] is None:
                 row["size"] = DEFAULT_SIZES.get(row["domain"], 0)
@@ -213,7 +224,7 @@ def _mpl() -> Any:
     try:
         return importlib.import_module("matplotlib.figure")
     except ImportError as exc:  # pragma: no cover - optional extra
-        raise BenchError("chirl.plots needs matplotlib (the optional 'plot' extra)") from exc
+        raise PlotError("chirl.plots needs matplotlib (the optional 'plot' extra)") from exc
 
 
 def _style(method: str, order: list[str]) -> tuple[str, str]:
@@ -293,7 +304,7 @@ def figure_comparison(
     if domains is None:
         domains = [d for d in DOMAIN_ORDER if d in present] + [d for d in present if d not in DOMAIN_ORDER]
     if not domains:
-        raise BenchError("no rows to plot")
+        raise PlotError("no rows to plot")
     fig = _mpl().Figure(figsize=(8.0, 2.6 * len(domains)), layout="constrained")
     axes = fig.subplots(len(domains), 2, squeeze=False)
     extra: list[str] = []
@@ -301,7 +312,7 @@ def figure_comparison(
         size = _panel_size(rows, d)
         sel = _select(rows, domain=d, size=size, methods=methods)
         if not sel:
-            raise BenchError(f"no rows for domain {d!r}")
+            raise PlotError(f"no rows for domain {d!r}")
         ev = series(sel, metric)
         tm = series([r for r in sel if r["method"] not in NULL_METHODS], "seconds_per_epoch")
         _draw(axes[i, 0], ev, extra=extra)
@@ -357,7 +368,7 @@ def figure_ablation(
     size = _panel_size(rows, domain)
     sel = _select(rows, domain=domain, size=size, methods=methods)
     if not sel:
-        raise BenchError(f"no rows of {', '.join(methods)} on {domain!r} for the ablation figure")
+        raise PlotError(f"no rows of {', '.join(methods)} on {domain!r} for the ablation figure")
     fig = _mpl().Figure(figsize=(8.0, 2.9), layout="constrained")
     ax_e, ax_t = fig.subplots(1, 2)
     _draw(ax_e, series(sel, metric))
@@ -405,7 +416,7 @@ def figure_scaling(
     sel = _select(rows, domain=domain, methods=methods)
     sizes = sorted({r["size"] for r in sel})
     if len(sizes) < 2:
-        raise BenchError(f"the scaling figure needs rows at two or more grid sides of {domain!r}: {sizes}")
+        raise PlotError(f"the scaling figure needs rows at two or more grid sides of {domain!r}: {sizes}")
     # one setting (data size, epochs) present at every grid side: the largest data size, then epochs
     settings = set.intersection(
         *({(r["trajectories"], r["epochs"]) for r in sel if r["size"] == s} for s in sizes)
@@ -413,7 +424,7 @@ def figure_scaling(
     if trajectories is not None:
         settings = {t for t in settings if t[0] == trajectories}
     if not settings:
-        raise BenchError(
+        raise PlotError(
             f"no (trajectories, epochs) setting is present at every grid side {sizes} of {domain!r}"
         )
     trajectories, epochs = max(settings)
@@ -504,12 +515,12 @@ def plot_results(
     """
     srcs = [Path(s) for s in sources]
     if not srcs:
-        raise BenchError("give at least one sweep directory")
+        raise PlotError("give at least one sweep directory")
     rows = load_results(srcs)
     if not rows:
-        raise BenchError(f"no rows in {', '.join(map(str, srcs))}")
+        raise PlotError(f"no rows in {', '.join(map(str, srcs))}")
     if metric not in METRIC_LABELS:
-        raise BenchError(f"unknown metric {metric!r}; metrics: {', '.join(METRIC_LABELS)}")
+        raise PlotError(f"unknown metric {metric!r}; metrics: {', '.join(METRIC_LABELS)}")
     dest = Path(out) if out is not None else (srcs[0] if srcs[0].is_dir() else srcs[0].parent) / "figures"
     dest.mkdir(parents=True, exist_ok=True)
     written = []

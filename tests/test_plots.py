@@ -16,8 +16,9 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from chirl.bench import BenchError, Cell, plan_cells, run_sweep
+from chirl.bench import Cell, plan_cells, run_sweep
 from chirl.plots import (
+    PlotError,
     figure_ablation,
     figure_comparison,
     figure_scaling,
@@ -134,7 +135,7 @@ def test_figure5a_and_5b(sweeps: dict[str, Path]) -> None:
     for m in ("deepirl", "chirl-noabs"):
         r = np.mean(groups[m][20]) / np.mean(groups["chirl"][20])
         assert (f"{r:.0f}x" if r >= 10 else f"{r:.1f}x") in texts
-    with pytest.raises(BenchError, match="two or more grid sides"):
+    with pytest.raises(PlotError, match="two or more grid sides"):
         figure_scaling(load_results([sweeps["taxi"]]))
 
 
