@@ -24,6 +24,7 @@ from chirl._errors import (
     DemonstrationError,
 )
 from chirl._hierarchy import Context, ContextHierarchy
+from chirl._infer import ContextPosterior, infer_contexts
 from chirl._learner import CHIRL, EpochRecord, TrainingResult
 from chirl._planning import ExecutionReport, LearnedPolicy, PlanResult, evaluate_policy, plan
 from chirl._problems import LeafProblem, flat_problems, taskgraph_problems
@@ -39,6 +40,7 @@ __all__ = [
     "Context",
     "ContextError",
     "ContextHierarchy",
+    "ContextPosterior",
     "DemonstrationError",
     "Demonstrations",
     "EpochRecord",
@@ -54,6 +56,7 @@ __all__ = [
     "TrainingResult",
     "evaluate_policy",
     "flat_problems",
+    "infer_contexts",
     "plan",
     "taskgraph_problems",
 ]
