@@ -12,11 +12,13 @@ __all__ = [
     "ConvergenceError",
     "ConvergenceWarning",
     "ExecutionError",
+    "FileFormatError",
     "HMDPError",
     "ModelError",
     "ModelTypeError",
     "SpaceError",
     "TaskGraphError",
+    "ValueOverflowWarning",
 ]
 
 
@@ -30,6 +32,14 @@ class ModelError(HMDPError, ValueError):
 
 class ModelTypeError(HMDPError, TypeError):
     """An argument has the wrong kind (type, dimensionality)."""
+
+
+class FileFormatError(ModelError):
+    """A file is not a valid hmdp file: unreadable, truncated, of another kind, or inconsistent.
+
+    The message names the file and what is wrong with it. A subclass of :class:`ModelError`
+    (hence ``ValueError``), so code that caught the loaders' earlier errors still does.
+    """
 
 
 class SpaceError(ModelError):
@@ -54,3 +64,12 @@ class ConvergenceError(HMDPError, RuntimeError):
 
 class ConvergenceWarning(UserWarning):
     """Warning issued when an iterative method stops before meeting its tolerance."""
+
+
+class ValueOverflowWarning(ConvergenceWarning):
+    """Warning issued when a solve's values leave the float64 range (inf or nan).
+
+    The solve then reports ``converged=False`` (where its result has the flag); with
+    ``strict=True`` it raises :class:`ConvergenceError` instead. Rewards whose scale,
+    divided by ``1 - gamma``, exceeds ~1.8e308 overflow this way.
+    """

@@ -14,20 +14,31 @@ Every construction path (``from_step``, ``from_arrays``, ``from_table``,
 ``from_gymnasium``, ``load``) ends in the same validating constructor. The
 solvers see the model through :meth:`TabularMDP.to_smdp`, the weight form
 ``W = gamma * T`` shared with subtask SMDPs.
+
+A model is an immutable value. The constructor copies what it is given, validates it
+once (shapes, index ranges, integer indices, probabilities, finiteness) and keeps the
+writable arrays private; every public array is a read-only view of them and
+``transitions`` is a fresh CSR matrix over read-only arrays at each access. So nothing
+written after validation can reach the cached solver form (``to_smdp``), and the solvers
+do not validate again. :meth:`TabularMDP.replace` and :meth:`TabularMDP.copy` give
+changed or independent models.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-from collections.abc import Callable, Hashable, Iterable, Sequence
+import zipfile
+import zlib
+from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from hmdp._errors import ModelError, ModelTypeError
-from hmdp._smdp import SMDP
+from hmdp._errors import FileFormatError, HMDPError, ModelError, ModelTypeError
+from hmdp._smdp import SMDP, as_checked_csr, check_csr_structure, readonly
 from hmdp._space import FactoredSpace, State
 
 __all__ = ["TabularMDP"]
@@ -61,7 +72,30 @@ class TabularMDP:
         Defaults to a single variable ``state`` of size S.
     actions : sequence of str, optional
         Action names; ``a0, a1, ...`` by default.
+
+    Notes
+    -----
+    Immutable: the arrays given are copied (the caller's stay writable and independent) and
+    every array attribute is read-only (``mdp.terminal[1] = False`` raises ``ValueError``;
+    assigning an attribute raises ``AttributeError``). Use :meth:`replace` for a changed model.
+    Non-finite rewards are refused on available non-terminal pairs (their value is ignored,
+    and stored as 0, elsewhere).
     """
+
+    # private, written once in __init__ (or __setstate__) through object.__setattr__
+    _T: sp.csr_matrix  # [S*A, S] canonical CSR; its arrays are never written
+    _R: np.ndarray  # [S, A] float64
+    _term: np.ndarray  # [S] bool
+    _avail: np.ndarray  # [S, A] bool
+    _init: np.ndarray  # [S] float64
+    _gamma: float
+    _space: FactoredSpace
+    _actions: tuple[str, ...]
+    _action_index: dict[str, int]
+    _views: dict[str, np.ndarray]  # read-only views of the arrays above
+    _smdp: SMDP | None  # the solver form, built on first use
+
+    _FIELDS = ("transitions", "rewards", "gamma", "terminal", "initial", "available", "space", "actions")
 
     def __init__(
         self,
@@ -81,19 +115,21 @@ class TabularMDP:
         S, A = R.shape
         if S == 0 or A == 0:
             raise ModelError(f"an MDP needs at least one state and one action; got S={S}, A={A}")
-        self.rewards: np.ndarray = R  # [S, A]; set early so validation messages can describe pairs
-        self.space: FactoredSpace = space if space is not None else FactoredSpace([("state", S)])
-        if not isinstance(self.space, FactoredSpace):
+        set_ = object.__setattr__  # the class refuses attribute assignment (immutable)
+        set_(self, "_R", R)  # [S, A]; set early so validation messages can describe pairs
+        space = space if space is not None else FactoredSpace([("state", S)])
+        if not isinstance(space, FactoredSpace):
             raise ModelTypeError(f"space must be a FactoredSpace; got {type(space).__name__}")
-        if self.space.size != S:
-            raise ModelError(f"space has {self.space.size} states but rewards have {S} rows")
+        if space.size != S:
+            raise ModelError(f"space has {space.size} states but rewards have {S} rows")
+        set_(self, "_space", space)
         names = tuple(f"a{i}" for i in range(A)) if actions is None else tuple(actions)
         if len(names) != A:
             raise ModelError(f"{len(names)} action names given for {A} actions")
         if any(not isinstance(n, str) for n in names) or len(set(names)) != A:
             raise ModelError(f"action names must be distinct strings; got {names!r}")
-        self.actions: tuple[str, ...] = names
-        self._action_index = {n: i for i, n in enumerate(names)}
+        set_(self, "_actions", names)
+        set_(self, "_action_index", {n: i for i, n in enumerate(names)})
 
         g = _check_gamma(gamma)
         term = _bool_mask(terminal, (S,), "terminal")
@@ -121,25 +157,102 @@ class TabularMDP:
             s = int(np.flatnonzero(no_action)[0])
             raise ModelError(f"{self._describe(s)} is not terminal and has no available action")
 
-        self.transitions: sp.csr_matrix = T
-        self.terminal: np.ndarray = term  # [S]
-        self.available: np.ndarray = avail  # [S, A]
-        self.gamma: float = g
-        self.initial: np.ndarray = self._check_initial(initial, term)  # [S]
+        set_(self, "_T", T)  # CSR (S*A, S), canonical; its arrays are private and never written
+        set_(self, "_term", term)  # [S]
+        set_(self, "_avail", avail)  # [S, A]
+        set_(self, "_gamma", g)
+        set_(self, "_init", self._check_initial(initial, term))  # [S]
         if g == 1.0:
             self._check_proper()
-        self._smdp: SMDP | None = None
+        self._freeze()
+
+    def _freeze(self) -> None:
+        """Make the read-only views of the private arrays (after validation or unpickling)."""
+        set_ = object.__setattr__
+        T = self._T
+        set_(
+            self,
+            "_views",
+            {
+                "rewards": readonly(self._R),
+                "terminal": readonly(self._term),
+                "available": readonly(self._avail),
+                "initial": readonly(self._init),
+                "data": readonly(T.data),
+                "indices": readonly(T.indices),
+                "indptr": readonly(T.indptr),
+            },
+        )
+        set_(self, "_smdp", None)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(
+            f"TabularMDP is immutable: cannot set {name!r}; use mdp.replace({name}=...) for a changed model"
+        )
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"TabularMDP is immutable: cannot delete {name!r}")
+
+    # ---- the model's parts (read-only) -------------------------------------------------------
+    @property
+    def rewards(self) -> np.ndarray:
+        """Expected immediate reward ``R(s, a)``, float64 [S, A], read-only (0 off available pairs)."""
+        return self._views["rewards"]
+
+    @property
+    def terminal(self) -> np.ndarray:
+        """Absorbing states, bool [S], read-only."""
+        return self._views["terminal"]
+
+    @property
+    def available(self) -> np.ndarray:
+        """Which actions can be taken where, bool [S, A], read-only."""
+        return self._views["available"]
+
+    @property
+    def initial(self) -> np.ndarray:
+        """Start distribution, float64 [S], read-only."""
+        return self._views["initial"]
+
+    @property
+    def gamma(self) -> float:
+        """Discount in [0, 1]."""
+        return float(self._gamma)
+
+    @property
+    def space(self) -> FactoredSpace:
+        """The state space."""
+        return self._space
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        """Action names, in index order."""
+        return self._actions
+
+    @property
+    def transitions(self) -> sp.csr_matrix:
+        """Transition probabilities ``T``, CSR of shape (S*A, S), row ``s*A + a``.
+
+        A new matrix object at each access, over the model's read-only arrays: scipy's
+        in-place operations on it fail (or change only that object), never the model.
+        """
+        v = self._views
+        S = self.n_states
+        out = sp.csr_matrix((v["data"], v["indices"], v["indptr"]), shape=(S * self.n_actions, S))
+        out.has_sorted_indices = True  # canonical by construction: no scipy pass tries to sort it
+        out.has_canonical_format = True
+        return out
 
     # ---- basic properties ---------------------------------------------------------------
     @property
     def n_states(self) -> int:
         """Number of states S."""
-        return int(self.rewards.shape[0])
+        return int(self._R.shape[0])
 
     @property
     def n_actions(self) -> int:
         """Number of actions A."""
-        return int(self.rewards.shape[1])
+        return int(self._R.shape[1])
 
     def action_index(self, action: str | int) -> int:
         """Index of an action given by name (or index, validated)."""
@@ -163,26 +276,43 @@ class TabularMDP:
     def successors(self, state: int, action: int) -> tuple[np.ndarray, np.ndarray]:
         """Successor indices and probabilities of ``(state, action)`` (empty for terminal states)."""
         row = state * self.n_actions + action
-        lo, hi = self.transitions.indptr[row], self.transitions.indptr[row + 1]
-        return self.transitions.indices[lo:hi], self.transitions.data[lo:hi]
+        v = self._views
+        lo, hi = v["indptr"][row], v["indptr"][row + 1]
+        return v["indices"][lo:hi], v["data"][lo:hi]
 
     def to_smdp(self) -> SMDP:
         """Return the weight form ``W = gamma * T`` used by every solver kernel (cached)."""
-        if self._smdp is None:
-            T = self.transitions
-            self._smdp = SMDP(
+        smdp = self._smdp
+        if smdp is None:
+            T = self._T
+            # the private arrays, not the read-only views: the kernels then see writable arrays
+            # only (one numba specialization each); nothing writes them
+            smdp = SMDP._wrap(
                 indptr=np.ascontiguousarray(T.indptr, dtype=np.int64),
                 indices=np.ascontiguousarray(T.indices, dtype=np.int32),
-                weights=np.ascontiguousarray(T.data * self.gamma, dtype=np.float64),
-                rewards=self.rewards,
-                terminal=self.terminal,
+                weights=np.ascontiguousarray(T.data * self._gamma, dtype=np.float64),
+                rewards=self._R,
+                terminal=self._term,
                 terminal_values=np.zeros(self.n_states),
-                available=self.available,
+                available=self._avail,
             )
-        return self._smdp
+            object.__setattr__(self, "_smdp", smdp)
+        return smdp
 
     def replace(self, **changes: Any) -> TabularMDP:
-        """Return a copy with some parts replaced (``rewards=``, ``gamma=``, ...), revalidated."""
+        """Return a model with some parts replaced, validated as a new model.
+
+        Parameters
+        ----------
+        **changes
+            Any of ``transitions`` (S*A, S), ``rewards`` (S, A) or (S,), ``gamma``,
+            ``terminal`` (S,), ``initial`` (S,), ``available`` (S, A), ``space``, ``actions``.
+
+        Returns
+        -------
+        TabularMDP
+            A new model (this one is unchanged); raises as the constructor does.
+        """
         fields = dict(
             transitions=self.transitions,
             rewards=self.rewards,
@@ -205,10 +335,19 @@ class TabularMDP:
             )
         return TabularMDP(**fields)
 
+    def copy(self) -> TabularMDP:
+        """Return an independent copy (its arrays copied and validated again)."""
+        return self.replace()
+
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
+        del state["_views"]  # views of the private arrays: rebuilt on load, not pickled as copies
         state["_smdp"] = None  # derived; rebuilt on demand
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._freeze()
 
     def __repr__(self) -> str:
         return (
@@ -278,14 +417,13 @@ class TabularMDP:
     def _check_proper(self) -> None:
         """Check gamma = 1: every non-terminal state must reach a terminal state under some policy."""
         S, A = self.n_states, self.n_actions
-        if not self.terminal.any():
+        term = self._term
+        if not term.any():
             raise ModelError("gamma = 1 needs terminal states (proper termination); this MDP has none")
-        T = self.transitions.tocoo()
+        T = self._T.tocoo()
         # reversed graph s' -> s, searched from the terminal states
-        reached = _reachable(
-            S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(self.terminal)
-        )
-        stuck = ~reached & ~self.terminal
+        reached = _reachable(S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(term))
+        stuck = ~reached & ~term
         if stuck.any():
             s = int(np.flatnonzero(stuck)[0])
             raise ModelError(
@@ -387,7 +525,9 @@ class TabularMDP:
         space : FactoredSpace
         actions : sequence of str
         state, action, next_state : int arrays, shape (n,)
-            Indices; repeated ``(s, a, s')`` entries are summed.
+            Indices; repeated ``(s, a, s')`` entries are summed. Float arrays are accepted
+            only when every entry is a whole number; bools and fractions are refused
+            (:class:`~hmdp.ModelTypeError` naming the argument), never truncated.
         probability : float array, shape (n,)
         reward : float array, shape (n,)
             Reward of each transition; the model keeps its expectation ``sum p * r`` per pair.
@@ -395,9 +535,9 @@ class TabularMDP:
             As for :class:`TabularMDP`.
         """
         S, A = space.size, len(actions)
-        s = np.asarray(state, dtype=np.int64).ravel()
-        a = np.asarray(action, dtype=np.int64).ravel()
-        s2 = np.asarray(next_state, dtype=np.int64).ravel()
+        s = _index_array(state, "from_table: state")
+        a = _index_array(action, "from_table: action")
+        s2 = _index_array(next_state, "from_table: next_state")
         p = np.asarray(probability, dtype=np.float64).ravel()
         r = np.asarray(reward, dtype=np.float64).ravel()
         n = s.size
@@ -487,7 +627,8 @@ class TabularMDP:
                             f"step({st!r}, {name!r}) must yield (probability, next_state, reward); "
                             f"got {item!r}"
                         ) from None
-                    k = nxt if isinstance(nxt, (int, np.integer)) else space.index(nxt)
+                    is_index = isinstance(nxt, (int, np.integer)) and not isinstance(nxt, bool)
+                    k = nxt if is_index else space.index(nxt)
                     if not 0 <= int(k) < S:
                         raise ModelError(
                             f"step({st!r}, {name!r}): next state index {k} out of range [0, {S})"
@@ -615,26 +756,178 @@ class TabularMDP:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> TabularMDP:
-        """Load a model written by :meth:`save` (``path`` with or without its ``.npz`` suffix)."""
+        """Load a model written by :meth:`save` (``path`` with or without its ``.npz`` suffix).
+
+        Raises
+        ------
+        FileFormatError
+            The file is not a readable ``.npz`` archive, lacks a member, declares arrays larger
+            than it holds, or holds a model that fails validation; the message names the file.
+        FileNotFoundError
+            No such file.
+        """
         if not os.path.exists(path) and os.path.exists(os.fspath(path) + ".npz"):
             path = os.fspath(path) + ".npz"  # np.savez adds the suffix when save() was given none
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["header"]))
-            if meta.get("format") != "hmdp.TabularMDP":
-                raise ModelError(f"{os.fspath(path)!r} is not an hmdp.TabularMDP file")
-            S, A = z["rewards"].shape
-            T = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=(S * A, S))
-            space = FactoredSpace([(n, v) for n, v in meta["space"]])
-            return cls(
-                T,
-                z["rewards"],
-                meta["gamma"],
-                terminal=z["terminal"],
-                initial=z["initial"],
-                available=z["available"],
-                space=space,
-                actions=meta["actions"],
+        with NpzReader(path) as z:
+            meta = z.header("hmdp.TabularMDP", _FORMAT_VERSION)
+            with z.context("its contents"):
+                R = z.array("rewards", kinds="f", ndim=2)
+                S, A = R.shape
+                indptr, indices, data = (
+                    z.array("indptr", kinds="iu"),
+                    z.array("indices", kinds="iu"),
+                    z.array("data"),
+                )
+                # checked before scipy sees them: scipy trusts CSR index arrays (out of bounds reads)
+                check_csr_structure(indptr, indices, data.shape[0], (S * A, S), "transitions")
+                T = sp.csr_matrix((data, indices, indptr), shape=(S * A, S))
+                space = FactoredSpace([(n, v) for n, v in meta["space"]])
+                return cls(
+                    T,
+                    R,
+                    meta["gamma"],
+                    terminal=z.array("terminal"),
+                    initial=z.array("initial"),
+                    available=z.array("available"),
+                    space=space,
+                    actions=meta["actions"],
+                )
+
+
+class NpzReader:
+    """Read an hmdp ``.npz`` archive defensively: every fault becomes a :class:`FileFormatError`.
+
+    Each member's ``.npy`` header (shape, dtype) is read first and its size compared with the
+    archive's before anything is allocated, so a member that claims 1e11 floats is refused,
+    not allocated. Arrays are read with ``allow_pickle=False``. Use as a context manager.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The archive.
+    """
+
+    #: deflate cannot expand data by more than about 1032:1
+    _MAX_RATIO = 1100
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        self.name = repr(self.path)
+        try:
+            self.size = os.path.getsize(self.path)
+            self._zip = zipfile.ZipFile(self.path)
+        except FileNotFoundError:
+            raise
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as exc:
+            raise FileFormatError(
+                f"{self.name} is not a valid hmdp file: not a readable .npz archive ({exc})"
+            ) from None
+
+    def __enter__(self) -> NpzReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._zip.close()
+
+    @property
+    def files(self) -> list[str]:
+        """Member array names (without ``.npy``)."""
+        return [n[:-4] for n in self._zip.namelist() if n.endswith(".npy")]
+
+    @contextlib.contextmanager
+    def context(self, what: str) -> Iterator[None]:
+        """Re-raise hmdp's validation errors and parsing faults inside as :class:`FileFormatError`."""
+        try:
+            yield
+        except FileFormatError:
+            raise
+        except (HMDPError, KeyError, TypeError, ValueError, IndexError) as exc:
+            detail = f"missing entry {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise FileFormatError(f"{self.name}: {what} are not a valid hmdp file: {detail}") from None
+
+    def header(self, fmt: str | tuple[str, ...], version: int) -> dict[str, Any]:
+        """Parse and check the JSON header: its ``format`` must be ``fmt`` (or one of them)."""
+        raw = self.array("header", kinds="U", ndim=0)
+        try:
+            meta = json.loads(str(raw))
+        except (json.JSONDecodeError, UnicodeError) as exc:
+            raise FileFormatError(f"{self.name}: its header is not valid JSON ({exc})") from None
+        if not isinstance(meta, dict):
+            raise FileFormatError(f"{self.name}: its header is not a JSON object")
+        fmts = (fmt,) if isinstance(fmt, str) else fmt
+        if meta.get("format") not in fmts:
+            raise FileFormatError(
+                f"{self.name} is not an {' or '.join(fmts)} file: it holds {meta.get('format')!r}, "
+                f"not {' or '.join(map(repr, fmts))}"
             )
+        v = meta.get("version", 0)
+        if isinstance(v, bool) or not isinstance(v, int) or v > version:
+            raise FileFormatError(f"{self.name} has format version {v!r}; this hmdp reads <= {version}")
+        return meta
+
+    def array(self, name: str, *, kinds: str | None = None, ndim: int | None = None) -> np.ndarray:
+        """Read member ``name`` after checking its declared size against the archive.
+
+        Parameters
+        ----------
+        name : str
+            Array name (the member is ``name + ".npy"``).
+        kinds : str, optional
+            Allowed dtype kinds (numpy's ``dtype.kind`` letters); default: numbers and bools.
+        ndim : int, optional
+            Required number of dimensions.
+        """
+        member = name + ".npy"
+        try:
+            info = self._zip.getinfo(member)
+        except KeyError:
+            raise FileFormatError(f"{self.name} is not a valid hmdp file: it has no array {name!r}") from None
+        if info.compress_size > self.size:
+            raise FileFormatError(
+                f"{self.name}: member {name!r} claims {info.compress_size} bytes; the file has {self.size}"
+            )
+        try:
+            with self._zip.open(member) as f:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+                else:
+                    raise ValueError(f"unsupported .npy version {version}")
+                offset = f.tell()
+            n_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if dtype.hasobject or dtype.kind not in (kinds or "biuf"):
+                raise FileFormatError(f"{self.name}: array {name!r} has dtype {dtype}, not one hmdp writes")
+            if ndim is not None and len(shape) != ndim:
+                raise FileFormatError(
+                    f"{self.name}: array {name!r} has shape {shape}; expected {ndim} dimensions"
+                )
+            available = info.file_size - offset
+            deflated = info.compress_type != zipfile.ZIP_STORED
+            limit = min(available, info.compress_size * self._MAX_RATIO if deflated else info.compress_size)
+            if n_bytes > limit:
+                raise FileFormatError(
+                    f"{self.name}: array {name!r} claims shape {shape} of {dtype} ({n_bytes} bytes) but its "
+                    f"member holds at most {max(limit, 0)} bytes (truncated or corrupt)"
+                )
+            with self._zip.open(member) as f:
+                return np.lib.format.read_array(f, allow_pickle=False)
+        except FileFormatError:
+            raise
+        # (zipfile: NotImplementedError for an unknown compression method, RuntimeError when encrypted)
+        except (
+            zipfile.BadZipFile,
+            EOFError,
+            OSError,
+            ValueError,
+            zlib.error,
+            NotImplementedError,
+            RuntimeError,
+        ) as exc:
+            raise FileFormatError(
+                f"{self.name}: array {name!r} cannot be read (truncated or corrupt: {exc})"
+            ) from None
 
 
 # ---- module helpers ---------------------------------------------------------------------------
@@ -661,7 +954,7 @@ def _check_gamma(gamma: Any) -> float:
 
 def _as_csr(m: Any, what: str) -> sp.csr_matrix:
     if sp.issparse(m):
-        out = sp.csr_matrix(m, dtype=np.float64)
+        out = as_checked_csr(m, what)  # index ranges first: scipy reads unchecked indices blindly
     elif isinstance(m, np.ndarray) or isinstance(m, (list, tuple)):
         arr = np.asarray(m, dtype=np.float64)
         if arr.ndim != 2:
@@ -670,6 +963,25 @@ def _as_csr(m: Any, what: str) -> sp.csr_matrix:
     else:
         raise ModelTypeError(f"{what} must be a (sparse) matrix; got {type(m).__name__}")
     return out
+
+
+def _index_array(x: Any, what: str) -> np.ndarray:
+    """Return ``x`` as int64 indices (1-D); refuse bools and floats that are not whole numbers."""
+    arr = np.asarray(x)
+    if arr.dtype.kind == "b":
+        raise ModelTypeError(f"{what} must hold integer indices; got booleans")
+    if arr.dtype.kind == "f":
+        whole = np.isfinite(arr) & (arr == np.round(arr)) & (np.abs(arr) < 2.0**62)
+        if not whole.all():
+            k = int(np.flatnonzero(~whole.reshape(-1))[0])
+            raise ModelTypeError(
+                f"{what} must hold integer indices; entry {k} is {float(arr.reshape(-1)[k])!r}"
+            )
+    elif arr.dtype.kind not in "iu":
+        raise ModelTypeError(f"{what} must hold integer indices; got dtype {arr.dtype}")
+    if arr.dtype.kind == "u" and arr.size and int(arr.max()) >= 2**63:
+        raise ModelError(f"{what}: index {int(arr.max())} out of range")
+    return arr.astype(np.int64).ravel()
 
 
 def _bool_mask(mask: Any, shape: tuple[int, ...], what: str, default: bool = False) -> np.ndarray:

@@ -11,6 +11,12 @@
 
 Files are ``.npz`` archives read with ``allow_pickle=False``: numeric arrays, and one JSON
 header (``header``) holding names, paths and shapes. The format is versioned.
+
+Every loader raises :class:`~hmdp.FileFormatError` (a ``ModelError``) naming the file
+and what is wrong for a file that is not a valid hmdp file: not a zip archive, truncated,
+without its header or a member, of another kind or a later version, or declaring arrays
+larger than it holds (checked on each member's ``.npy`` header before anything is
+allocated). A file saved for another task graph raises ``ModelError`` (the file is fine).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from hmdp._errors import ModelError, ModelTypeError
+from hmdp._mdp import NpzReader
 from hmdp._space import FactoredSpace, State
 from hmdp.execution._tabular import TabularPolicy
 
@@ -101,19 +108,6 @@ def _json_header(meta: dict[str, Any]) -> np.ndarray:
         raise ModelTypeError(f"cannot save: a name or space value is not JSON-serializable ({exc})") from exc
 
 
-def _read_header(z: Any, path: PathLike, fmt: str) -> dict[str, Any]:
-    if "header" not in z.files:
-        raise ModelError(f"{os.fspath(path)!r} is not an hmdp file (no header)")
-    meta = json.loads(str(z["header"]))
-    if meta.get("format") != fmt:
-        raise ModelError(f"{os.fspath(path)!r} holds {meta.get('format')!r}, not {fmt!r}")
-    if int(meta.get("version", 0)) > _VERSION:
-        raise ModelError(
-            f"{os.fspath(path)!r} has format version {meta['version']}; this hmdp reads <= {_VERSION}"
-        )
-    return meta
-
-
 def _graph_signature(graph: Any) -> dict[str, Any]:
     mdp = graph.mdp
     return {
@@ -166,8 +160,8 @@ def _policy_arrays(policy: Any, graph: Any) -> tuple[dict[str, Any], dict[str, n
     return meta, arrays
 
 
-def _policy_from(meta: dict[str, Any], z: Any, graph: Any) -> TabularPolicy:
-    tables = {tuple(p): np.asarray(z[f"policy_{k}"]) for k, p in enumerate(meta["paths"])}
+def _policy_from(meta: dict[str, Any], z: NpzReader, graph: Any) -> TabularPolicy:
+    tables = {tuple(p): z.array(f"policy_{k}") for k, p in enumerate(meta["paths"])}
     if meta["deterministic"]:
         return TabularPolicy(graph, choices=tables)
     return TabularPolicy(graph, probabilities=tables)
@@ -208,12 +202,15 @@ def load_policy(path: PathLike, graph: Any) -> TabularPolicy:
     -------
     TabularPolicy
     """
-    with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["header"])) if "header" in z.files else {}
-        fmt = meta.get("format")
-        meta = _read_header(z, path, _SOLUTION if fmt == _SOLUTION else _POLICY)
-        _check_graph(graph, meta["graph"], path)
-        return _policy_from(meta["policy"], z, graph)
+    with NpzReader(path) as z:
+        meta = z.header((_POLICY, _SOLUTION), _VERSION)
+        with z.context("its policy entries"):
+            sig = meta["graph"]
+            if not isinstance(sig, dict):
+                raise ValueError("the graph signature is not a JSON object")
+        _check_graph(graph, sig, path)  # a file saved for another graph is fine: ModelError
+        with z.context("its policy entries"):
+            return _policy_from(meta["policy"], z, graph)
 
 
 # ---- solutions ----------------------------------------------------------------------------------------
@@ -284,33 +281,37 @@ def load_solution(path: PathLike, graph: Any = None) -> SavedSolution:
     -------
     SavedSolution
     """
-    with np.load(path, allow_pickle=False) as z:
-        meta = _read_header(z, path, _SOLUTION)
-        sig = meta["graph"]
+    with NpzReader(path) as z:
+        meta = z.header(_SOLUTION, _VERSION)
+        with z.context("its entries"):
+            sig = meta["graph"]
+            if not isinstance(sig, dict):
+                raise ValueError("the graph signature is not a JSON object")
         if graph is not None:
-            _check_graph(graph, sig, path)
-        space = FactoredSpace([(n, v) for n, v in sig["space"]])
-        sols: dict[tuple[str, ...], SavedSubtask] = {}
-        for k, sub in enumerate(meta["subtasks"]):
-            names = (*_SUB_ARRAYS, *sub.get("optional", ()))
-            arr = {name: np.asarray(z[f"sub_{k}_{name}"]) for name in names}
-            p = tuple(sub["path"])
-            sols[p] = SavedSubtask(
-                path=p,
-                name=sub["name"],
-                children=tuple(sub["children"]),
-                abstraction=tuple(sub["abstraction"]),
-                invariant=tuple(sub.get("invariant", ())),
-                **arr,
+            _check_graph(graph, sig, path)  # a file saved for another graph is fine: ModelError
+        with z.context("its entries"):
+            space = FactoredSpace([(n, v) for n, v in sig["space"]])
+            sols: dict[tuple[str, ...], SavedSubtask] = {}
+            for k, sub in enumerate(meta["subtasks"]):
+                names = (*_SUB_ARRAYS, *sub.get("optional", ()))
+                arr = {name: z.array(f"sub_{k}_{name}") for name in names}
+                p = tuple(sub["path"])
+                sols[p] = SavedSubtask(
+                    path=p,
+                    name=sub["name"],
+                    children=tuple(sub["children"]),
+                    abstraction=tuple(sub["abstraction"]),
+                    invariant=tuple(sub.get("invariant", ())),
+                    **arr,
+                )
+            policy = _policy_from(meta["policy"], z, graph) if graph is not None else None
+            return SavedSolution(
+                space=space,
+                actions=tuple(sig["actions"]),
+                root=sig["root"],
+                values=z.array("root_values", kinds="f", ndim=1),
+                solutions=sols,
+                stored_values={k: int(v) for k, v in meta["stored_values"].items()},
+                timings=dict(meta["timings"]),
+                policy=policy,
             )
-        policy = _policy_from(meta["policy"], z, graph) if graph is not None else None
-        return SavedSolution(
-            space=space,
-            actions=tuple(sig["actions"]),
-            root=sig["root"],
-            values=np.asarray(z["root_values"]),
-            solutions=sols,
-            stored_values={k: int(v) for k, v in meta["stored_values"].items()},
-            timings=dict(meta["timings"]),
-            policy=policy,
-        )

@@ -60,7 +60,13 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from hmdp._errors import ConvergenceError, ConvergenceWarning, ModelError, ModelTypeError
+from hmdp._errors import (
+    ConvergenceError,
+    ConvergenceWarning,
+    ModelError,
+    ModelTypeError,
+    ValueOverflowWarning,
+)
 from hmdp._mdp import TabularMDP, _reachable
 from hmdp._smdp import SMDP
 from hmdp.solvers import _kernels as K
@@ -188,67 +194,27 @@ def prepare(model: Any) -> Prepared:
 
 
 def _prepare(smdp: SMDP) -> Prepared:
-    R = np.ascontiguousarray(smdp.rewards, dtype=np.float64)
-    if R.ndim != 2 or R.shape[0] == 0 or R.shape[1] == 0:
+    # An SMDP is validated when it is built (hmdp._smdp) and its arrays cannot change after,
+    # so nothing is checked again here: this only derives the kernels' row statistics. The
+    # writable arrays behind its read-only fields go to the kernels (one numba specialization).
+    k = smdp._arrays
+    R, term, avail = k.rewards, k.terminal, k.available
+    if R.shape[0] == 0 or R.shape[1] == 0:
         raise ModelError(f"SMDP rewards must have shape (S, A) with S, A >= 1; got {R.shape}")
-    S, A = R.shape
-    indptr = np.ascontiguousarray(smdp.indptr, dtype=np.int64)
-    indices = np.ascontiguousarray(smdp.indices, dtype=np.int32)
-    weights = np.ascontiguousarray(smdp.weights, dtype=np.float64)
-    term = np.ascontiguousarray(smdp.terminal, dtype=np.bool_)
-    tv = np.ascontiguousarray(smdp.terminal_values, dtype=np.float64)
-    avail = np.ascontiguousarray(smdp.available, dtype=np.bool_)
-    if indptr.shape != (S * A + 1,):
-        raise ModelError(f"SMDP indptr must have S*A + 1 = {S * A + 1} entries; got {indptr.shape}")
-    if indices.shape != weights.shape or indices.ndim != 1:
-        raise ModelError(f"SMDP indices {indices.shape} and weights {weights.shape} must be equal 1-D shapes")
-    if indptr[0] != 0 or indptr[-1] != indices.shape[0] or (np.diff(indptr) < 0).any():
-        raise ModelError("SMDP indptr must start at 0, never decrease and end at nnz")
-    if term.shape != (S,) or tv.shape != (S,) or avail.shape != (S, A):
-        raise ModelError(
-            f"SMDP terminal / terminal_values must have shape ({S},) and available ({S}, {A}); "
-            f"got {term.shape}, {tv.shape}, {avail.shape}"
-        )
-    total = np.empty(S * A)
-    live = np.empty(S * A)
-    bad = K.row_mass(indptr, indices, weights, term, total, live)
-    if bad >= 0:
-        row = int(np.searchsorted(indptr, bad, side="right") - 1)
-        s, a = divmod(row, A)
-        raise ModelError(
-            f"state {s}, action {a}: weight {float(weights[bad])!r} to successor {int(indices[bad])} "
-            f"(weights must be finite and >= 0, successors in [0, {S}))"
-        )
-    total = total.reshape(S, A)
-    live = live.reshape(S, A)
+    total, live = k.total, k.live
     active = avail & ~term[:, None]
-    over = active & (total > 1.0 + _ROW_TOL)
-    if over.any():
-        s, a = np.argwhere(over)[0]
-        raise ModelError(f"state {s}, action {a}: weights sum to {total[s, a]:.10g} > 1")
-    bad_r = active & ~np.isfinite(R)
-    if bad_r.any():
-        s, a = np.argwhere(bad_r)[0]
-        raise ModelError(f"state {s}, action {a}: reward is {float(R[s, a])!r}")
-    if not np.isfinite(tv[term]).all():
-        s = int(np.flatnonzero(term & ~np.isfinite(tv))[0])
-        raise ModelError(f"terminal state {s}: terminal value is {float(tv[s])!r}")
-    stuck = ~term & ~avail.any(axis=1)
-    if stuck.any():
-        s = int(np.flatnonzero(stuck)[0])
-        raise ModelError(f"state {s} is not terminal and has no available action")
     if active.any():
         lv = live[active]
         rho_lo, rho_hi = float(lv.min()), float(min(lv.max(), 1.0))
     else:
         rho_lo = rho_hi = 0.0
     return Prepared(
-        indptr=indptr,
-        indices=indices,
-        weights=weights,
+        indptr=k.indptr,
+        indices=k.indices,
+        weights=k.weights,
         rewards=R,
         terminal=term,
-        terminal_values=np.where(term, tv, 0.0),
+        terminal_values=k.terminal_values,
         available=avail,
         rmask=np.where(active, R, -np.inf),
         total=total,
@@ -379,6 +345,31 @@ def not_converged(what: str, iterations: int, bound: float, tol: float, strict: 
     if strict:
         raise ConvergenceError(msg)
     warnings.warn(msg, ConvergenceWarning, stacklevel=3)
+
+
+def overflowed(what: str, values: np.ndarray, strict: bool, stacklevel: int = 3) -> bool:
+    """Report values that left the float64 range; return whether they did.
+
+    The one policy of every solver: a solve whose values are not all finite reports
+    ``converged=False`` (where its result has the flag) and warns with
+    :class:`~hmdp.ValueOverflowWarning`, or raises :class:`~hmdp.ConvergenceError` with
+    ``strict``. It never reports convergence on inf or nan. (Rewards are finite by
+    construction, so only their scale over ``1 - gamma`` can overflow.)
+    """
+    finite = np.isfinite(values)
+    if finite.all():
+        return False
+    k = int(np.flatnonzero(~finite.reshape(-1))[0])
+    idx = np.unravel_index(k, values.shape)
+    where = ", ".join(str(int(i)) for i in idx)
+    msg = (
+        f"{what}: values overflowed float64 (entry [{where}] is {float(values[idx])!r}); the rewards are "
+        f"too large for the discount (|r| / (1 - gamma) must stay below ~1.8e308): rescale them"
+    )
+    if strict:
+        raise ConvergenceError(msg)
+    warnings.warn(msg, ValueOverflowWarning, stacklevel=stacklevel)
+    return True
 
 
 # ---- policies ------------------------------------------------------------------------------------
@@ -547,7 +538,11 @@ class PolicyFactor:
             x = np.empty_like(y)
             x[self.perm] = y
         if not np.isfinite(x).all():
-            raise ModelError(f"{self.what} is singular")
+            if not np.isfinite(b).all():
+                raise ModelError(f"{self.what}: the right-hand side is not finite")
+            # the factor was checked finite and non-singular when it was built: a finite
+            # right-hand side can only give inf / nan here by overflowing
+            overflowed(self.what, x, strict=False, stacklevel=4)
         return x
 
 

@@ -38,6 +38,7 @@ from hmdp.solvers._common import (
     future_steps,
     macqueen,
     not_converged,
+    overflowed,
     policy_matrix,
     policy_rho,
     policy_solve,
@@ -185,6 +186,13 @@ def value_iteration(
         ``values`` [S], ``q`` [S, A] (``-inf`` for unavailable actions), ``policy`` [S],
         ``iterations``, ``converged``, ``residual``, ``error_bound``.
 
+    Warns
+    -----
+    ValueOverflowWarning
+        When the values leave the float64 range (rewards too large for the discount):
+        the result then has ``converged=False`` and ``error_bound=inf`` (``strict``:
+        :class:`~hmdp.ConvergenceError` instead).
+
     Notes
     -----
     With gamma = 1 (rows keeping all their weight among non-terminal states) no
@@ -204,7 +212,9 @@ def value_iteration(
             v, it, res, bound, conv = _vi_gauss_seidel(prep, v, tol, max_iter, callback)
         q, policy = _q_and_policy(prep, v)
     logger.debug("value_iteration(%s): %d sweeps, residual %.3g, bound %.3g", method, it, res, bound)
-    if not conv and tol > 0:
+    if overflowed("value_iteration", v, strict):
+        conv, bound = False, np.inf
+    elif not conv and tol > 0:
         not_converged("value_iteration", it, bound, tol, strict)
     return ValueIterationResult(
         values=v,
@@ -337,6 +347,12 @@ def policy_evaluation(
     ModelError
         For a malformed policy (the message names the state), or, with undiscounted rows
         (gamma = 1), for a policy that never terminates from some state.
+
+    Warns
+    -----
+    ValueOverflowWarning
+        When the values leave the float64 range; they are returned as they are (inf / nan)
+        (``strict``: :class:`~hmdp.ConvergenceError` instead).
     """
     prep = prepare(model)
     method = check_choice("method", method, ("exact", "iterative"))
@@ -346,10 +362,13 @@ def policy_evaluation(
     if hi_rho >= UNDISCOUNTED:
         check_proper(policy_matrix(prep, probs), prep.terminal, "the policy")
     if method == "exact":
-        return _evaluate_exact(prep, probs)
+        v = _evaluate_exact(prep, probs)
+        if strict:
+            overflowed("policy_evaluation", v, strict)
+        return v
     with threads(n_threads):
         v, it, bound, conv = _evaluate_iterative(prep, det, probs, tol, max_iter, lo_rho, hi_rho)
-    if not conv and tol > 0:
+    if not overflowed("policy_evaluation", v, strict) and not conv and tol > 0:
         not_converged("policy_evaluation", it, bound, tol, strict)
     return v
 
@@ -513,6 +532,8 @@ def _pi_exact(
             check_proper(policy_matrix(prep, probs), term, f"policy iteration step {it}: the policy")
         v = _evaluate_exact(prep, probs)
         q, greedy = _q_and_policy(prep, v)
+        if not np.isfinite(v).all():  # overflow (warned by the solve): no policy to improve on
+            break
         qmax = q.max(axis=1)
         current = q[np.arange(prep.n_states), policy]
         keep = current >= qmax - 1e-12 * (1.0 + np.abs(qmax))
@@ -525,9 +546,12 @@ def _pi_exact(
             break
         policy = new
     assert v is not None and q is not None
-    bound = _exact_bound(prep, v, q, policy)
-    if not conv:
-        not_converged("policy_iteration", it, bound, 0.0, strict)
+    if overflowed("policy_iteration", v, strict):
+        conv, bound = False, np.inf
+    else:
+        bound = _exact_bound(prep, v, q, policy)
+        if not conv:
+            not_converged("policy_iteration", it, bound, 0.0, strict)
     return PolicyIterationResult(
         values=v,
         q=q,
@@ -567,7 +591,9 @@ def _pi_modified(
             chunked(prep, K.policy_range, K.policy_sweep, *head, greedy, v, tmp)
             v, tmp = tmp, v
         sweeps += m
-    if not conv:
+    if overflowed("policy_iteration", v, strict):
+        conv, bound = False, np.inf
+    elif not conv:
         _, bound, _ = sw.bound(dmin, dmax, tol, certify=False)
         if tol > 0:
             not_converged("policy_iteration", it, bound, tol, strict)

@@ -121,7 +121,7 @@ from hmdp._space import State
 from hmdp.abstraction._check import Analyzer, Node, describe_violations
 from hmdp.abstraction._projection import Projection
 from hmdp.solvers import _hkernels as _hk
-from hmdp.solvers._common import UNDISCOUNTED, not_converged
+from hmdp.solvers._common import UNDISCOUNTED, not_converged, overflowed
 from hmdp.solvers._flat import value_iteration
 from hmdp.taskgraph._graph import TaskGraph
 
@@ -206,10 +206,11 @@ class SubtaskSolution:
         # computed on first use: a solve's callers read the values, policies and kernels only
         if "q" not in self._tables:
             n, m = self.n_states, self.smdp
+            k = m._arrays  # the arrays behind the read-only fields (their kernel types)
             v = m.terminal_values.copy()
             v[:n] = self.objective
             q, c = _hk.q_table(
-                m.indptr, m.indices, m.weights, self.child_values, m.available[:n], n, m.n_actions, v
+                k.indptr, k.indices, k.weights, self.child_values, k.available[:n], n, m.n_actions, v
             )
             self._tables["q"], self._tables["c"] = q, c
         return self._tables["q"], self._tables["c"]
@@ -512,7 +513,9 @@ def solve_hierarchy(
         solutions=solutions,
         stored_values=stored,
         abstraction=bool(abstraction),
-        _converged=all(s.converged for s in final.values()),
+        # values that overflowed never count as converged (ValueOverflowWarning, as the flat solvers)
+        _converged=all(s.converged for s in final.values())
+        and not overflowed("solve_hierarchy", np.asarray(values, dtype=np.float64), False),
         timings=timings,
         _outside=lazy,
     )
@@ -1155,7 +1158,7 @@ def _build_node(
     term[n:] = True
     tvals[:n] = 0.0
     tvals[n:] = tv
-    smdp = SMDP(
+    smdp = SMDP._wrap(
         indptr=indptr,
         indices=indices,
         weights=weights,
@@ -1256,7 +1259,7 @@ class _Recipe:
         indptr, indices = pat.indptr, pat.indices
         if not self.shared:  # a leaf's model is its own (CHIRL hands it on to other solvers)
             indptr, indices = indptr.copy(), indices.copy()
-        return SMDP(
+        return SMDP._wrap(
             indptr=indptr,
             indices=indices,
             weights=weights,
@@ -1360,7 +1363,7 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
     counts = np.zeros(N * Cm + 1, dtype=np.int64)
     for i, (m, n) in enumerate(zip(smdps, ns, strict=True)):
         C = m.n_actions
-        _hk.block_counts(m.indptr, n, m.n_states, C, int(act[i]), int(ex[i]), n_act, Cm, counts)
+        _hk.block_counts(m._arrays.indptr, n, m.n_states, C, int(act[i]), int(ex[i]), n_act, Cm, counts)
         a0, a1, e0, e1 = int(act[i]), int(act[i + 1]), n_act + int(ex[i]), n_act + int(ex[i + 1])
         rewards[a0:a1, :C] = m.rewards[:n]
         rewards[e0:e1, :C] = m.rewards[n:]
@@ -1375,9 +1378,9 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
     weights = np.empty(int(indptr[-1]), dtype=np.float64)
     for i, (m, n) in enumerate(zip(smdps, ns, strict=True)):
         _hk.block_fill(
-            m.indptr,
-            m.indices,
-            m.weights,
+            m._arrays.indptr,
+            m._arrays.indices,
+            m._arrays.weights,
             n,
             m.n_states,
             m.n_actions,
@@ -1389,7 +1392,7 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
             indices,
             weights,
         )
-    smdp = SMDP(
+    smdp = SMDP._wrap(
         indptr=indptr,
         indices=indices,
         weights=weights,
@@ -1442,14 +1445,14 @@ def _batch_of(built: Sequence[_Built]) -> tuple[_Batch, SMDP]:
         m = b.smdp
         rewards[a0:a1, : m.n_actions] = m.rewards[: b.n]
         tvals[e0 : e0 + m.n_states - b.n] = m.terminal_values[b.n :]
-    smdp = SMDP(
-        indptr=batch.smdp.indptr,
-        indices=batch.smdp.indices,
+    smdp = SMDP._wrap(
+        indptr=batch.smdp._arrays.indptr,
+        indices=batch.smdp._arrays.indices,
         weights=weights,
         rewards=rewards,
-        terminal=batch.smdp.terminal,
+        terminal=batch.smdp._arrays.terminal,
         terminal_values=tvals,
-        available=batch.smdp.available,
+        available=batch.smdp._arrays.available,
     )
     return batch, smdp
 
@@ -1538,8 +1541,10 @@ def _solve_model(
     iterations, converged = 0, True
     if m:
         ids = np.concatenate([zidx, np.arange(n, N, dtype=np.int64)])
-        s_ptr, s_idx, s_w = _hk.sub_model(smdp.indptr, smdp.indices, smdp.weights, zidx, n, N, C)
-        sub = SMDP(
+        s_ptr, s_idx, s_w = _hk.sub_model(
+            smdp._arrays.indptr, smdp._arrays.indices, smdp._arrays.weights, zidx, n, N, C
+        )
+        sub = SMDP._wrap(
             indptr=s_ptr,
             indices=s_idx,
             weights=s_w,
@@ -1551,7 +1556,7 @@ def _solve_model(
         _, vz, iterations, converged = _gauss_seidel(sub, m, tol, max_iter)
         v = scr.get("v", (N,))  # read at Z and the exits only
         v[ids] = vz
-        pz = _hk.closed_form_policy(s_ptr, s_idx, s_w, sub.rewards, sub.available, m, C, vz)
+        pz = _hk.closed_form_policy(s_ptr, s_idx, s_w, sub._arrays.rewards, sub._arrays.available, m, C, vz)
         rz, ez, kz = _evaluate(sub, m, C, pz, need_kernel, name, rows=zidx)
         real[zidx] = rz
         extra[zidx] = ez
@@ -1559,7 +1564,7 @@ def _solve_model(
         zpos[zidx] = np.arange(m, dtype=zpos.dtype)
         zk = kz if kz is not None else sp.csr_matrix((m, ne))
     else:
-        v = smdp.terminal_values
+        v = smdp._arrays.terminal_values
         pz = np.zeros(0, dtype=np.int64)
         zk = sp.csr_matrix((0, ne))
     tv = np.ascontiguousarray(smdp.terminal_values[n:])
@@ -1567,11 +1572,11 @@ def _solve_model(
     with_extra = bool(tv.any()) or bool(extra[zidx].any())
     zk_ptr = zk.indptr.astype(np.int64, copy=False)
     policy, kp, ki, kv = _hk.split_pass(
-        smdp.indptr,
-        smdp.indices,
-        smdp.weights,
-        smdp.rewards,
-        smdp.available,
+        smdp._arrays.indptr,
+        smdp._arrays.indices,
+        smdp._arrays.weights,
+        smdp._arrays.rewards,
+        smdp._arrays.available,
         n,
         C,
         v,
@@ -1604,7 +1609,8 @@ def _gauss_seidel(
     values [N], sweeps, converged)``.
     """
     N, C = smdp.n_states, smdp.n_actions
-    ind, idx, w, R, avail = smdp.indptr, smdp.indices, smdp.weights, smdp.rewards, smdp.available
+    k = smdp._arrays  # the arrays behind the read-only fields (their kernel types)
+    ind, idx, w, R, avail = k.indptr, k.indices, k.weights, k.rewards, k.available
     rho, r_min, stuck = _hk.discount_bounds(ind, idx, w, R, avail, n, C)
     if stuck >= 0 or rho >= UNDISCOUNTED or not tol > 0 or n == 0:
         res = value_iteration(smdp, tol=tol, max_iter=max_iter, method=_VI_METHOD, n_threads=_threads(N))
@@ -1644,7 +1650,7 @@ def _evaluate(
     r = np.ascontiguousarray(smdp.rewards[np.arange(n), pol])
     tv = np.ascontiguousarray(smdp.terminal_values[n:])
     in_ptr, in_cols, in_data, ex_ptr, ex_cols, ex_data, pself, ex_tv, zmark, n_z = _hk.policy_rows(
-        smdp.indptr, smdp.indices, smdp.weights, n, C, pol, tv
+        smdp._arrays.indptr, smdp._arrays.indices, smdp._arrays.weights, n, C, pol, tv
     )
     if n and float(pself.max()) >= 1.0 - 1e-12:
         s = int(np.flatnonzero(pself >= 1.0 - 1e-12)[0])

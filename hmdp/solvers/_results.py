@@ -22,7 +22,7 @@ class ValueIterationResult:
     q: np.ndarray  # [S, A] float64: one-step look-ahead of values; -inf where unavailable
     policy: np.ndarray  # [S] int64: greedy action for values
     iterations: int  # sweeps run (one Jacobi or Gauss-Seidel sweep each)
-    converged: bool  # error_bound <= tol (always False with tol = 0)
+    converged: bool  # error_bound <= tol (always False with tol = 0, or when values overflowed)
     residual: float  # ||V_k - V_{k-1}||_inf of the last sweep
     error_bound: float  # guaranteed bound on ||values - V*||_inf (inf when none is available)
     method: str  # "jacobi" or "gauss-seidel"
@@ -37,7 +37,7 @@ class PolicyIterationResult:
     policy: np.ndarray  # [S] int64: final (greedy) policy
     iterations: int  # policy improvement steps (each one full Bellman sweep)
     evaluation_sweeps: int  # partial evaluation sweeps (modified policy iteration; 0 for exact)
-    converged: bool  # exact: the policy stopped changing; modified: error_bound <= tol
+    converged: bool  # exact: the policy stopped changing; modified: error_bound <= tol; False on overflow
     error_bound: float  # guaranteed bound on ||values - V*||_inf
     evaluation: str  # "exact" or "modified"
 
@@ -55,7 +55,7 @@ class SoftValueIterationResult:
     q: np.ndarray  # [S, A] or [H, S, A] float64: soft Q; -inf where unavailable
     policy: np.ndarray  # [S, A] or [H, S, A] float64: softmax of q / t over available actions; rows sum to 1
     iterations: int  # sweeps run (H for a finite horizon)
-    converged: bool  # error_bound <= tol (always True for a finite horizon)
+    converged: bool  # error_bound <= tol (finite horizon: True unless the values overflowed)
     residual: float  # ||V_k - V_{k-1}||_inf of the last sweep (0 for a finite horizon)
     error_bound: float  # guaranteed bound on ||values - V_soft*||_inf (0 for a finite horizon)
     temperature: float  # t

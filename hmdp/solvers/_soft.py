@@ -40,6 +40,7 @@ from hmdp.solvers._common import (
     future_steps,
     macqueen,
     not_converged,
+    overflowed,
     policy_factor,
     prepare,
     threads,
@@ -150,6 +151,12 @@ def soft_value_iteration(
         occupancy's that followed it: pass the same cache to :func:`occupancy`). It changes
         the cost only, never the guarantee; see :class:`~hmdp.solvers.SolverCache`.
 
+    Warns
+    -----
+    ValueOverflowWarning
+        When the values leave the float64 range: ``converged=False``, ``error_bound=inf``
+        (``strict``: :class:`~hmdp.ConvergenceError` instead).
+
     Returns
     -------
     SoftValueIterationResult
@@ -210,12 +217,13 @@ def soft_value_iteration(
                 for t in range(H - 1, -1, -1):
                     chunked_map(prep, K.soft_step_range, K.soft_step, *args, nxt, temp, Q[t], V[t], PI[t])
                     nxt = V[t]
+        finite = not overflowed("soft_value_iteration", V, strict)
         return SoftValueIterationResult(
             values=V,
             q=Q,
             policy=PI,
             iterations=H,
-            converged=True,
+            converged=finite,
             residual=0.0,
             error_bound=0.0,
             temperature=temp,
@@ -330,7 +338,9 @@ def soft_value_iteration(
         vv = np.empty(S)
         chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
     res = max(abs(dmin), abs(dmax)) if np.isfinite(dmin) else 0.0
-    if not conv and tol > 0:
+    if overflowed("soft_value_iteration", v, strict):
+        conv, bound = False, np.inf
+    elif not conv and tol > 0:
         not_converged("soft_value_iteration", it, bound, tol, strict)
     return SoftValueIterationResult(
         values=v,
@@ -434,7 +444,9 @@ def _policy_iteration(
             factor = None
     vv = np.empty(S)
     chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
-    if not conv:  # the bound of the returned (last solved) values, unshifted
+    if overflowed("soft_value_iteration", v, strict):
+        conv, bound = False, np.inf
+    elif not conv:  # the bound of the returned (last solved) values, unshifted
         d = (vv - v)[nonterm]
         res = float(np.abs(d).max(initial=0.0))
         if not undiscounted and d.size:
