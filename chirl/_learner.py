@@ -474,6 +474,25 @@ class CHIRL:
         )
         return self.result()
 
+    def fit_unlabelled(self, trajectories: Any, **options: Any) -> Any:
+        """EM on trajectories without context labels (:func:`chirl._em.fit_unlabelled`).
+
+        The E-step infers each step's context (:func:`chirl.infer_contexts`) and gives expected
+        counts as weighted demonstrations, which replace this learner's; the M-step runs CHIRL
+        epochs on them. Options: ``graph`` (a task graph: call stacks as contexts), ``iterations``,
+        ``epochs`` (per M-step), ``labelled`` (leading trajectories whose labels are used),
+        ``init`` (``"uniform"`` or ``"current"``), ``true_labels``, ``min_weight``.
+
+        Returns
+        -------
+        chirl._em.EMResult
+            One record per E-step: marginal log-likelihood, the penalised objective EM does not
+            decrease, label accuracy when ``true_labels`` are given.
+        """
+        from chirl._em import fit_unlabelled
+
+        return fit_unlabelled(self, trajectories, **options)
+
     def result(self) -> TrainingResult:
         """Return the history and learned rewards so far."""
         secs = [r.seconds for r in self.history]

@@ -142,3 +142,60 @@ def test_from_segments_takes_weights():
         Demonstrations.from_segments(
             h, [("Get/Nav(R)", [0, 1], ["north"])] * 2, problems=probs, weights=[1.0]
         )
+
+
+# ---- EM ---------------------------------------------------------------------------------------------
+def em_learner(n=8, **kw):
+    from chirl import CHIRL
+    from chirl._infer import infer_contexts, uniform_log_policies
+    from chirl.tasks import GoalNavTask
+
+    task = GoalNavTask()
+    probs = task.problems("abstract")
+    tr = task.expert_trajectories(n, 0)
+    start = infer_contexts(task.hierarchy, tr, uniform_log_policies(probs), problems=probs).demonstrations()
+    return task, tr, CHIRL(probs, start, seed=0, **kw)
+
+
+@pytest.mark.parametrize("regularised", [False, True])
+def test_em_does_not_decrease_its_objective(regularised):
+    kw = {} if regularised else {"l1": 0.0, "l2": 0.0}
+    _, tr, learner = em_learner(**kw)
+    res = learner.fit_unlabelled(tr, iterations=4, epochs=15, true_labels=tr.labels)
+    assert len(res.history) == 5
+    J = res.objectives[1:]  # the uniform start (record 0) is no point of the reward network
+    tol = 1e-6 * np.abs(J).max()
+    assert np.all(np.diff(J) >= -tol), J
+    if not regularised:  # without a penalty the objective is the marginal log-likelihood itself
+        ll = res.log_likelihoods
+        assert np.all(np.diff(ll) >= -tol), ll
+        assert ll[-1] > ll[0] + 1.0
+    for r in res.history[:-1]:
+        assert r.m_loss[1] <= r.m_loss[0] + 1e-9  # the M-step keeps its best iterate
+    assert 0.0 <= res.history[-1].label_accuracy <= 1.0
+    assert learner.demonstrations.weighted
+
+
+def test_semi_supervised_em_names_the_contexts():
+    _, tr, learner = em_learner(n=8)
+    res = learner.fit_unlabelled(tr, iterations=2, epochs=30, labelled=4, true_labels=tr.labels)
+    # the four labelled trajectories (one per destination) keep their labels
+    for i in range(4):
+        assert res.posterior.map_labels()[i] == tr.labels[i]
+    J = res.objectives
+    assert np.all(np.diff(J) >= -1e-6 * np.abs(J).max())
+    assert res.history[-1].label_accuracy >= 0.75
+
+
+def test_em_refuses_bad_options():
+    from chirl import ConfigError
+
+    _, tr, learner = em_learner(n=4)
+    with pytest.raises(ConfigError, match="iterations"):
+        learner.fit_unlabelled(tr, iterations=-1)
+    with pytest.raises(ConfigError, match="labelled=9"):
+        learner.fit_unlabelled(tr, labelled=9)
+    with pytest.raises(ConfigError, match="labels"):
+        learner.fit_unlabelled([(s, a) for s, a in zip(tr.states, tr.actions, strict=True)], labelled=1)
+    with pytest.raises(ConfigError, match="init"):
+        learner.fit_unlabelled(tr, init="random")
