@@ -97,12 +97,45 @@ class SMDP:
     def _wrap(cls, **arrays: np.ndarray) -> SMDP:
         """Validate and wrap arrays the caller hands over and never writes again (no copy).
 
-        For hmdp's own builders (:meth:`TabularMDP.to_smdp`, the hierarchy's subtask models),
-        whose arrays are fresh: the same checks as the constructor, without its copies.
+        For hmdp's own builders (:meth:`TabularMDP.to_smdp`, unpickling, :meth:`replace`),
+        whose arrays are fresh: the constructor's checks, without its copies.
         """
         self = object.__new__(cls)
         self._adopt(_kernel_form(*(arrays[f] for f in _FIELDS), copy=False))
         return self
+
+    @classmethod
+    def _wrap_unchecked(cls, **arrays: np.ndarray) -> SMDP:
+        """Wrap arrays in kernel dtypes that hmdp's own kernels produced (no copy, checks deferred).
+
+        The hierarchy builds about 15 models per Taxi solve, where the checks would cost a
+        quarter of the solve; they run on first use of the row statistics (:meth:`_checked`),
+        which every flat solver makes.
+        """
+        self = object.__new__(cls)
+        none: Any = None  # the statistics, filled in by _checked
+        a = arrays
+        k = KernelArrays(
+            a["indptr"],
+            a["indices"],
+            a["weights"],
+            a["rewards"],
+            a["terminal"],
+            a["terminal_values"],
+            a["available"],
+            total=none,
+            live=none,
+        )
+        self._adopt(k)
+        return self
+
+    def _checked(self) -> KernelArrays:
+        """Return the kernel arrays with their row statistics (validating a model wrapped unchecked)."""
+        k = self._arrays
+        if k.total is None:
+            k = _kernel_form(*k[: len(_FIELDS)], copy=False)
+            object.__setattr__(self, "_arrays", k)
+        return k
 
     def replace(self, **changes: Any) -> SMDP:
         """Return a model with some fields replaced (``rewards=``, ``terminal_values=``, ...), validated.
@@ -150,11 +183,11 @@ class SMDP:
 
     def row_sums(self) -> np.ndarray:
         """Total weight of each state-action row, shape (S, A) (a copy)."""
-        return self._arrays.total.copy()
+        return self._checked().total.copy()
 
     def max_discount(self) -> float:
         """Largest row sum over available non-terminal pairs: the sweep's contraction factor bound."""
-        sums = self._arrays.total
+        sums = self._checked().total
         mask = self.available & ~self.terminal[:, None]
         return float(sums[mask].max()) if mask.any() else 0.0
 

@@ -412,3 +412,23 @@ def test_policy_and_solution_loaders_raise_file_format_error(saved, tmp_path):
                 loader(tmp_path / f"{name}.npz")
         with pytest.raises(FileFormatError, match=r"is not an hmdp\.Hierarchical"):
             loader(path)  # a model file, not a policy or solution
+
+
+def test_unchecked_internal_models_are_validated_on_first_solve():
+    # the hierarchy wraps its own kernels' arrays unchecked; a flat solver checks them before any kernel
+    m = ring(3, 1).to_smdp()
+    idx = m.indices.copy()
+    idx[1] = 40
+    raw = SMDP._wrap_unchecked(
+        indptr=m.indptr.copy(),
+        indices=idx,
+        weights=m.weights.copy(),
+        rewards=m.rewards.copy(),
+        terminal=m.terminal.copy(),
+        terminal_values=m.terminal_values.copy(),
+        available=m.available.copy(),
+    )
+    with pytest.raises(ModelError, match=r"state 1, action 0: weight .* to successor 40"):
+        value_iteration(raw)
+    with pytest.raises(ValueError, match="read-only"):
+        raw.indices[1] = 0

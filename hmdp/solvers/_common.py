@@ -194,10 +194,11 @@ def prepare(model: Any) -> Prepared:
 
 
 def _prepare(smdp: SMDP) -> Prepared:
-    # An SMDP is validated when it is built (hmdp._smdp) and its arrays cannot change after,
-    # so nothing is checked again here: this only derives the kernels' row statistics. The
+    # An SMDP is validated when it is built (hmdp._smdp; the hierarchy's own models on this first
+    # use) and its arrays cannot change after, so nothing is checked again here: this only derives
+    # the kernels' row statistics. The
     # writable arrays behind its read-only fields go to the kernels (one numba specialization).
-    k = smdp._arrays
+    k = smdp._checked()
     R, term, avail = k.rewards, k.terminal, k.available
     if R.shape[0] == 0 or R.shape[1] == 0:
         raise ModelError(f"SMDP rewards must have shape (S, A) with S, A >= 1; got {R.shape}")

@@ -1158,7 +1158,7 @@ def _build_node(
     term[n:] = True
     tvals[:n] = 0.0
     tvals[n:] = tv
-    smdp = SMDP._wrap(
+    smdp = SMDP._wrap_unchecked(  # built by hmdp's kernels; checked on first use by a flat solver
         indptr=indptr,
         indices=indices,
         weights=weights,
@@ -1259,7 +1259,7 @@ class _Recipe:
         indptr, indices = pat.indptr, pat.indices
         if not self.shared:  # a leaf's model is its own (CHIRL hands it on to other solvers)
             indptr, indices = indptr.copy(), indices.copy()
-        return SMDP._wrap(
+        return SMDP._wrap_unchecked(  # built by hmdp's kernels; checked on first use by a flat solver
             indptr=indptr,
             indices=indices,
             weights=weights,
@@ -1392,7 +1392,7 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
             indices,
             weights,
         )
-    smdp = SMDP._wrap(
+    smdp = SMDP._wrap_unchecked(  # built by hmdp's kernels; checked on first use by a flat solver
         indptr=indptr,
         indices=indices,
         weights=weights,
@@ -1445,7 +1445,7 @@ def _batch_of(built: Sequence[_Built]) -> tuple[_Batch, SMDP]:
         m = b.smdp
         rewards[a0:a1, : m.n_actions] = m.rewards[: b.n]
         tvals[e0 : e0 + m.n_states - b.n] = m.terminal_values[b.n :]
-    smdp = SMDP._wrap(
+    smdp = SMDP._wrap_unchecked(  # built by hmdp's kernels; checked on first use by a flat solver
         indptr=batch.smdp._arrays.indptr,
         indices=batch.smdp._arrays.indices,
         weights=weights,
@@ -1544,7 +1544,7 @@ def _solve_model(
         s_ptr, s_idx, s_w = _hk.sub_model(
             smdp._arrays.indptr, smdp._arrays.indices, smdp._arrays.weights, zidx, n, N, C
         )
-        sub = SMDP._wrap(
+        sub = SMDP._wrap_unchecked(  # built by hmdp's kernels; checked on first use by a flat solver
             indptr=s_ptr,
             indices=s_idx,
             weights=s_w,
