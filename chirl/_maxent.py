@@ -22,7 +22,6 @@ contexts) and its exact gradient is
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -155,8 +154,8 @@ def state_reward_model(model: SMDP | TabularMDP, rewards: np.ndarray) -> SMDP:
     r = np.ascontiguousarray(rewards, dtype=np.float64)
     if r.shape != (m.n_states,):
         raise ConfigError(f"rewards must have shape ({m.n_states},); got {r.shape}")
-    return dataclasses.replace(
-        m,
+    # SMDP.replace shares the unchanged (read-only) arrays rather than copying the whole model
+    return m.replace(
         rewards=np.ascontiguousarray(np.where(m.available, r[:, None], 0.0)),
         terminal_values=np.where(m.terminal, r, 0.0),
     )

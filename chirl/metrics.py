@@ -57,9 +57,7 @@ def _true_model(model: SMDP | TabularMDP, true_reward: np.ndarray) -> tuple[SMDP
     if r.shape == (m.n_states,):
         return state_reward_model(m, r), True
     if r.shape == (m.n_states, m.n_actions):
-        import dataclasses
-
-        return dataclasses.replace(m, rewards=np.ascontiguousarray(np.where(m.available, r, 0.0))), False
+        return m.replace(rewards=np.ascontiguousarray(np.where(m.available, r, 0.0))), False
     raise ConfigError(
         f"true_reward must have shape ({m.n_states},) or ({m.n_states}, {m.n_actions}); got {r.shape}"
     )

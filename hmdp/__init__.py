@@ -8,15 +8,17 @@ from hmdp._errors import (
     ConvergenceError,
     ConvergenceWarning,
     ExecutionError,
+    FileFormatError,
     HMDPError,
     ModelError,
     ModelTypeError,
     SpaceError,
     TaskGraphError,
+    ValueOverflowWarning,
 )
 from hmdp._mdp import TabularMDP
 from hmdp._smdp import SMDP
-from hmdp._space import FactoredSpace, State, Variable
+from hmdp._space import FactoredSpace, MemoryLimitError, State, Variable
 
 __version__ = "0.1.0"
 
@@ -27,13 +29,16 @@ __all__ = [
     "ConvergenceWarning",
     "ExecutionError",
     "FactoredSpace",
+    "FileFormatError",
     "HMDPError",
+    "MemoryLimitError",
     "ModelError",
     "ModelTypeError",
     "SpaceError",
     "State",
     "TabularMDP",
     "TaskGraphError",
+    "ValueOverflowWarning",
     "Variable",
     "__version__",
 ]

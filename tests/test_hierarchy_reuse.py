@@ -74,7 +74,7 @@ def test_resolves_reuse_structure_and_equal_fresh_solves(slip):
     a, b = kept[0].solution("Nav(R)"), kept[3].solution("Nav(R)")
     for f in ("indptr", "indices", "weights", "rewards", "available"):
         assert not np.shares_memory(getattr(a.smdp, f), getattr(b.smdp, f))
-        assert getattr(b.smdp, f).flags.writeable
+        assert not getattr(b.smdp, f).flags.writeable  # models are read-only values
     # the first solves' tables are unchanged by the later ones
     _assert_same_solution(kept[0], solve_hierarchy(taxi.make(10, 4, slip=slip).graph))
 
