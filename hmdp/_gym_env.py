@@ -18,7 +18,7 @@ from hmdp._mdp import TabularMDP
 from hmdp._space import State
 from hmdp.execution import sample_successors
 
-__all__ = ["TabularEnv"]
+__all__ = ["TabularEnv", "goalnav_env", "jctnav_env", "taxi_env"]
 
 InvalidAction = Literal["raise", "stay"]
 
@@ -182,3 +182,85 @@ class TabularEnv(gymnasium.Env[Any, Any]):
         if not 0 <= int(action) < self.mdp.n_actions:
             raise ModelError(f"action {int(action)} out of range [0, {self.mdp.n_actions})")
         return int(action)
+
+
+# ---- the registered environments (entry points of hmdp.envs.register_envs) ------------------
+def taxi_env(
+    size: int = 5,
+    terminals: int = 4,
+    slip: float = 0.0,
+    fickle: bool = False,
+    gamma: float = 0.95,
+    *,
+    fickle_probability: float = 0.3,
+    rules: str = "gymnasium",
+    invalid_action: InvalidAction = "raise",
+    render_mode: str | None = None,
+) -> TabularEnv:
+    """``gymnasium.make("hmdp/Taxi-v0", ...)``: :func:`hmdp.domains.taxi.make_mdp` as an env.
+
+    Parameters are those of :func:`hmdp.domains.taxi.make_mdp` and of :class:`TabularEnv`;
+    the registered spec truncates at 200 steps, as gymnasium's Taxi.
+    """
+    from hmdp.domains import taxi
+
+    mdp = taxi.make_mdp(
+        size, terminals, slip, fickle, gamma, fickle_probability=fickle_probability, rules=rules
+    )
+    return TabularEnv(mdp, invalid_action=invalid_action, render_mode=render_mode)
+
+
+def goalnav_env(
+    gamma: float = 0.95,
+    size: int = 5,
+    *,
+    slip: float = 0.2,
+    terminals: int = 4,
+    episode_end: str = "destination",
+    invalid_action: InvalidAction = "raise",
+    render_mode: str | None = None,
+) -> TabularEnv:
+    """``gymnasium.make("hmdp/GoalNav-v0", ...)``: :func:`hmdp.domains.goalnav.make_mdp` as an env.
+
+    Parameters are those of :func:`hmdp.domains.goalnav.make_mdp` and of :class:`TabularEnv`;
+    the registered spec truncates at 200 steps.
+    """
+    from hmdp.domains import goalnav
+
+    mdp = goalnav.make_mdp(gamma, size, slip=slip, terminals=terminals, episode_end=episode_end)
+    return TabularEnv(mdp, invalid_action=invalid_action, render_mode=render_mode)
+
+
+def jctnav_env(
+    context: Any = ("RS", "ST"),
+    seed: int = 0,
+    size: int = 32,
+    gamma: float = 0.95,
+    *,
+    slip: float = 0.1,
+    junction: tuple[int, int] | None = None,
+    pass_reward: float = 1.0,
+    wrong_exit_reward: float | None = None,
+    invalid_action: InvalidAction = "raise",
+    render_mode: str | None = None,
+) -> TabularEnv:
+    """``gymnasium.make("hmdp/JctNav-v0", ...)``: one context of JctNav as an env.
+
+    The model is :meth:`hmdp.domains.jctnav.JctNavDomain.mdp_for` of ``context`` (a
+    ``(rule, intention)`` pair, ``"RS/ST"`` or an index): the shared dynamics with that
+    context's reward and start. The other parameters are those of
+    :func:`hmdp.domains.jctnav.make` (``seed`` places the junction) and of
+    :class:`TabularEnv`; the registered spec truncates at 200 steps.
+    """
+    from hmdp.domains import jctnav
+
+    domain = jctnav.make(
+        seed,
+        size,
+        gamma,
+        slip=slip,
+        junction=junction,
+        pass_reward=pass_reward,
+        wrong_exit_reward=wrong_exit_reward,
+    )
+    return TabularEnv(domain.mdp_for(context), invalid_action=invalid_action, render_mode=render_mode)

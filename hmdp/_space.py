@@ -10,18 +10,317 @@ last variable fastest::
 
 For Taxi, ``((row * 5 + col) * 5 + passenger) * 4 + destination``, which is
 gymnasium's own encoding.
+
+Size guards
+-----------
+Everything that allocates in proportion to a space (its variables' value tables,
+:meth:`FactoredSpace.decode`, :meth:`hmdp.TabularMDP.from_step`, the domain builders in
+:mod:`hmdp.domains`, the ``hmdp`` command line) first estimates the bytes it will need and
+calls :func:`check_allocation`, which raises :class:`MemoryLimitError` naming the size and
+the estimate when the estimate exceeds the budget, before any allocation or long loop.
+
+The budget is ``MEMORY_SAFETY`` (0.8) times the available memory: ``MemAvailable`` of
+``/proc/meminfo``, else ``psutil.virtual_memory().available`` where psutil is installed,
+else :data:`DEFAULT_AVAILABLE_MEMORY` (8 GiB). The environment variable
+``HMDP_MEMORY_LIMIT`` overrides it: a byte count with an optional ``K``, ``M``, ``G`` or
+``T`` suffix (powers of 1024; ``HMDP_MEMORY_LIMIT=64G``) is the budget itself, with no
+safety factor; ``off`` (or ``none``) turns the guards off. Every function that checks also
+takes the budget as a keyword, ``memory_limit=``, with the same meaning.
+Estimates below 64 MiB are never checked (no read of ``/proc/meminfo``).
+
+Model estimates (bytes; ``S`` states, ``A`` actions, ``nnz`` stored transitions,
+``i = 4`` for int32 CSR indices where they fit, else 8):
+
+- a resident :class:`~hmdp.TabularMDP` (:func:`model_bytes`):
+  ``nnz (8 + i) + (S A + 1) i + S A (8 + 1) + S (8 + 1)``: the CSR transitions (data,
+  indices, row pointers), the rewards, the availability mask, ``initial`` and ``terminal``;
+- a vectorized build through ``TabularMDP.from_table`` from a table of ``n`` entries
+  (:func:`table_build_bytes`): ``200 n + 32 S A + 64 S``, the peak measured on Taxi
+  (170-220 bytes an entry: five 8-byte columns, their concatenation, the COO to CSR
+  conversion and the validated copy);
+- a flat solve (:func:`solve_bytes`): ``model_bytes(S, A, nnz) + 16 S A + 48 S``;
+- a Python build through ``TabularMDP.from_step`` (:func:`check_step_model`): at least one
+  transition per pair, ``S A (8 + 1 + 112) + 9 S + model_bytes(S, A, S A)``: the reward
+  sums, the availability mask, and 112 bytes a transition held in Python lists (three list
+  slots, two ints and a float) before the CSR is built.
 """
 
 from __future__ import annotations
 
+import math
+import os
+import sys
 from collections.abc import Hashable, Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
-from hmdp._errors import ModelTypeError, SpaceError
+from hmdp._errors import ModelError, ModelTypeError, SpaceError
 
-__all__ = ["FactoredSpace", "State", "Variable"]
+__all__ = [
+    "DEFAULT_AVAILABLE_MEMORY",
+    "MEMORY_LIMIT_ENV",
+    "MEMORY_SAFETY",
+    "FactoredSpace",
+    "MemoryLimitError",
+    "State",
+    "Variable",
+    "available_memory",
+    "check_allocation",
+    "check_step_model",
+    "format_bytes",
+    "memory_budget",
+    "model_bytes",
+    "progress",
+    "solve_bytes",
+    "table_build_bytes",
+]
+
+
+# ---- size guards ------------------------------------------------------------------------------
+class MemoryLimitError(ModelError, MemoryError):
+    """A space, model or domain would need more memory than the budget allows.
+
+    Raised by :func:`check_allocation` before anything is allocated; the message names the
+    size, the estimate and the budget. A :class:`~hmdp.ModelError` (hence ``ValueError``)
+    and a ``MemoryError``, so callers catching either still do.
+    """
+
+
+#: environment variable overriding the memory budget of the size guards (module docstring)
+MEMORY_LIMIT_ENV = "HMDP_MEMORY_LIMIT"
+#: available memory assumed where neither /proc/meminfo nor psutil tells: 8 GiB
+DEFAULT_AVAILABLE_MEMORY = 8 * 2**30
+#: an estimate may use at most this fraction of the available memory
+MEMORY_SAFETY = 0.8
+_MEMINFO = "/proc/meminfo"
+#: estimates below this are not checked (no read of /proc/meminfo): 64 MiB
+_CHECK_FLOOR = 64 * 2**20
+_SUFFIX = {"": 1, "B": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40, "P": 2**50}
+#: peak bytes per (s, a, s') table entry of a vectorized build (module docstring)
+TABLE_ENTRY_BYTES = 200
+#: bytes of one transition held in from_step's Python lists (3 list slots, 2 ints, a float)
+STEP_ENTRY_BYTES = 112
+#: bytes per value of a Variable's value tuple and code table (measured 122 for ints)
+VALUE_BYTES = 130
+#: from_step shows a progress bar from this many (state, action) pairs on
+PROGRESS_PAIRS = 200_000
+
+
+def format_bytes(n: float) -> str:
+    """Format a byte count with a binary unit: ``format_bytes(1.5 * 2**30) == '1.50 GiB'``."""
+    if not math.isfinite(n):
+        return f"{n} B"
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _parse_limit(value: object, where: str) -> int | None:
+    """Parse a budget override: bytes (int), ``"64G"``-style text, or ``"off"`` / None for none."""
+    if value is None:
+        return None
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        if value <= 0:
+            raise ModelError(f"{where} must be a positive byte count or 'off'; got {value!r}")
+        return int(value)
+    if isinstance(value, str):
+        text = value.strip().upper().removesuffix("IB").removesuffix("B")
+        if text in ("OFF", "NONE"):
+            return None
+        unit = text[-1:] if text[-1:] in _SUFFIX else ""
+        try:
+            number = float(text[: len(text) - len(unit)])
+        except ValueError:
+            number = math.nan
+        if number > 0 and math.isfinite(number):
+            return int(number * _SUFFIX[unit])
+    raise ModelError(
+        f"{where} must be a byte count with an optional K, M, G or T suffix (e.g. 64G), or 'off'; "
+        f"got {value!r}"
+    )
+
+
+def _read_available() -> tuple[int, str]:
+    """Available memory in bytes and where it was read."""
+    try:
+        with open(_MEMINFO, encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024, "MemAvailable"
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import psutil  # type: ignore[import-untyped]  # optional; no stubs needed
+    except ImportError:
+        return DEFAULT_AVAILABLE_MEMORY, "default (no /proc/meminfo, no psutil)"
+    return int(psutil.virtual_memory().available), "psutil"
+
+
+def available_memory() -> int:
+    """Return the available memory in bytes (``MemAvailable``, else psutil, else 8 GiB)."""
+    return _read_available()[0]
+
+
+_UNSET: Any = object()
+
+
+def memory_budget(memory_limit: object = _UNSET) -> tuple[int | None, str]:
+    """Return the byte budget of the size guards, and a phrase saying where it comes from.
+
+    Parameters
+    ----------
+    memory_limit : int, str or None, optional
+        An explicit budget (bytes, ``"64G"``, or ``"off"`` / None for no limit); when omitted,
+        ``HMDP_MEMORY_LIMIT``, else :data:`MEMORY_SAFETY` times :func:`available_memory`.
+
+    Returns
+    -------
+    (int or None, str)
+        The budget in bytes (None: unlimited) and its source, for messages.
+    """
+    if memory_limit is not _UNSET:
+        return _parse_limit(memory_limit, "memory_limit"), "memory_limit"
+    env = os.environ.get(MEMORY_LIMIT_ENV)
+    if env is not None and env.strip():
+        return _parse_limit(env, MEMORY_LIMIT_ENV), f"{MEMORY_LIMIT_ENV}={env.strip()}"
+    avail, source = _read_available()
+    return int(avail * MEMORY_SAFETY), (
+        f"{MEMORY_SAFETY:.0%} of the {format_bytes(avail)} available ({source})"
+    )
+
+
+def check_allocation(nbytes: float, *, what: str, size: str = "", memory_limit: object = _UNSET) -> None:
+    """Refuse an allocation of about ``nbytes`` bytes that the memory budget does not allow.
+
+    Parameters
+    ----------
+    nbytes : float
+        Estimated peak bytes (the formulas of the module docstring).
+    what : str
+        What would be built, for the message (``"taxi.make(size=3000, terminals=4)"``).
+    size : str, optional
+        The size that drives the estimate (``"36,000,000,000 states x 6 actions"``).
+    memory_limit : int, str or None, optional
+        Budget override (:func:`memory_budget`).
+
+    Raises
+    ------
+    MemoryLimitError
+        If ``nbytes`` exceeds the budget; names ``what``, ``size``, the estimate, the budget
+        and how to override it.
+    """
+    if nbytes < _CHECK_FLOOR:
+        return
+    budget, source = memory_budget(memory_limit)
+    if budget is None or nbytes <= budget:
+        return
+    on = f" ({size})" if size else ""
+    raise MemoryLimitError(
+        f"{what}{on} needs about {format_bytes(nbytes)} of memory; the budget is "
+        f"{format_bytes(budget)}, {source}. Use a smaller size, or raise the budget with "
+        f"{MEMORY_LIMIT_ENV}=<bytes, e.g. 64G> (or 'off') at your own risk"
+    )
+
+
+def model_bytes(n_states: int, n_actions: int, nnz: int) -> int:
+    """Bytes of a resident :class:`~hmdp.TabularMDP` (module docstring).
+
+    ``nnz (8 + i) + (S A + 1) i + S A (8 + 1) + S (8 + 1)``, ``i = 4`` where int32 CSR
+    indices fit (``S A`` and ``nnz`` below 2**31), else 8.
+    """
+    S, A, nnz = int(n_states), int(n_actions), int(nnz)
+    i = 4 if max(S * A, nnz) < 2**31 else 8
+    return nnz * (8 + i) + (S * A + 1) * i + S * A * 9 + S * 9
+
+
+def solve_bytes(n_states: int, n_actions: int, nnz: int) -> int:
+    """Working bytes of a flat solve of a resident model (value iteration; the ``hmdp`` CLI's check).
+
+    ``model_bytes(S, A, nnz) + 16 S A + 48 S``: the solver's own form of the model, the
+    Q table and its policy, and six state vectors.
+    """
+    S, A = int(n_states), int(n_actions)
+    return model_bytes(S, A, nnz) + 16 * S * A + 48 * S
+
+
+def table_build_bytes(n_states: int, n_actions: int, entries: int) -> int:
+    """Peak bytes of a vectorized build through ``TabularMDP.from_table`` from ``entries`` rows.
+
+    ``200 entries + 32 S A + 64 S`` (module docstring; measured on Taxi).
+    """
+    return TABLE_ENTRY_BYTES * int(entries) + 32 * int(n_states) * int(n_actions) + 64 * int(n_states)
+
+
+def check_step_model(space: FactoredSpace, n_actions: int, *, memory_limit: object = _UNSET) -> None:
+    """Refuse a ``TabularMDP.from_step`` build whose estimate exceeds the memory budget.
+
+    Called by :meth:`hmdp.TabularMDP.from_step` before its loops. The estimate
+    (module docstring) assumes one transition per pair, the least a model can have:
+    ``S A (8 + 1 + 112) + 9 S + model_bytes(S, A, S A)``.
+
+    Parameters
+    ----------
+    space : FactoredSpace
+    n_actions : int
+    memory_limit : int, str or None, optional
+        Budget override (:func:`memory_budget`).
+
+    Raises
+    ------
+    MemoryLimitError
+    """
+    S, A = int(space.size), int(n_actions)
+    pairs = S * A
+    est = pairs * (9 + STEP_ENTRY_BYTES) + 9 * S + model_bytes(S, A, pairs)
+    check_allocation(
+        est,
+        what="TabularMDP.from_step",
+        size=f"{S:,} states x {A} actions, a Python step call per pair",
+        memory_limit=memory_limit,
+    )
+
+
+def progress(
+    iterable: Iterable[Any], *, total: int, what: str, unit: str = " states", work: int | None = None
+) -> Iterable[Any]:
+    """Wrap a long loop of a model build in a tqdm bar on stderr.
+
+    Parameters
+    ----------
+    iterable : iterable
+        The loop (``space`` itself for a loop over states).
+    total : int
+        Its length.
+    what : str
+        The bar's label.
+    unit : str
+    work : int, optional
+        The size of the loop's work (e.g. state-action pairs); no bar below
+        :data:`PROGRESS_PAIRS` (default ``total``).
+
+    Returns
+    -------
+    iterable
+        ``iterable`` itself for a short loop; otherwise a tqdm bar over it that appears after
+        one second, only on a terminal, and is erased at the end.
+    """
+    if (total if work is None else work) < PROGRESS_PAIRS:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(
+        iterable,
+        total=total,
+        desc=f"hmdp: {what}",
+        unit=unit,
+        file=sys.stderr,
+        delay=1.0,
+        leave=False,
+        disable=None,  # no bar where stderr is not a terminal
+    )
 
 
 class Variable:
@@ -33,6 +332,12 @@ class Variable:
         Variable name; must be a valid Python identifier (states expose it as an attribute).
     domain : int or sequence of hashable
         Either the number of values (values are ``0 .. n-1``) or the values themselves.
+
+    Raises
+    ------
+    MemoryLimitError
+        If a size ``n`` needs more than the memory budget for its value table
+        (about 130 bytes a value; module docstring, Size guards).
     """
 
     __slots__ = ("_codes", "name", "values")
@@ -43,6 +348,11 @@ class Variable:
         if isinstance(domain, (int, np.integer)) and not isinstance(domain, bool):
             if domain < 1:
                 raise SpaceError(f"variable {name!r}: size must be >= 1; got {domain}")
+            check_allocation(
+                VALUE_BYTES * int(domain),
+                what=f"Variable({name!r}, {int(domain)})",
+                size=f"{int(domain):,} values, about {VALUE_BYTES} bytes each in its value table",
+            )
             values: tuple[Hashable, ...] = tuple(range(int(domain)))
         elif isinstance(domain, (str, bytes)) or not isinstance(domain, Iterable):
             raise ModelTypeError(
@@ -229,6 +539,11 @@ class FactoredSpace:
         size = 1
         for n in self.shape:
             size *= n
+        if size >= 2**63:
+            raise SpaceError(
+                f"a FactoredSpace of shape {self.shape} has {size:,} states; indices must fit int64 "
+                f"(below 2**63)"
+            )
         self.size: int = size
         # radix[i] = product of the sizes of the variables after i (last variable fastest)
         radix = np.ones(len(self.shape), dtype=np.int64)
@@ -397,7 +712,19 @@ class FactoredSpace:
         Returns
         -------
         int64 array, shape (n, k)
+
+        Raises
+        ------
+        MemoryLimitError
+            If the ``n (8 + 16 k)`` bytes of its peak exceed the memory budget (module docstring).
         """
+        n = self.size if indices is None else int(np.size(indices))
+        k = len(self.shape)
+        check_allocation(
+            n * (8 + 16 * k),
+            what="FactoredSpace.decode",
+            size=f"{n:,} states x {k} variables, {8 + 16 * k} bytes a state at the peak",
+        )
         idx = np.arange(self.size, dtype=np.int64) if indices is None else np.asarray(indices)
         if idx.dtype.kind not in "iu":
             raise ModelTypeError(f"decode expects integer indices; got dtype {idx.dtype}")

@@ -18,6 +18,14 @@ sweeps and the current guaranteed error bound for flat solves (fed by the solver
 ``callback``), an elapsed-time line while building and for hierarchical solves; stdout
 stays clean for ``--json``.
 
+Size guards: before building, ``solve`` checks the domain's memory estimate
+(``memory_estimate(..., solve=True)`` of its module: the build and a flat solve) against
+the budget of :mod:`hmdp._space` (80% of ``MemAvailable``; the environment variable
+``HMDP_MEMORY_LIMIT=64G`` or ``off`` overrides it). A size over budget, like any
+:class:`~hmdp.MemoryLimitError` or ``MemoryError``, prints ``hmdp: error: ...`` (the size,
+the estimate and the budget), no traceback, and exits with status 2; other model errors
+exit with status 1.
+
 Structure: one argparse sub-command per verb (``solve``), one sub-sub-command per domain,
 registered in :data:`DOMAINS` (argument adder + builder), so new verbs (``graph``) and
 options (``--flat``) slot in. Imports are lazy: ``hmdp --help`` and the solve path load
@@ -68,6 +76,15 @@ def _taxi_build(a: argparse.Namespace) -> Any:
     )
 
 
+def _taxi_estimate(a: argparse.Namespace) -> tuple[int, str]:
+    from hmdp.domains import taxi
+
+    S = a.size * a.size * (a.terminals + 1) * a.terminals * (2 if a.fickle else 1)
+    return taxi.memory_estimate(
+        a.size, a.terminals, a.slip, a.fickle, solve=True
+    ), f"{S:,} states x 6 actions"
+
+
 def _goalnav_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=int, default=5, help="grid side N (default 5)")
     p.add_argument(
@@ -81,6 +98,13 @@ def _goalnav_build(a: argparse.Namespace) -> Any:
     return goalnav.make(gamma=a.gamma, size=a.size, slip=a.slip)
 
 
+def _goalnav_estimate(a: argparse.Namespace) -> tuple[int, str]:
+    from hmdp.domains import goalnav
+
+    S = a.size * a.size * 4
+    return goalnav.memory_estimate(a.size, 4, a.slip, solve=True), f"{S:,} states x 4 actions"
+
+
 @dataclass(frozen=True)
 class DomainEntry:
     """A domain the command line knows: its options and how to build it from them."""
@@ -88,11 +112,17 @@ class DomainEntry:
     help: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
     build: Callable[[argparse.Namespace], Any]  # namespace -> hmdp.domains.Domain
+    #: namespace -> (estimated peak bytes of the build and a flat solve, the size in words)
+    estimate: Callable[[argparse.Namespace], tuple[int, str]] | None = None
 
 
 DOMAINS: dict[str, DomainEntry] = {
-    "taxi": DomainEntry("Taxi (Dietterich 2000), N x N, k terminals", _taxi_args, _taxi_build),
-    "goalnav": DomainEntry("GoalNav (CHIRL paper, section 4.3.1)", _goalnav_args, _goalnav_build),
+    "taxi": DomainEntry(
+        "Taxi (Dietterich 2000), N x N, k terminals", _taxi_args, _taxi_build, _taxi_estimate
+    ),
+    "goalnav": DomainEntry(
+        "GoalNav (CHIRL paper, section 4.3.1)", _goalnav_args, _goalnav_build, _goalnav_estimate
+    ),
 }
 
 
@@ -298,6 +328,7 @@ def _solve(a: argparse.Namespace) -> int:
             f"{_HIERARCHY_METHOD} (drop --method, or add --flat)"
         )
     show = not a.no_progress
+    _check_size(a)
     t0 = time.perf_counter()
     with _Progress(f"building {a.domain}", enabled=show):
         domain = DOMAINS[a.domain].build(a)
@@ -357,6 +388,21 @@ def _solve(a: argparse.Namespace) -> int:
 
 
 _HIERARCHICAL_DEFAULT = frozenset({"taxi"})
+
+
+def _check_size(a: argparse.Namespace) -> None:
+    """Refuse a domain size whose build and solve exceed the memory budget, before building."""
+    entry = DOMAINS[a.domain]
+    if entry.estimate is None:
+        return
+    from hmdp._errors import HMDPError
+    from hmdp._space import check_allocation
+
+    try:
+        nbytes, size = entry.estimate(a)
+    except HMDPError:
+        return  # a bad argument: the builder reports it in its own words
+    check_allocation(nbytes, what=f"hmdp solve {a.domain} --size {a.size}", size=size)
 
 
 def _sample_starts(mdp: Any, n: int) -> Any:
@@ -538,6 +584,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return int(args.handler(args))
+    except MemoryError as exc:  # our MemoryLimitError (a size over budget), or numpy's own
+        text = str(exc) or "out of memory"
+        if type(exc) is MemoryError or type(exc).__module__.startswith("numpy"):
+            text = f"out of memory: {text}"
+        print(f"hmdp: error: {text}", file=sys.stderr)
+        return 2
     except HMDPError as exc:
         print(f"hmdp: error: {exc}", file=sys.stderr)
         return 1

@@ -17,6 +17,28 @@ iteration on ``P`` at every state of the environment.
 gymnasium is an optional extra (``pip install hmdp-chirl[gym]``): this module imports
 without it and loads it on first use.
 
+Registered environments
+-----------------------
+Importing this module with gymnasium installed registers our domains (:func:`register_envs`),
+so they have specs and ``gymnasium.make`` builds them::
+
+    import gymnasium, hmdp.envs
+    env = gymnasium.make("hmdp/Taxi-v0", size=10, terminals=4, slip=0.2)
+    env.spec.id                                    # "hmdp/Taxi-v0"
+
+- ``hmdp/Taxi-v0``: :func:`hmdp.domains.taxi.make_mdp` (``size, terminals, slip, fickle, gamma,
+  fickle_probability, rules``), truncated at 200 steps as gymnasium's Taxi;
+- ``hmdp/GoalNav-v0``: :func:`hmdp.domains.goalnav.make_mdp` (``gamma, size, slip, terminals,
+  episode_end``), 200 steps;
+- ``hmdp/JctNav-v0``: one context's model of :func:`hmdp.domains.jctnav.make` (``context``,
+  default ``("RS", "ST")``, ``seed, size, gamma, slip, junction, pass_reward, wrong_exit_reward``),
+  200 steps.
+
+Each also takes :class:`TabularEnv`'s ``invalid_action`` and ``render_mode``. Without importing
+this module first, ``gymnasium.make("hmdp.envs:hmdp/Taxi-v0")`` imports it itself.
+gymnasium 1.x has no plugin entry points (``gymnasium.envs`` in ``setup.cfg`` is not read), so
+registration happens here.
+
 Done per transition
 -------------------
 ``P[s][a]`` lists ``(p, s', r, done)``; value iteration on it is
@@ -51,11 +73,64 @@ from hmdp._space import FactoredSpace
 if TYPE_CHECKING:
     from hmdp._gym_env import TabularEnv
 
-__all__ = ["EPISODE", "EPISODE_VALUES", "TabularEnv", "from_gymnasium", "gymnasium_states", "make_env"]
+__all__ = [
+    "ENV_IDS",
+    "EPISODE",
+    "EPISODE_VALUES",
+    "TabularEnv",
+    "from_gymnasium",
+    "gymnasium_states",
+    "make_env",
+    "register_envs",
+]
 
 #: name and values of the variable :func:`from_gymnasium` puts first when it adds ended copies
 EPISODE = "episode"
 EPISODE_VALUES: tuple[str, str] = ("running", "ended")
+
+
+#: gymnasium ids of our registered environments -> the entry point that builds each
+ENV_IDS: dict[str, str] = {
+    "hmdp/Taxi-v0": "hmdp._gym_env:taxi_env",
+    "hmdp/GoalNav-v0": "hmdp._gym_env:goalnav_env",
+    "hmdp/JctNav-v0": "hmdp._gym_env:jctnav_env",
+}
+_MAX_EPISODE_STEPS = 200
+
+
+def register_envs() -> list[str]:
+    """Register :data:`ENV_IDS` with gymnasium (done on import when gymnasium is installed).
+
+    Idempotent: an id already in ``gymnasium.registry`` is left as it is.
+
+    Returns
+    -------
+    list of str
+        The ids registered by this call.
+
+    Raises
+    ------
+    ImportError
+        If gymnasium is not installed.
+    """
+    try:
+        gymnasium = importlib.import_module("gymnasium")
+    except ModuleNotFoundError as exc:
+        raise ImportError(
+            "register_envs needs gymnasium (the optional 'gym' extra): pip install 'hmdp-chirl[gym]'"
+        ) from exc
+    done = []
+    for env_id, entry_point in ENV_IDS.items():
+        if env_id in gymnasium.registry:
+            continue
+        gymnasium.register(
+            id=env_id,
+            entry_point=entry_point,
+            max_episode_steps=_MAX_EPISODE_STEPS,
+            disable_env_checker=False,
+        )
+        done.append(env_id)
+    return done
 
 
 def _gym_module() -> Any:
@@ -218,6 +293,12 @@ def gymnasium_states(mdp: TabularMDP) -> int:
     if first.name == EPISODE and first.values == EPISODE_VALUES and mdp.n_states % 2 == 0:
         return mdp.n_states // 2
     return mdp.n_states
+
+
+try:  # gymnasium is optional: without it this module still imports, and registers nothing
+    register_envs()
+except ImportError:
+    pass
 
 
 def __getattr__(name: str) -> Any:

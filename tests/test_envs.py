@@ -246,3 +246,98 @@ def test_large_domain_env_steps_in_constant_time() -> None:
         if term or trunc:
             env.reset()
     assert (time.perf_counter() - t0) / n < 2e-3  # per step, far below a pass over the states
+
+
+# ---- registered environments ----------------------------------------------------------------
+def _successors(mdp: TabularMDP, s: int, a: int) -> dict[int, float]:
+    T = mdp.transitions
+    row = s * mdp.n_actions + a
+    lo, hi = T.indptr[row], T.indptr[row + 1]
+    out: dict[int, float] = {}
+    for k, p in zip(T.indices[lo:hi].tolist(), T.data[lo:hi].tolist(), strict=True):
+        out[k] = out.get(k, 0.0) + p
+    return out
+
+
+def _check_against_model(env: gym.Env, mdp: TabularMDP, steps: int = 300) -> None:
+    """Every sampled transition lies in the model's successors, with its probability and reward."""
+    s, info = env.reset(seed=0)
+    assert mdp.initial[s] > 0 and info["state"] == mdp.space.state(s)
+    env.action_space.seed(0)
+    for _ in range(steps):
+        a = int(env.action_space.sample())
+        s2, r, term, trunc, info = env.step(a)
+        succ = _successors(mdp, s, a)
+        assert s2 in succ, (s, a, s2, succ)
+        assert info["prob"] == pytest.approx(succ[s2])
+        assert r == pytest.approx(mdp.rewards[s, a])
+        assert term == bool(mdp.terminal[s2])
+        s = s2
+        if term or trunc:
+            s, _ = env.reset()
+
+
+def test_registered_taxi_has_a_spec_and_follows_the_model() -> None:
+    import hmdp.envs
+    from hmdp.domains import taxi
+
+    assert "hmdp/Taxi-v0" in gym.registry and set(hmdp.envs.ENV_IDS) <= set(gym.registry)
+    env = gym.make("hmdp/Taxi-v0", size=10, terminals=6, slip=0.2, rules="dietterich")
+    assert env.spec is not None and env.spec.id == "hmdp/Taxi-v0"
+    assert env.spec.namespace == "hmdp" and env.spec.max_episode_steps == 200
+    assert env.spec.kwargs == {"size": 10, "terminals": 6, "slip": 0.2, "rules": "dietterich"}
+    assert env.observation_space == gym.spaces.Discrete(10 * 10 * 7 * 6)
+    mdp = env.unwrapped.mdp
+    ref = taxi.make_mdp(10, 6, 0.2, rules="dietterich")
+    assert (mdp.transitions != ref.transitions).nnz == 0 and np.array_equal(mdp.rewards, ref.rewards)
+    _check_against_model(env, ref)
+
+
+def test_registered_taxi_truncates_at_200_and_defaults_to_gymnasium_taxi() -> None:
+    env = gym.make("hmdp/Taxi-v0")
+    theirs = gym.make("Taxi-v4")
+    assert env.reset(seed=4)[0] == theirs.reset(seed=4)[0]
+    for t in range(200):
+        r1, r2 = env.step(0), theirs.step(0)  # south forever: never delivers
+        assert r1[:4] == r2[:4]
+        assert r1[3] is (t == 199)
+
+
+def test_registered_goalnav_and_jctnav() -> None:
+    from hmdp.domains import goalnav, jctnav
+
+    env = gym.make("hmdp/GoalNav-v0", size=6, episode_end="landmark")
+    assert env.spec is not None and env.spec.id == "hmdp/GoalNav-v0"
+    _check_against_model(env, goalnav.make_mdp(size=6, episode_end="landmark"))
+    env = gym.make("hmdp/JctNav-v0", context="LS/TL", seed=3)
+    assert env.spec is not None and env.spec.id == "hmdp/JctNav-v0"
+    ref = jctnav.make(seed=3).mdp_for("LS/TL")
+    assert np.array_equal(env.unwrapped.mdp.initial, ref.initial)
+    _check_against_model(env, ref)
+
+
+def test_registration_is_idempotent_and_make_can_import_the_module() -> None:
+    from hmdp.envs import register_envs
+
+    assert register_envs() == []  # already registered on import
+    env = gym.make("hmdp.envs:hmdp/GoalNav-v0")
+    assert env.spec is not None and env.spec.id == "hmdp/GoalNav-v0"
+
+
+def test_registered_env_passes_gymnasium_checker() -> None:
+    env = gym.make("hmdp/Taxi-v0", size=6, disable_env_checker=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
+
+
+def test_registration_on_plain_import() -> None:
+    code = (
+        "import gymnasium, hmdp.envs\n"
+        "env = gymnasium.make('hmdp/Taxi-v0', size=10)\n"
+        "assert env.spec.id == 'hmdp/Taxi-v0'\n"
+        "print(env.observation_space.n)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "2000"

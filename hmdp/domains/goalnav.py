@@ -42,6 +42,17 @@ One-hot of the cell ``(row, col)``: shape (S, N^2), columns ``"r{row}c{col}"``; 
 destination is the context, not a feature (the per-context reward is a function of the
 cell). A view's features are the N^2 x N^2 identity.
 
+## Memory
+``make``, ``make_mdp``, ``view`` and ``views`` refuse, with :class:`~hmdp.MemoryLimitError`,
+a size whose estimate (:func:`memory_estimate`) exceeds the memory budget of
+:mod:`hmdp._space` (80% of ``MemAvailable``; ``HMDP_MEMORY_LIMIT`` overrides it), before
+allocating anything. With ``S`` states (``N^2 k`` flat, ``N^2`` a view) and ``n = 4 m S``
+table entries (``m = 3`` outcomes a move with slip, else 1), the model peaks at
+``200 n + 32 * 4 S + 64 S`` bytes (``table_build_bytes``); ``make`` and ``view`` add the
+one-hot features, ``8 S N^2`` bytes (``8 N^4 k`` flat: 51 GB at N = 200 with 4
+destinations, which dominates from N = 10 on). ``memory_estimate(..., solve=True)`` adds a
+flat solve's working memory (``solve_bytes``): what ``hmdp solve`` checks.
+
 ## Reference
 "Context-Hierarchy Inverse Reinforcement Learning", section 4.3.1 (GoalNav).
 """
@@ -52,7 +63,7 @@ import numpy as np
 
 from hmdp._errors import ModelError, SpaceError
 from hmdp._mdp import TabularMDP
-from hmdp._space import FactoredSpace
+from hmdp._space import FactoredSpace, check_allocation, solve_bytes, table_build_bytes
 from hmdp.domains import goalnav_graph
 from hmdp.domains._domain import Domain
 from hmdp.domains._grid import MOVES, check_int, check_probability, landmark_names, landmarks, move_outcomes
@@ -64,6 +75,7 @@ __all__ = [
     "destination_rewards",
     "make",
     "make_mdp",
+    "memory_estimate",
     "space",
     "view",
     "views",
@@ -77,6 +89,53 @@ def _check(size: object, terminals: object, slip: object) -> tuple[int, int, flo
     n = check_int(size, "size", 5)
     k = check_int(terminals, "terminals", 1, n * n)
     return n, k, check_probability(slip, "slip")
+
+
+def memory_estimate(
+    size: int = 5,
+    terminals: int = 4,
+    slip: float = 0.2,
+    *,
+    model_only: bool = False,
+    view: bool = False,
+    solve: bool = False,
+) -> int:
+    """Estimate the peak bytes of :func:`make` (``model_only``: of :func:`make_mdp`).
+
+    The formula is in the module docstring (Memory); nothing is allocated.
+
+    Parameters
+    ----------
+    size, terminals, slip
+        As for :func:`make_mdp`.
+    model_only : bool
+        The model alone (no features).
+    view : bool
+        One :func:`view` (``N^2`` states) instead of the flat domain.
+    solve : bool
+        Add the working memory of a flat solve (``hmdp._space.solve_bytes``).
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
+    n, k, slip = _check(size, terminals, slip)
+    S = n * n * (1 if view else k)
+    m = 3 if slip > 0 else 1
+    build = table_build_bytes(S, len(ACTIONS), 4 * m * S)
+    extra = solve_bytes(S, len(ACTIONS), 4 * m * S) if solve else 0
+    return build + extra if model_only else build + 8 * S * n * n + extra
+
+
+def _guard(n: int, k: int, slip: float, what: str, *, model_only: bool = False, view: bool = False) -> None:
+    S = n * n * (1 if view else k)
+    check_allocation(
+        memory_estimate(n, k, slip, model_only=model_only, view=view),
+        what=what,
+        size=f"{S:,} states x {len(ACTIONS)} actions"
+        + ("" if model_only else f", {n * n:,} one-hot feature columns"),
+    )
 
 
 def space(size: int = 5, terminals: int = 4) -> FactoredSpace:
@@ -182,8 +241,14 @@ def make_mdp(
         Where an episode ends: at the state's own destination (the goal alone is terminal), or
         at any landmark (every context then shares one dynamics and one set of episode ends; the
         +5 is still paid only at the destination).
+
+    Raises
+    ------
+    MemoryLimitError
+        If :func:`memory_estimate` exceeds the memory budget (module docstring, Memory).
     """
     n, k, slip = _check(size, terminals, slip)
+    _guard(n, k, slip, f"goalnav.make_mdp(size={n}, terminals={k})", model_only=True)
     ends = _ends(episode_end, n, k)
     sp_ = space(n, k)
     dst = sp_.decode()[:, 2]
@@ -212,7 +277,14 @@ def make(
         ``.mdp`` (S = N^2 k states, 4 actions), ``.features`` one-hot cells (S, N^2),
         ``.state_reward`` (S,) +5 in goal states, ``.landmarks`` the destinations' cells,
         ``.graph`` the task graph Root -> Nav(t) (:func:`hmdp.domains.goalnav_graph.build`).
+
+    Raises
+    ------
+    MemoryLimitError
+        If :func:`memory_estimate` exceeds the memory budget (module docstring, Memory).
     """
+    n, k, slip_ = _check(size, terminals, slip)
+    _guard(n, k, slip_, f"goalnav.make(size={n}, terminals={k})")
     mdp = make_mdp(gamma, size, slip=slip, terminals=terminals, episode_end=episode_end)
     n = mdp.space.variable("row").size
     codes = mdp.space.decode()
@@ -280,6 +352,7 @@ def view(
         ``.state_reward`` +5 at the goal cell, ``.landmarks`` ``{destination: cell}``.
     """
     n, k, slip = _check(size, terminals, slip)
+    _guard(n, k, slip, f"goalnav.view({destination!r}, size={n})", view=True)
     locs = landmarks(n, k)
     if destination not in locs:
         raise SpaceError(f"unknown destination {destination!r}; destinations: {', '.join(locs)}")
@@ -312,7 +385,19 @@ def views(
     terminals: int = 4,
     episode_end: str = "destination",
 ) -> dict[str, Domain]:
-    """:func:`view` for every destination, in landmark order."""
+    """:func:`view` for every destination, in landmark order.
+
+    Raises
+    ------
+    MemoryLimitError
+        If the ``k`` views together exceed the memory budget (module docstring, Memory).
+    """
+    n, k, slip_ = _check(size, terminals, slip)
+    check_allocation(
+        k * memory_estimate(n, k, slip_, view=True),
+        what=f"goalnav.views(size={n}, terminals={k})",
+        size=f"{k} views of {n * n:,} states, {n * n:,} one-hot feature columns",
+    )
     return {
         d: view(d, gamma, size, slip=slip, terminals=terminals, episode_end=episode_end)
         for d in landmark_names(terminals)

@@ -75,6 +75,14 @@ The expert of a context is the optimal policy of :meth:`JctNavDomain.mdp_for` (`
 .demonstrations` rolls experts out from ``initial(context)`` with a seeded generator, at most
 ``max_steps`` steps a trajectory.
 
+## Memory
+``make`` refuses, with :class:`~hmdp.MemoryLimitError`, a size whose estimate
+(:func:`memory_estimate`) exceeds the memory budget of :mod:`hmdp._space` (80% of
+``MemAvailable``; ``HMDP_MEMORY_LIMIT`` overrides it), before allocating anything: with
+``S = N^2`` and ``n = S (1 + 8 m)`` table entries (``m = 3`` outcomes a move with slip,
+else 1), ``200 n + 32 * 9 S + 64 S`` bytes for the model (``table_build_bytes``) plus
+``760 S`` for the layout maps and the 36 feature columns.
+
 ## Reference
 "Context-Hierarchy Inverse Reinforcement Learning", section 4.3.2 (JctNav).
 """
@@ -93,7 +101,7 @@ import numpy as np
 
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP
-from hmdp._space import FactoredSpace
+from hmdp._space import FactoredSpace, check_allocation, table_build_bytes
 from hmdp.domains._domain import Domain
 from hmdp.domains._grid import check_int, check_probability
 from hmdp.execution import rollouts as flat_rollouts
@@ -127,6 +135,7 @@ __all__ = [
     "Rollouts",
     "layout",
     "make",
+    "memory_estimate",
     "plot",
 ]
 
@@ -599,6 +608,25 @@ class JctNavDomain(Domain):
 
 
 # ---- construction ---------------------------------------------------------------------------
+def memory_estimate(size: int = 32, slip: float = 0.1) -> int:
+    """Estimate the peak bytes of :func:`make` (module docstring, Memory); nothing is allocated.
+
+    Parameters
+    ----------
+    size, slip
+        As for :func:`make`.
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
+    n = _check_size(size)
+    S = n * n
+    m = 3 if check_probability(slip, "slip") > 0 else 1
+    return table_build_bytes(S, len(ACTIONS), S * (1 + 8 * m)) + 760 * S
+
+
 def make(
     seed: int | np.random.Generator = 0,
     size: int = 32,
@@ -636,7 +664,18 @@ def make(
     JctNavDomain
         ``.mdp`` (S = N^2, 9 actions, zero rewards), ``.features`` (S, 36), ``.reward(c)``,
         ``.mdp_for(c)``, ``.expert(c)``, ``.demonstrations(n, rng)``, ``.road_map``.
+
+    Raises
+    ------
+    MemoryLimitError
+        If :func:`memory_estimate` exceeds the memory budget (module docstring, Memory).
     """
+    n = _check_size(size)
+    check_allocation(
+        memory_estimate(n, slip),
+        what=f"jctnav.make(size={n})",
+        size=f"{n * n:,} states x {len(ACTIONS)} actions",
+    )
     lay = layout(seed, size, junction=junction)
     slip = check_probability(slip, "slip")
     n = lay.size

@@ -94,6 +94,18 @@ and keeps it hidden), so ``TabularMDP.from_gymnasium`` cannot see it: its ``P`` 
 whole environment there. The two agree in distribution on every trajectory.
 Combine with ``slip=0.2`` for Dietterich's noisy moves.
 
+## Memory
+``make`` and ``make_mdp`` refuse, with :class:`~hmdp.MemoryLimitError`, a size whose
+estimate (:func:`memory_estimate`) exceeds the memory budget of :mod:`hmdp._space` (80% of
+``MemAvailable``; ``HMDP_MEMORY_LIMIT`` overrides it), before allocating anything. With
+``S = N^2 (k + 1) k`` (``2 S`` for Fickle Taxi) and ``n = S (4 m f + 2)`` table entries
+(``m = 3`` outcomes a move with slip, else 1; ``f = 1.5`` for Fickle Taxi's settling moves,
+else 1), ``make_mdp`` peaks at ``200 n + 32 * 6 S + 64 S`` bytes; ``make`` at the larger of that
+and the resident model plus its features and task-graph masks (``model_bytes(S, 6, n) +
+S (8 + 24 v) + 8 S (2 k + 3)``, ``v`` state variables). Taxi 3000 x 3000 with 4 terminals
+(180 million states) needs about 244 GiB. ``memory_estimate(..., solve=True)`` adds a
+flat solve's working memory (``solve_bytes``) to the resident part: what ``hmdp solve`` checks.
+
 ## Arguments
 ``make(size=5, terminals=4, slip=0.0, fickle=False, gamma=0.95, *, fickle_probability=0.3,
 rules="gymnasium")``; ``rules`` is one of :data:`RULES`, ``"gymnasium"`` or ``"dietterich"``
@@ -111,7 +123,7 @@ import numpy as np
 
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP
-from hmdp._space import FactoredSpace
+from hmdp._space import FactoredSpace, check_allocation, model_bytes, solve_bytes, table_build_bytes
 from hmdp.domains import taxi_graph
 from hmdp.domains._domain import Domain
 from hmdp.domains._grid import (
@@ -136,6 +148,7 @@ __all__ = [
     "landmarks",
     "make",
     "make_mdp",
+    "memory_estimate",
     "render_map",
     "space",
     "walls",
@@ -163,6 +176,57 @@ def _check_rules(rules: object) -> str:
         allowed = ", ".join(repr(r) for r in RULES)
         raise ModelError(f"rules must be one of {allowed}; got {rules!r}")
     return rules
+
+
+def memory_estimate(
+    size: int = 5,
+    terminals: int = 4,
+    slip: float = 0.0,
+    fickle: bool = False,
+    *,
+    model_only: bool = False,
+    solve: bool = False,
+) -> int:
+    """Estimate the peak bytes of :func:`make` (``model_only``: of :func:`make_mdp`).
+
+    The formula is in the module docstring (Memory); nothing is allocated.
+
+    Parameters
+    ----------
+    size, terminals, slip, fickle
+        As for :func:`make_mdp`.
+    model_only : bool
+        Estimate :func:`make_mdp` alone (no features, no task graph).
+    solve : bool
+        Add the working memory of a flat solve (``hmdp._space.solve_bytes``).
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
+    n, k = _check(size, terminals)
+    S = n * n * (k + 1) * k * (2 if fickle else 1)
+    m = 3 if float(slip) > 0 else 1
+    entries = int(S * (4 * m * (1.5 if fickle else 1.0) + 2))
+    build = table_build_bytes(S, len(ACTIONS), entries)
+    if model_only:
+        return build
+    v = 5 if fickle else 4
+    resident = model_bytes(S, len(ACTIONS), entries) + S * (8 + 24 * v) + 8 * S * (2 * k + 3)
+    if solve:
+        resident += solve_bytes(S, len(ACTIONS), entries)
+    return max(build, resident)
+
+
+def _guard(n: int, k: int, slip: float, fickle: bool, *, model_only: bool) -> None:
+    S = n * n * (k + 1) * k * (2 if fickle else 1)
+    call = "make_mdp" if model_only else "make"
+    check_allocation(
+        memory_estimate(n, k, slip, fickle, model_only=model_only),
+        what=f"taxi.{call}(size={n}, terminals={k}{', fickle=True' if fickle else ''})",
+        size=f"{S:,} states x {len(ACTIONS)} actions",
+    )
 
 
 def space(size: int = 5, terminals: int = 4, fickle: bool = False) -> FactoredSpace:
@@ -216,6 +280,11 @@ def make_mdp(
     -------
     TabularMDP
         ``S = N^2 (k+1) k`` states (twice that with ``fickle``), 6 actions.
+
+    Raises
+    ------
+    MemoryLimitError
+        If :func:`memory_estimate` exceeds the memory budget (module docstring, Memory).
     """
     n, k = _check(size, terminals)
     slip = check_probability(slip, "slip")
@@ -223,6 +292,7 @@ def make_mdp(
     rules = _check_rules(rules)
     if not isinstance(fickle, (bool, np.bool_)):
         raise ModelTypeError(f"fickle must be a bool; got {type(fickle).__name__}")
+    _guard(n, k, slip, bool(fickle), model_only=True)
     sp_ = space(n, k, bool(fickle))
     S = sp_.size
     codes = sp_.decode()  # [S, 4 or 5]
@@ -331,7 +401,15 @@ def make(
         floats, shape (S, 4) (``row, col, passenger, destination``; 5 with ``fickle``);
         ``.landmarks`` the landmark cells; ``.graph`` the MAXQ task graph
         (:func:`hmdp.domains.taxi_graph.build`).
+
+    Raises
+    ------
+    MemoryLimitError
+        If :func:`memory_estimate` exceeds the memory budget (module docstring, Memory).
     """
+    n, k = _check(size, terminals)
+    if isinstance(fickle, (bool, np.bool_)) and isinstance(slip, (int, float, np.integer, np.floating)):
+        _guard(n, k, float(slip), bool(fickle), model_only=False)
     mdp = make_mdp(size, terminals, slip, fickle, gamma, fickle_probability=fickle_probability, rules=rules)
     params: dict[str, object] = dict(
         size=int(size),
