@@ -39,7 +39,7 @@ import scipy.sparse as sp
 
 from hmdp._errors import FileFormatError, HMDPError, ModelError, ModelTypeError
 from hmdp._smdp import SMDP, as_checked_csr, check_csr_structure, readonly
-from hmdp._space import FactoredSpace, State
+from hmdp._space import FactoredSpace, State, check_step_model, progress
 
 __all__ = ["TabularMDP"]
 
@@ -600,6 +600,7 @@ class TabularMDP:
             raise ModelTypeError(f"space must be a FactoredSpace; got {type(space).__name__}")
         actions = list(actions)
         S, A = space.size, len(actions)
+        check_step_model(space, A)  # MemoryLimitError before any loop or allocation
         term = _predicate_mask(space, terminal, "terminal")
         if callable(available):
             avail = np.zeros((S, A), dtype=bool)
@@ -612,7 +613,7 @@ class TabularMDP:
         cols: list[int] = []
         probs: list[float] = []
         rsum = np.zeros(S * A)
-        for i, st in enumerate(space):
+        for i, st in enumerate(progress(space, total=S, what="TabularMDP.from_step", work=S * A)):
             if term[i]:
                 continue
             for j, name in enumerate(actions):

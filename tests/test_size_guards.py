@@ -200,11 +200,6 @@ def test_check_step_model_refuses_1e10_states() -> None:
     space_mod.check_step_model(FactoredSpace([("a", 100)]), 4)  # small: fine
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="needs hmdp/_mdp.py from_step to call hmdp._space.check_step_model before its loops",
-)
 def test_from_step_refuses_1e10_states_before_looping(monkeypatch: pytest.MonkeyPatch) -> None:
     sp = FactoredSpace([("a", 10**5), ("b", 10**5)])
     monkeypatch.setattr(FactoredSpace, "__iter__", _never_iterate)
