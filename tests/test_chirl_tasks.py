@@ -667,3 +667,21 @@ def test_evaluation_as_dict_and_argument_errors(goalnav):
         goalnav.evaluate_random(episodes=2, rng="x")
     with pytest.raises(CHIRLError, match="names no variable"):
         goalnav.evaluate({"nowhere": np.zeros(25)})
+
+
+@pytest.mark.slow
+def test_learned_policy_exit_kernels_hold_no_rounding_negatives():
+    """Regression: HIRL's learned Nav policies on Taxi 20x20 made an LU-solved exit kernel hold a
+    weight of -1.01e-15, which the planned Get model then refused (a failed sweep cell)."""
+    from chirl.training import train
+
+    out = train(
+        "taxi",
+        method="hirl",
+        trajectories=16,
+        epochs=30,
+        seed=1830023765,
+        episodes=0,
+        domain_options={"size": 20},
+    )
+    assert out["evd"] < 0.5 * out["evd_random"]

@@ -1826,7 +1826,10 @@ def _lu_on_z(
                 rhs = np.zeros(m)
                 rhs[B.indices[B.indptr[j] : B.indptr[j + 1]]] = B.data[B.indptr[j] : B.indptr[j + 1]]
                 x = lu.solve(rhs)
-                keep = np.flatnonzero(np.abs(x) >= _KERNEL_EPS)
+                # exit-kernel entries are discounted probabilities (>= 0); the LU solve can leave
+                # rounding negatives of 1e-15 (Taxi 20x20 under a learned Nav policy), which no
+                # model may hold: they go with the tiny entries
+                keep = np.flatnonzero(x >= _KERNEL_EPS)
                 kr.append(keep)
                 kc.append(np.full(keep.size, j, dtype=np.int64))
                 kv.append(x[keep])
