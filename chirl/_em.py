@@ -48,7 +48,7 @@ from chirl._demos import Demonstrations
 from chirl._errors import ConfigError
 from chirl._infer import ContextPosterior, infer_contexts, uniform_log_policies
 
-__all__ = ["EMRecord", "EMResult", "fit_unlabelled"]
+__all__ = ["EMRecord", "EMResult", "fit_unlabelled", "split_epochs"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,7 @@ class EMRecord:
     m_epochs: int  # CHIRL epochs of the M-step after this E-step (0 after the last)
     m_loss: tuple[float, float]  # M-step loss c(-Q) + Omega at its start and at the iterate kept
     seconds: float  # wall time of the E-step and its M-step
+    e_seconds: float = math.nan  # wall time of the E-step alone (policies and forward-backward)
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,13 +144,52 @@ def _m_step(learner: Any, epochs: int) -> tuple[float, float]:
     return start, best_loss
 
 
+def _schedule(epochs: Any, steps: int) -> list[int]:
+    """Return the epochs of each of ``steps`` M-steps from an int (each) or a sequence (in order)."""
+    if isinstance(epochs, (int, np.integer)) and not isinstance(epochs, bool):
+        vals = [int(epochs)] * steps
+    elif isinstance(epochs, Sequence) and not isinstance(epochs, str):
+        vals = list(epochs)
+        if len(vals) != steps:
+            raise ConfigError(f"epochs: {len(vals)} entries for {steps} M-steps; got {list(epochs)!r}")
+    else:
+        raise ConfigError(f"epochs must be an int >= 0 or a sequence of them; got {epochs!r}")
+    for v in vals:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ConfigError(f"epochs must be an int >= 0 or a sequence of them; got {epochs!r}")
+    return [int(v) for v in vals]
+
+
+def split_epochs(total: int, steps: int) -> list[int]:
+    """Split ``total`` epochs over ``steps`` M-steps as evenly as possible (the earlier ones get the rest).
+
+    Parameters
+    ----------
+    total : int
+        Epochs in all, >= 0.
+    steps : int
+        M-steps, >= 1.
+
+    Returns
+    -------
+    list of int
+        ``steps`` entries summing to ``total``.
+    """
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ConfigError(f"steps must be an int >= 1; got {steps!r}")
+    if isinstance(total, bool) or not isinstance(total, (int, np.integer)) or total < 0:
+        raise ConfigError(f"total epochs must be an int >= 0; got {total!r}")
+    q, r = divmod(int(total), int(steps))
+    return [q + (1 if i < r else 0) for i in range(int(steps))]
+
+
 def fit_unlabelled(
     learner: Any,
     trajectories: Any,
     *,
     graph: Any = None,
     iterations: int = 10,
-    epochs: int = 50,
+    epochs: int | Sequence[int] = 50,
     labelled: int = 0,
     init: str = "uniform",
     true_labels: Sequence[Sequence[str]] | None = None,
@@ -170,8 +210,10 @@ def fit_unlabelled(
         episode (the learner's hierarchy).
     iterations : int
         M-steps (there are ``iterations + 1`` E-steps, the last one scoring the final rewards).
-    epochs : int
-        CHIRL epochs per M-step.
+    epochs : int or sequence of int
+        CHIRL epochs per M-step; a sequence gives each M-step's own, in order: the supervised
+        start's first when ``labelled > 0`` (``iterations + 1`` entries then, ``iterations``
+        otherwise). :func:`chirl.training.train` splits its total epochs this way.
     labelled : int
         Number of leading trajectories whose labels are used (semi-supervised).
     init : {"uniform", "current"}
@@ -191,9 +233,10 @@ def fit_unlabelled(
     import logging
 
     log = logging.getLogger(__name__)
-    for name, val, lo in (("iterations", iterations, 0), ("epochs", epochs, 0), ("labelled", labelled, 0)):
+    for name, val, lo in (("iterations", iterations, 0), ("labelled", labelled, 0)):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
             raise ConfigError(f"{name} must be an int >= {lo}; got {val!r}")
+    schedule = _schedule(epochs, int(iterations) + (1 if labelled else 0))
     if init not in ("uniform", "current"):
         raise ConfigError(f"init must be 'uniform' or 'current'; got {init!r}")
     if learner.config["contexts_per_epoch"] is not None:
@@ -231,7 +274,7 @@ def fit_unlabelled(
     if labelled:
         sup = e_step(learner, labelled).demonstrations(min_weight=min_weight)
         set_demonstrations(learner, sup)
-        _m_step(learner, epochs)
+        _m_step(learner, schedule.pop(0))
     elif init == "uniform":
         policy, uniform = uniform_log_policies(learner.problems), True
     history: list[EMRecord] = []
@@ -240,6 +283,7 @@ def fit_unlabelled(
     for it in range(iterations + 1):
         t0 = time.perf_counter()
         post = e_step(policy)
+        t_e = time.perf_counter() - t0
         ll = post.total_log_likelihood
         pen = math.nan if uniform else _penalty(learner)
         acc = post.accuracy(true_labels) if true_labels is not None else math.nan
@@ -248,8 +292,8 @@ def fit_unlabelled(
         m_epochs = 0
         if it < iterations:
             set_demonstrations(learner, demos)
-            m_loss = _m_step(learner, epochs)
-            m_epochs = epochs
+            m_epochs = schedule[it]
+            m_loss = _m_step(learner, m_epochs)
         history.append(
             EMRecord(
                 iteration=it,
@@ -260,6 +304,7 @@ def fit_unlabelled(
                 m_epochs=m_epochs,
                 m_loss=m_loss,
                 seconds=time.perf_counter() - t0,
+                e_seconds=t_e,
             )
         )
         if progress:

@@ -130,6 +130,59 @@ class ContextPosterior:
             total += len(guess)
         return hit / total if total else math.nan
 
+    def confusion(
+        self, labels: Sequence[Sequence[str]], trajectories: Sequence[int] | None = None
+    ) -> tuple[tuple[str, ...], np.ndarray]:
+        """Count (true label, most probable label) pairs over the steps of some trajectories.
+
+        Parameters
+        ----------
+        labels : sequence of label sequences
+            The hidden true labels of every trajectory.
+        trajectories : sequence of int, optional
+            Which trajectories to count (default all).
+
+        Returns
+        -------
+        names : tuple of str, shape (L,)
+            Every label of the latent values, then any other true label met.
+        counts : int array, shape (L, L)
+            ``counts[i, j]``: steps with true label ``names[i]`` guessed as ``names[j]``.
+        """
+        if len(labels) != len(self):
+            raise ConfigError(f"{len(labels)} label sequences for {len(self)} trajectories")
+        guesses = self.map_labels()
+        names = list(dict.fromkeys(self.labels))
+        pairs: list[tuple[str, str]] = []
+        for i in range(len(self)) if trajectories is None else trajectories:
+            true = [self.hierarchy.context(x).label for x in labels[i]]
+            if len(true) != len(guesses[i]):
+                raise ConfigError(f"trajectory {i}: {len(true)} labels for {len(guesses[i])} steps")
+            pairs.extend(zip(true, guesses[i], strict=True))
+        names.extend(t for t in dict.fromkeys(t for t, _ in pairs) if t not in names)
+        col = {n: j for j, n in enumerate(names)}
+        counts = np.zeros((len(names), len(names)), dtype=np.int64)
+        for t, g in pairs:
+            counts[col[t], col[g]] += 1
+        return tuple(names), counts
+
+    def renamed_accuracy(
+        self, labels: Sequence[Sequence[str]], trajectories: Sequence[int] | None = None
+    ) -> float:
+        """Label accuracy after the best one-to-one renaming of the guessed labels.
+
+        What EM can reach where contexts are exchangeable (they share one model): the guessed
+        labels are matched to the true ones by an optimal assignment on :meth:`confusion`.
+        """
+        from scipy.optimize import linear_sum_assignment
+
+        _, counts = self.confusion(labels, trajectories)
+        total = int(counts.sum())
+        if total == 0:
+            return math.nan
+        rows, cols = linear_sum_assignment(counts, maximize=True)
+        return float(counts[rows, cols].sum()) / total
+
     def demonstrations(self, *, min_weight: float = 1e-12) -> Demonstrations:
         """Return the expected decision counts as weighted :class:`~chirl.Demonstrations` on the leaves.
 

@@ -6,7 +6,7 @@
                 [--method {chirl,chirl-noabs,hirl,deepirl,maxent,random,constant-flat,constant-hierarchical}]
                 [--seed S] [--json] [--out DIR]
                 [--lr LR] [--l1 L1] [--l2 L2] [--episodes 200] [--heldout H] [--eval-every K]
-                [--contexts-per-epoch K]
+                [--contexts-per-epoch K] [--unlabelled [--labelled K] [--em-iterations N]]
                 [--size N] [--slip P] [--terminals K] [--rules R] [--map-seed M] [--device DEV]
                 [--no-progress]
     chirl bench DOMAIN --methods ... --trajectories ... --repeats R --out DIR   (see chirl.bench)
@@ -23,6 +23,12 @@ task (:meth:`chirl.tasks.IRLTask.evaluate`). It prints a short report, or with
 ``seconds_per_epoch`` and ``epochs``. ``--out DIR`` writes ``history.csv``, ``history.json``,
 ``result.json``, the demonstrations (``demonstrations.npz``) and a checkpoint
 (``checkpoint/``, :meth:`chirl.CHIRL.save`).
+
+``--unlabelled`` hides the context labels from the learner and learns by EM
+(:meth:`chirl.CHIRL.fit_unlabelled`; CHIRL only, the methods ``chirl-em`` and ``chirl-em-semi``,
+docs/unlabelled.md): ``--labelled K`` uses the labels of the first ``K`` trajectories,
+``--em-iterations N`` sets the M-steps over which ``--epochs`` are split. The JSON adds
+``label_accuracy`` (per step, against the hidden labels) and ``em_loglik`` (per E-step).
 
 :func:`chirl.training.train` is the same run as a function (used by ``chirl bench`` and the benchmarks).
 """
@@ -73,6 +79,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--eval-every", type=int, default=0, help="record the EVD every K epochs (default: end only)"
     )
+    t.add_argument(
+        "--unlabelled",
+        action="store_true",
+        help="learn without the context labels, by EM (CHIRL only; docs/unlabelled.md)",
+    )
+    t.add_argument(
+        "--labelled",
+        type=int,
+        default=None,
+        help="with --unlabelled: use the labels of the first K trajectories",
+    )
+    t.add_argument(
+        "--em-iterations",
+        type=int,
+        default=None,
+        help="with --unlabelled: EM iterations (M-steps) over which --epochs are split (default 10)",
+    )
     t.add_argument("--size", type=int, default=None, help="grid side (taxi, goalnav: 5; jctnav: 32)")
     t.add_argument("--slip", type=float, default=None, help="move slip probability (domain default)")
     t.add_argument("--terminals", type=int, default=None, help="taxi: number of landmarks (default 4)")
@@ -119,6 +142,11 @@ def _report(r: Mapping[str, Any]) -> str:
         f"fraction {f(r['evd_fraction'])})",
         f"  success rate     {f(r['success_rate'], '.3f')} over {r['episodes']} episodes",
     ]
+    if "label_accuracy" in r:
+        lines.append(
+            f"  label accuracy   {f(r['label_accuracy'], '.4f')} ({r['labelled']} labelled trajectories, "
+            f"{r['em_iterations']} EM iterations)"
+        )
     return "\n".join(lines)
 
 
@@ -169,6 +197,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             learner_options=(
                 {} if a.contexts_per_epoch is None else {"contexts_per_epoch": a.contexts_per_epoch}
             ),
+            unlabelled=a.unlabelled,
+            labelled=a.labelled,
+            em_iterations=a.em_iterations,
         )
     except (CHIRLError, ValueError, TypeError) as exc:
         print(f"chirl train: error: {exc}", file=sys.stderr)

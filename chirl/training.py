@@ -13,6 +13,20 @@ the null rows, methods that learn nothing and are scored through exactly the sam
 
 A ``constant-*`` row tries each of :data:`chirl.tasks.CONSTANTS` (-1, 0, +1) and reports the one
 with the lowest EVD (the most the task alone can give it), with its value under ``constant``.
+
+:data:`EM_METHODS` are CHIRL learned from the same trajectories *without their context labels*
+(:meth:`chirl.CHIRL.fit_unlabelled`, docs/unlabelled.md); the hidden labels only score the
+inferred ones (``label_accuracy``):
+
+``chirl-em``
+    EM from uniform leaf rewards, no label used (``train(unlabelled=True)``);
+``chirl-em-semi``
+    semi-supervised EM: the labels of the first ``labelled`` trajectories are used (default: as
+    many as the task has contexts; GoalNav and JctNav draw the contexts in turn, so one each).
+
+Their ``epochs`` are the M-steps' CHIRL epochs in all, split as evenly as possible over the
+``em_iterations`` M-steps (and the supervised start's M-step for ``chirl-em-semi``); the E-steps
+are not epochs. So ``epochs`` means the same number of gradient steps for every learner.
 """
 
 from __future__ import annotations
@@ -32,7 +46,15 @@ from chirl.baselines import METHODS as LEARNERS
 from chirl.baselines import make_learner
 from chirl.tasks import CONSTANTS, OPTIONS, TaskCache
 
-__all__ = ["DOMAIN_OPTIONS", "KINDS", "METHODS", "NULL_METHODS", "train"]
+__all__ = [
+    "DEFAULT_EM_ITERATIONS",
+    "DOMAIN_OPTIONS",
+    "EM_METHODS",
+    "KINDS",
+    "METHODS",
+    "NULL_METHODS",
+    "train",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -47,11 +69,21 @@ NULL_METHODS: dict[str, str | None] = {
 }
 
 
+#: CHIRL by EM on trajectories without labels (module docstring) and its leaf-problem kind
+EM_METHODS: dict[str, str] = {"chirl-em": "abstract", "chirl-em-semi": "abstract"}
+
+#: EM iterations (M-steps) of an EM method when ``em_iterations`` is not given
+DEFAULT_EM_ITERATIONS = 10
+
 #: the leaf-problem kind of every method (None: the random policy, planned on nothing)
-KINDS: dict[str, str | None] = {**{m: kind for m, (_, kind) in LEARNERS.items()}, **NULL_METHODS}
+KINDS: dict[str, str | None] = {
+    **{m: kind for m, (_, kind) in LEARNERS.items()},
+    **EM_METHODS,
+    **NULL_METHODS,
+}
 
 METHODS: tuple[str, ...] = tuple(KINDS)
-"""Every method of ``chirl train`` / ``chirl bench``: the learners, then the null rows."""
+"""Every method of ``chirl train`` / ``chirl bench``: the learners, the EM methods, then the null rows."""
 
 _DEFAULT_TASKS = TaskCache()  # the command line's own: one process, one run
 
@@ -86,6 +118,9 @@ def train(
     domain_options: Mapping[str, Any] | None = None,
     learner_options: Mapping[str, Any] | None = None,
     tasks: TaskCache | None = None,
+    unlabelled: bool = False,
+    labelled: int | None = None,
+    em_iterations: int | None = None,
 ) -> dict[str, Any]:
     """One ``chirl train`` run; returns the JSON object the command prints.
 
@@ -122,14 +157,30 @@ def train(
         Further keyword arguments of the learner (``model_options``, ``contexts_per_epoch``, ...).
     tasks : TaskCache, optional
         Where built tasks are kept between calls (default: one cache for the process).
+    unlabelled : bool
+        Learn without the context labels, by EM (CHIRL only: ``method`` ``"chirl"`` becomes
+        ``"chirl-em"``, or ``"chirl-em-semi"`` with ``labelled``); the ``chirl-em*`` methods imply it.
+    labelled : int, optional
+        EM only: leading trajectories whose labels are used (``chirl-em-semi``; default: the
+        task's number of contexts, at most ``trajectories``).
+    em_iterations : int, optional
+        EM only: M-steps (default :data:`DEFAULT_EM_ITERATIONS`, at most ``epochs``); ``epochs``
+        is split over them (module docstring).
 
     Returns
     -------
     dict
         ``evd``, ``evd_random``, ``evd_fraction``, ``evd_normalized``, ``success_rate``,
         ``mean_return``, ``seconds_per_epoch``, ``epochs``, ``final_nll``, ``heldout_nll`` (NaN when
-        ``heldout`` is 0 or for a null row), the run's settings and sizes.
+        ``heldout`` is 0 or for a null row), the run's settings and sizes. EM methods add
+        ``label_accuracy`` (per step, most probable label against the hidden true one, at the
+        final rewards), ``label_accuracy_unlabelled`` (the same over the trajectories whose labels
+        were not used), ``label_accuracy_renamed`` (over those, after the best one-to-one renaming),
+        per E-step lists ``em_loglik`` (marginal log-likelihood), ``em_objective`` (the penalised
+        objective EM does not decrease; None at a uniform start) and ``em_label_accuracy``, and
+        ``em_iterations``, ``labelled``, ``e_step_seconds`` (median).
     """
+    method, labelled, em_iterations = _em_options(method, unlabelled, labelled, em_iterations)
     kinds = KINDS
     if method not in kinds:
         raise ConfigError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
@@ -158,8 +209,11 @@ def train(
         "l2": float(hp["l2"] if l2 is None else l2),
     }
     trajs = task.expert_trajectories(int(trajectories), int(seed))
-    demos = task.demonstrations(trajs, kind)
     problems = task.problems(kind)
+    if method in EM_METHODS:
+        demos = _uniform_posterior(task, trajs, kind).demonstrations()  # replaced by every E-step
+    else:
+        demos = task.demonstrations(trajs, kind)
     build_seconds = time.perf_counter() - t_build
 
     def history_evd(learner: Any) -> dict[str, float]:
@@ -167,7 +221,7 @@ def train(
         return {"evd": ev.evd, "evd_fraction": ev.evd_fraction}
 
     learner = make_learner(
-        method,
+        "chirl" if method in EM_METHODS else method,
         problems,
         demos,
         seed=int(seed),
@@ -179,9 +233,16 @@ def train(
     )
     ckpt = Path(out) / "checkpoint" if out is not None else None
     t0 = time.perf_counter()
-    res = learner.fit(
-        int(epochs), progress=progress, checkpoint=ckpt, checkpoint_every=max(int(epochs) // 5, 1)
-    )
+    em_keys: dict[str, Any] = {}
+    if method in EM_METHODS:
+        assert em_iterations is not None  # set by _em_options (labelled None: the task's default)
+        em_keys = _fit_em(task, learner, trajs, kind, int(epochs), labelled, em_iterations, progress)
+        demos = learner.demonstrations
+        res = learner.result()
+    else:
+        res = learner.fit(
+            int(epochs), progress=progress, checkpoint=ckpt, checkpoint_every=max(int(epochs) // 5, 1)
+        )
     train_seconds = time.perf_counter() - t0
     t1 = time.perf_counter()
     ev = task.evaluate(learner.rewards(), kind, episodes=int(episodes), rng=int(seed))
@@ -207,10 +268,116 @@ def train(
         **config,
         "domain_options": dict(domain_options or {}),
         "device": str(learner.model_device),
+        **em_keys,
     }
     if out is not None:
         _write_outputs(Path(out), learner, demos, result)
     return _clean(result)
+
+
+def _em_options(
+    method: str, unlabelled: bool, labelled: int | None, em_iterations: int | None
+) -> tuple[str, int | None, int | None]:
+    """Resolve the EM method and check its options: (method, labelled or None, iterations or None).
+
+    ``labelled`` stays None for ``chirl-em-semi`` without one (the task's default is read later).
+    """
+    if not isinstance(unlabelled, bool):
+        raise ConfigError(f"unlabelled must be True or False; got {unlabelled!r}")
+    if unlabelled and method not in EM_METHODS:
+        if method != "chirl":
+            raise ConfigError(
+                f"--unlabelled learns by EM with CHIRL only (method chirl, {', '.join(EM_METHODS)}); "
+                f"got method {method!r}"
+            )
+        method = "chirl-em-semi" if labelled else "chirl-em"
+    if method not in EM_METHODS:
+        if labelled is not None or em_iterations is not None:
+            given = [
+                n for n, v in (("labelled", labelled), ("em_iterations", em_iterations)) if v is not None
+            ]
+            what = "is an option" if len(given) == 1 else "are options"
+            raise ConfigError(
+                f"{' and '.join(given)} {what} of EM (--unlabelled, methods {', '.join(EM_METHODS)}); "
+                f"got method {method!r}"
+            )
+        return method, None, None
+    for name, val, lo in (("labelled", labelled, 0), ("em_iterations", em_iterations, 1)):
+        if val is not None and (isinstance(val, bool) or not isinstance(val, int) or val < lo):
+            raise ConfigError(f"{name} must be an int >= {lo}; got {val!r}")
+    if method == "chirl-em" and labelled:
+        raise ConfigError(f"chirl-em uses no labels; got labelled={labelled} (use chirl-em-semi)")
+    if method == "chirl-em-semi" and labelled == 0:
+        raise ConfigError("chirl-em-semi needs labelled >= 1 (chirl-em uses no labels)")
+    iters = DEFAULT_EM_ITERATIONS if em_iterations is None else em_iterations
+    return method, (0 if method == "chirl-em" else labelled), iters
+
+
+def _uniform_posterior(task: Any, trajs: Any, kind: str) -> Any:
+    """Return the E-step at a zero leaf reward (the task graph's call stacks where it has one)."""
+    from chirl._infer import infer_contexts, uniform_log_policies
+
+    problems = task.problems(kind)
+    graph = getattr(task, "graph", None)
+    if graph is None:
+        return infer_contexts(
+            task.hierarchy_of(kind), trajs, uniform_log_policies(problems), problems=problems
+        )
+    return infer_contexts(
+        graph, trajs, uniform_log_policies(problems), problems=problems, hierarchy=task.hierarchy_of(kind)
+    )
+
+
+def _fit_em(
+    task: Any,
+    learner: Any,
+    trajs: Any,
+    kind: str,
+    epochs: int,
+    labelled: int | None,
+    em_iterations: int,
+    progress: bool,
+) -> dict[str, Any]:
+    """Run EM (:func:`chirl._em.fit_unlabelled`) with ``epochs`` M-step epochs in all; return its keys."""
+    import numpy as np
+
+    from chirl._em import fit_unlabelled, split_epochs
+
+    n = len(trajs)
+    if labelled is None:  # chirl-em-semi's default: one labelled trajectory per context
+        labelled = min(task.hierarchy_of(kind).n_contexts, n)
+    if labelled > n:
+        raise ConfigError(f"labelled={labelled} but only {n} trajectories")
+    semi = 1 if labelled else 0
+    iters = min(em_iterations, max(epochs - semi, 0))  # every M-step trains at least one epoch
+    schedule = split_epochs(epochs, iters + semi) if iters + semi else []
+    em = fit_unlabelled(
+        learner,
+        trajs,
+        graph=getattr(task, "graph", None),
+        iterations=iters,
+        epochs=schedule,
+        labelled=labelled,
+        true_labels=trajs.labels,
+        progress=progress,
+    )
+    post = em.posterior
+    rest = list(range(labelled, n))
+    _, hits = post.confusion(trajs.labels, rest)  # rows and columns share the label order
+    return {
+        "label_accuracy": float(post.accuracy(trajs.labels)),
+        "label_accuracy_unlabelled": (float(np.trace(hits) / hits.sum()) if hits.sum() else math.nan),
+        "label_accuracy_renamed": float(post.renamed_accuracy(trajs.labels, rest)),
+        "em_loglik": [float(r.log_likelihood) for r in em.history],
+        "em_loglik_first": float(em.history[0].log_likelihood),  # numbers a sweep's table keeps
+        "em_loglik_last": float(em.history[-1].log_likelihood),
+        "em_objective": [float(r.objective) for r in em.history],
+        "em_label_accuracy": [float(r.label_accuracy) for r in em.history],
+        "em_iterations": int(iters),
+        "em_epochs": [int(e) for e in schedule],
+        "labelled": int(labelled),
+        "e_step_seconds": float(np.median([r.e_seconds for r in em.history])),
+    }
 
 
 #: mixed into the seed of held-out trajectories so they never repeat the training ones

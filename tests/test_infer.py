@@ -254,3 +254,22 @@ def test_taxi_posterior_recovers_the_call_stacks():
     for p in probs:
         np.testing.assert_allclose(weighted.statistics(p).counts, labelled.statistics(p).counts, atol=1e-9)
     assert lab.total_log_likelihood <= post.total_log_likelihood + 1e-9
+
+
+def test_confusion_and_renamed_accuracy_on_a_tied_posterior():
+    """Zero rewards: every GoalNav destination explains a trajectory equally; the guess is the first."""
+    from chirl._infer import uniform_log_policies
+    from chirl.tasks import GoalNavTask
+
+    task = GoalNavTask()
+    probs = task.problems("abstract")
+    tr = task.expert_trajectories(6, 0)
+    post = infer_contexts(task.hierarchy, tr, uniform_log_policies(probs), problems=probs)
+    names, counts = post.confusion(tr.labels)
+    assert names == tuple(c.label for c in task.hierarchy.contexts)
+    per_true = np.array([sum(lab == n for labs in tr.labels for lab in labs) for n in names])
+    assert counts[:, 0].tolist() == per_true.tolist() and counts[:, 1:].sum() == 0
+    assert post.accuracy(tr.labels) == pytest.approx(per_true[0] / tr.n_pairs)
+    assert post.renamed_accuracy(tr.labels) == pytest.approx(per_true.max() / tr.n_pairs)
+    _, sub = post.confusion(tr.labels, [1])
+    assert sub.sum() == len(tr.actions[1])

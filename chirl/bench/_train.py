@@ -6,7 +6,15 @@ domain (:data:`chirl.training.DOMAIN_OPTIONS`: ``slip``, ``terminals``, ``map_se
 learner's hyper-parameters (``lr``, ``l1``, ``l2``; default the paper's for the domain), the
 evaluation (``episodes``, default 200; ``heldout``, held-out trajectories whose NLL per pair is the
 ``heldout_nll`` column, default 0: none) and further learner keyword arguments
-(``learner_options``, a mapping). The task of a (domain, options) pair is built once per worker
+(``learner_options``, a mapping). The EM options (:data:`EM_OPTIONS`) reach the EM cells only, so
+one sweep can hold ``chirl`` and ``chirl-em``: ``em_iterations`` every ``chirl-em*`` cell, and
+``labelled`` the ``chirl-em-semi`` cells (``chirl-em`` never uses a label). An EM cell trains on
+the trajectories of the ``chirl`` cell of its repeat and data size (seed
+``derive_seed(repeat, "chirl", trajectories)``, the ``seed`` of its JSON; the results file's
+``seed`` column stays the cell's), so EM and labelled CHIRL are compared on the same data. The
+option ``jsonl`` (a file path) appends every cell's whole :func:`~chirl.training.train` object as
+one JSON line, keys the results file has no column for (``label_accuracy``, ``em_loglik``). The task of a
+(domain, options) pair is built once per worker
 process and reused by every cell that worker runs.
 
 Before the first cell of each (domain, options, method) in a process, one untimed epoch is trained
@@ -24,10 +32,13 @@ from typing import Any
 
 from chirl.bench._cells import BenchError, Cell, CellResult
 
-__all__ = ["TRAIN_OPTIONS", "check_cell", "train_cell"]
+__all__ = ["EM_OPTIONS", "TRAIN_OPTIONS", "check_cell", "train_cell"]
 
-TRAIN_OPTIONS = ("lr", "l1", "l2", "episodes", "heldout", "device", "learner_options")
+TRAIN_OPTIONS = ("lr", "l1", "l2", "episodes", "heldout", "device", "learner_options", "jsonl")
 """Cell options passed to :func:`chirl.training.train` itself (the rest go to the domain)."""
+
+EM_OPTIONS = ("labelled", "em_iterations")
+"""Cell options of the EM methods (``chirl-em``, ``chirl-em-semi``); other methods' cells drop them."""
 
 
 def _split(cell: Cell) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -44,6 +55,11 @@ def _split(cell: Cell) -> tuple[dict[str, Any], dict[str, Any]]:
         )
     opts = dict(cell.options)
     train_opts = {k: opts.pop(k) for k in TRAIN_OPTIONS if k in opts}
+    em_opts = {k: opts.pop(k) for k in EM_OPTIONS if k in opts}
+    if cell.method == "chirl-em-semi":
+        train_opts.update(em_opts)
+    elif cell.method == "chirl-em" and "em_iterations" in em_opts:
+        train_opts["em_iterations"] = em_opts["em_iterations"]
     domain_opts = dict(opts)
     if "size" in domain_opts:
         raise BenchError(
@@ -51,7 +67,7 @@ def _split(cell: Cell) -> tuple[dict[str, Any], dict[str, Any]]:
         )
     bad = [k for k in domain_opts if k not in known]
     if bad:
-        allowed = [k for k in known if k != "size"] + list(TRAIN_OPTIONS)
+        allowed = [k for k in known if k != "size"] + list(TRAIN_OPTIONS) + list(EM_OPTIONS)
         raise BenchError(
             f"cell {cell.label()}: unknown option(s) {', '.join(bad)}; options: {', '.join(allowed)}"
         )
@@ -83,21 +99,30 @@ def train_cell(cell: Cell) -> CellResult | Mapping[str, Any]:
         policy on the flat task, the final demonstration NLL, seconds per epoch, the success rate,
         and the run's other numbers in ``extra``.
     """
-    from chirl.training import train
+    from chirl.bench._cells import derive_seed
+    from chirl.training import EM_METHODS, train
 
     domain_opts, train_opts = _split(cell)
+    jsonl = train_opts.pop("jsonl", None)
     _warm_up(cell, domain_opts, train_opts)
+    seed = derive_seed(cell.repeat, "chirl", cell.trajectories) if cell.method in EM_METHODS else cell.seed
     out = train(
         cell.domain,
         method=cell.method,
         trajectories=int(cell.trajectories),
         epochs=int(cell.epochs),
-        seed=int(cell.seed),
+        seed=int(seed),
         episodes=int(train_opts.pop("episodes", 200)),
         domain_options=domain_opts,
         progress=False,
         **train_opts,
     )
+    if jsonl is not None:
+        import json
+
+        row = {"cell": {"repeat": int(cell.repeat), "cell_seed": int(cell.seed)}, **out}
+        with open(str(jsonl), "a") as fh:
+            fh.write(json.dumps(row) + "\n")
     return CellResult.from_mapping({**out, "nll": out.get("final_nll")})
 
 
@@ -113,7 +138,8 @@ def _warm_up(cell: Cell, domain_opts: dict[str, Any], train_opts: dict[str, Any]
     key = (cell.domain, cell.method, repr(sorted(domain_opts.items())))
     if key in _WARMED:
         return
-    opts = {k: v for k, v in train_opts.items() if k not in ("episodes", "heldout")}
+    # one trajectory: no ``labelled`` beyond it (chirl-em-semi's default then labels that one)
+    opts = {k: v for k, v in train_opts.items() if k not in ("episodes", "heldout", "labelled")}
     train(
         cell.domain,
         method=cell.method,
