@@ -583,7 +583,8 @@ def _pi_modified(
             if callback is not None:
                 callback(it, float(bound))
             if tol > 0 and bound <= tol:
-                v[~prep.terminal] += shift
+                with np.errstate(over="ignore"):  # an overflow is reported by the result, not numpy
+                    v[~prep.terminal] += shift
                 conv = True
                 break
         greedy = sw.greedy
