@@ -79,6 +79,9 @@ _EXTRA_COLOURS = ("#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
 
 DOMAIN_TITLES = {"goalnav": "GoalNav", "jctnav": "JctNav", "taxi": "Taxi"}
 DOMAIN_ORDER = ("goalnav", "jctnav", "taxi")
+FIGURES = ("figure4", "figure5a", "figure5b")
+"""The figures :func:`plot_results` can write (the paper's Figures 4, 5a and 5b)."""
+
 DEFAULT_SIZES = {"taxi": 5, "goalnav": 5, "jctnav": 32}  # the domains' default grid sides
 
 METRIC_LABELS = {
@@ -262,8 +265,13 @@ def _legend(fig: Figure, axes: Iterable[Axes]) -> None:
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
+    # at most five entries a row: eight methods in one row are wider than a two-panel figure
     fig.legend(
-        list(handles.values()), list(handles), loc="outside upper center", ncols=len(handles), fontsize=8
+        list(handles.values()),
+        list(handles),
+        loc="outside upper center",
+        ncols=min(len(handles), 5),
+        fontsize=8,
     )
 
 
@@ -491,6 +499,7 @@ def plot_results(
     *,
     metric: str = "evd",
     formats: Sequence[str] = ("png", "svg"),
+    figures: Sequence[str] | None = None,
 ) -> list[Path]:
     """Write every figure the results support (``figure4``, ``figure5a``, ``figure5b``) and ``tables.md``.
 
@@ -507,12 +516,18 @@ def plot_results(
         EVD column shown (``evd``, ``evd_normalized``, ``evd_fraction``).
     formats : sequence of str
         File formats (matplotlib names).
+    figures : sequence of str, optional
+        Only these of ``figure4``, ``figure5a``, ``figure5b`` (default: every one the rows support).
 
     Returns
     -------
     list of Path
         The files written.
     """
+    want = set(FIGURES if figures is None else figures)
+    unknown = sorted(want - set(FIGURES))
+    if unknown:
+        raise PlotError(f"unknown figure(s) {', '.join(unknown)}; figures: {', '.join(FIGURES)}")
     srcs = [Path(s) for s in sources]
     if not srcs:
         raise PlotError("give at least one sweep directory")
@@ -527,15 +542,18 @@ def plot_results(
     sizes_seen: dict[tuple[str, int], set[int]] = defaultdict(set)
     for r in rows:
         sizes_seen[(r["domain"], r["size"])].add(r["trajectories"])
-    if any(len(v) >= 2 for v in sizes_seen.values()):  # a curve needs two data sizes somewhere
+    if "figure4" in want and any(len(v) >= 2 for v in sizes_seen.values()):  # a curve needs two sizes
         written += _save(figure_comparison(rows, metric=metric, methods=None), dest / "figure4", formats)
     methods = {r["method"] for r in rows if r["domain"] == "taxi"}
-    if {"chirl", "hirl"} <= methods or {"chirl", "chirl-noabs"} <= methods:
+    if "figure5a" in want and ({"chirl", "hirl"} <= methods or {"chirl", "chirl-noabs"} <= methods):
         written += _save(figure_ablation(rows, metric=metric), dest / "figure5a", formats)
-    if len({r["size"] for r in rows if r["domain"] == "taxi"}) >= 2:
+    if "figure5b" in want and len({r["size"] for r in rows if r["domain"] == "taxi"}) >= 2:
         written += _save(figure_scaling(rows, metric=metric), dest / "figure5b", formats)
     tables = dest / "tables.md"
-    tables.write_text(summary_tables(rows, (metric, "success_rate", "seconds_per_epoch")), encoding="utf-8")
+    metrics = tuple(
+        dict.fromkeys((metric, "evd_normalized", "success_rate", "heldout_nll", "seconds_per_epoch"))
+    )
+    tables.write_text(summary_tables(rows, metrics), encoding="utf-8")
     written.append(tables)
     for p in written:
         logger.info("wrote %s", p)
@@ -614,12 +632,18 @@ def add_plot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output directory (default DIR/figures)")
     p.add_argument("--metric", default="evd", choices=sorted(METRIC_LABELS), help="EVD column (default evd)")
     p.add_argument("--formats", default="png,svg", help="comma-separated file formats (default png,svg)")
+    p.add_argument(
+        "--figures",
+        default=None,
+        help="comma-separated subset of figure4,figure5a,figure5b (default: all the rows support)",
+    )
 
 
 def run_plot(a: argparse.Namespace) -> int:
     """Run ``chirl plot`` from parsed arguments; prints the files written."""
     formats = [f.strip() for f in a.formats.split(",") if f.strip()]
-    written = plot_results(a.dirs, a.out, metric=a.metric, formats=formats)
+    figures = None if a.figures is None else [f.strip() for f in a.figures.split(",") if f.strip()]
+    written = plot_results(a.dirs, a.out, metric=a.metric, formats=formats, figures=figures)
     for p in written:
         print(p)
     if not written:

@@ -165,6 +165,13 @@ def test_chirl_plot_command(
     assert capsys.readouterr().out.split() == [str(tmp_path / "figure4.png"), str(tmp_path / "tables.md")]
     assert main(["plot", str(tmp_path / "nowhere")]) == 2
     assert "no results file" in capsys.readouterr().err
+    # --figures: only those asked for, though the rows support more
+    only = tmp_path / "only"
+    argv = ["plot", str(sweeps["taxi"]), str(sweeps["scaling"]), "--out", str(only), "--formats", "png"]
+    assert main([*argv, "--figures", "figure5b"]) == 0
+    assert capsys.readouterr().out.split() == [str(only / "figure5b.png"), str(only / "tables.md")]
+    assert main([*argv, "--figures", "figure6"]) == 2
+    assert "unknown figure(s) figure6" in capsys.readouterr().err
 
 
 def test_load_results_types_and_dedup(sweeps: dict[str, Path]) -> None:
