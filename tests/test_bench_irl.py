@@ -177,8 +177,15 @@ def test_ours_discounted_equals_dense_reference() -> None:
 
 
 # ---- imitation itself, live, when its virtual environment is here ----------------------------------
+# CI does not build .venv-imitation: imitation pins gymnasium 0.29 and needs a second torch install
+# in its own environment, several minutes and about a GiB beside the suite's ten-minute budget. The
+# recorded oracle above (tests/data/imitation_mce_irl_grid3.json, imitation's own numbers) is what CI
+# checks; `python benchmarks/irl.py` creates the environment, and this test then runs imitation live.
 @pytest.mark.slow
-@pytest.mark.skipif(not (irl.IMITATION_VENV / "bin" / "python").exists(), reason="no .venv-imitation")
+@pytest.mark.skipif(
+    not (irl.IMITATION_VENV / "bin" / "python").exists(),
+    reason="no .venv-imitation (CI checks the recorded oracle instead; benchmarks/irl.py creates it)",
+)
 def test_ours_equals_imitation_live(tmp_path: Path) -> None:
     data_path = tmp_path / "grid.npz"
     grid = irl.write_problem(data_path, 4, trajectories=5, iterations=2, lr=0.1, seed=11)
