@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.hmdp-installed
 
-.PHONY: demo test test-quick lint typecheck bench clean
+.PHONY: demo test test-quick lint typecheck bench bench-check clean
 
 $(STAMP): setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ test-quick: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solvers.py
+
+# today's timings of every benchmark's quick configuration against docs/results/; exit 1 over 1.5x
+bench-check: $(STAMP)
+	$(BIN)/python benchmarks/check.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
