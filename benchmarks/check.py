@@ -6,6 +6,7 @@ Usage (from the repository root, with the main ``.venv``)::
     .venv/bin/python benchmarks/check.py --only irl       # one benchmark (irl, solvers, hierarchy,
                                                           #   soft_newton, irl_epochs)
     .venv/bin/python benchmarks/check.py --imitation      # irl with imitation beside ours
+    .venv/bin/python benchmarks/check.py --repeats 3      # the median of 3 runs of each
     make bench-check
 
 Each benchmark runs its quick configuration (a few sizes, 1 thread where it has a choice) in a
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -211,11 +213,26 @@ def run_benchmark(b: Benchmark, out: Path, *, imitation: bool) -> Any:
     return json.loads(out.read_text())
 
 
-def check(benchmarks: list[Benchmark], *, threshold: float, min_s: float, imitation: bool) -> Iterator[Row]:
-    """Run each benchmark and yield its rows of comparison with the recorded file."""
+def median_timings(runs: list[Timings]) -> Timings:
+    """Per label, the median over the runs that have it (labels in order of first appearance)."""
+    labels = dict.fromkeys(label for run in runs for label in run)
+    out: Timings = {}
+    for label in labels:
+        found = [run[label] for run in runs if label in run]
+        out[label] = (statistics.median(t for t, _ in found), found[0][1])
+    return out
+
+
+def check(
+    benchmarks: list[Benchmark], *, threshold: float, min_s: float, imitation: bool, repeats: int = 1
+) -> Iterator[Row]:
+    """Run each benchmark ``repeats`` times and yield its rows of comparison with the recorded file."""
     with tempfile.TemporaryDirectory(prefix="bench-check-") as tmp:
         for b in benchmarks:
-            now = b.extract(run_benchmark(b, Path(tmp) / f"{b.name}.json", imitation=imitation))
+            out = Path(tmp) / f"{b.name}.json"
+            now = median_timings(
+                [b.extract(run_benchmark(b, out, imitation=imitation)) for _ in range(repeats)]
+            )
             recorded = b.extract(json.loads(b.recorded.read_text()))
             yield from compare(b.name, recorded, now, threshold=threshold, min_s=min_s)
 
@@ -226,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=",".join(names), help=f"comma-separated, of {', '.join(names)}")
     ap.add_argument("--threshold", type=float, default=1.5, help="flag a ratio now / recorded above this")
     ap.add_argument("--min-ms", type=float, default=1.0, help="recorded timings under this are noise")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each benchmark; the median is compared")
     ap.add_argument("--imitation", action="store_true", help="irl: run imitation beside ours (~1 minute)")
     args = ap.parse_args(argv)
     only = args.only.split(",")
@@ -233,7 +251,17 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"unknown benchmark {', '.join(unknown)}; known: {', '.join(names)}")
     chosen = [b for b in BENCHMARKS if b.name in only]
-    rows = list(check(chosen, threshold=args.threshold, min_s=args.min_ms / 1e3, imitation=args.imitation))
+    if args.repeats < 1:
+        ap.error(f"--repeats must be at least 1; got {args.repeats}")
+    rows = list(
+        check(
+            chosen,
+            threshold=args.threshold,
+            min_s=args.min_ms / 1e3,
+            imitation=args.imitation,
+            repeats=args.repeats,
+        )
+    )
     print(table(rows))
     slow = [r for r in rows if r.status == "SLOW"]
     print(f"\n{len(slow)} of {len(rows)} timings over {args.threshold}x the recorded ones")

@@ -63,3 +63,8 @@ def test_unknown_benchmark_is_refused(capsys: pytest.CaptureFixture[str]) -> Non
     with pytest.raises(SystemExit):
         check.main(["--only", "nope"])
     assert "unknown benchmark nope" in capsys.readouterr().err
+
+
+def test_median_over_runs_keeps_labels_and_reference_flag() -> None:
+    runs = [{"a": (1.0, False), "r": (5.0, True)}, {"a": (3.0, False)}, {"a": (2.0, False), "r": (7.0, True)}]
+    assert check.median_timings(runs) == {"a": (2.0, False), "r": (6.0, True)}
