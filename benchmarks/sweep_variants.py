@@ -1,4 +1,4 @@
-"""Probe of Bellman-sweep kernel variants at S = 1e6 (docs/benchmarks.md, "what was tried").
+"""Probe of Bellman-sweep kernel variants at S = 1e6 (docs/benchmarks.md, "Flat solvers").
 
 Same random model as ``benchmarks/solvers.py``. Times (medians of 7, ms) at 1 and 2 numba
 threads: scipy's action-major baseline, the gather-only probe, the production kernel
