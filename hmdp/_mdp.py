@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from hmdp._csr import reachable_from
 from hmdp._errors import FileFormatError, HMDPError, ModelError, ModelTypeError
 from hmdp._smdp import SMDP, as_checked_csr, check_csr_structure, readonly
 from hmdp._space import FactoredSpace, State, check_step_model, progress
@@ -422,7 +423,9 @@ class TabularMDP:
             raise ModelError("gamma = 1 needs terminal states (proper termination); this MDP has none")
         T = self._T.tocoo()
         # reversed graph s' -> s, searched from the terminal states
-        reached = _reachable(S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(term))
+        reached = reachable_from(
+            S, T.col.astype(np.int64), (T.row // A).astype(np.int64), np.flatnonzero(term)
+        )
         stuck = ~reached & ~term
         if stuck.any():
             s = int(np.flatnonzero(stuck)[0])
@@ -716,7 +719,7 @@ class TabularMDP:
         # never reach (Taxi: passenger already at its destination, away from a landmark).
         live = (probs_arr > 0) & ~term[src]
         start = np.flatnonzero(initial > 0) if initial is not None else np.flatnonzero(~term)
-        reach = _reachable(S, src[live], cols_arr[live], start)
+        reach = reachable_from(S, src[live], cols_arr[live], start)
         mixed = live & ~flags & term[cols_arr] & reach[src]
         if mixed.any():
             k = int(np.flatnonzero(mixed)[0])
@@ -932,18 +935,6 @@ class NpzReader:
 
 
 # ---- module helpers ---------------------------------------------------------------------------
-def _reachable(S: int, src: np.ndarray, dst: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """Bool mask (S,) of states reachable from ``start`` along edges ``src -> dst``."""
-    from scipy.sparse.csgraph import breadth_first_order  # lazy: ~60 ms of imports (linalg, laplacian)
-
-    rows = np.concatenate([src, np.full(start.size, S)])
-    cols = np.concatenate([dst, start])
-    G = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(S + 1, S + 1))
-    out = np.zeros(S + 1, dtype=bool)
-    out[breadth_first_order(G, S, directed=True, return_predecessors=False)] = True
-    return out[:S]
-
-
 def _check_gamma(gamma: Any) -> float:
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float, np.floating, np.integer)):
         raise ModelTypeError(f"gamma must be a number; got {type(gamma).__name__}")

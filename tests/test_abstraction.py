@@ -200,3 +200,25 @@ def test_projection_matches_codes_for_every_subset():
                 q = space.names.index(name)
                 ref = ref * space.shape[q] + codes[:, q]
             np.testing.assert_array_equal(Projection(space, list(keep)).project(), ref)
+
+
+def test_the_abstraction_check_does_not_import_the_task_graph():
+    """One direction only: the task graph uses the abstraction package, not the other way round."""
+    import subprocess
+    import sys
+
+    code = "import sys, hmdp.abstraction._check; print('hmdp.taskgraph._graph' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_row_ranges_and_reachable_from_against_plain_python():
+    from hmdp._csr import reachable_from, row_ranges
+
+    starts, lens = np.array([3, 0, 7, 2]), np.array([2, 0, 3, 1])
+    want = [i for s, n in zip(starts, lens, strict=True) for i in range(s, s + n)]
+    assert row_ranges(starts, lens).tolist() == want
+    assert row_ranges(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)).size == 0
+    src, dst = np.array([0, 1, 3, 4]), np.array([1, 2, 4, 0])
+    got = reachable_from(6, src, dst, np.array([3]))
+    assert got.tolist() == [True, True, True, True, True, False]  # 3 -> 4 -> 0 -> 1 -> 2; 5 never

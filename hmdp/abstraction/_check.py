@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hmdp._csr import row_ranges
 from hmdp._space import State
 from hmdp.abstraction import _kernels as _k
 from hmdp.abstraction._projection import Projection
@@ -281,14 +282,12 @@ class Analyzer:
 
     def _entries(self, states: np.ndarray, a: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CSR entries of rows (s, a): (source s per entry, successor, probability)."""
-        from hmdp.taskgraph._graph import _ranges
-
         T = self.mdp.transitions
         A = self.mdp.n_actions
         rows = states * A + a
         starts = T.indptr[rows]
         lens = T.indptr[rows + 1] - starts
-        pos = _ranges(starts, lens)
+        pos = row_ranges(starts, lens)
         return np.repeat(states, lens), T.indices[pos].astype(np.int64), T.data[pos]
 
     def _changed_at(self, states: np.ndarray, acts: list[int], names: tuple[str, ...]) -> dict[str, bool]:
@@ -545,9 +544,7 @@ class Analyzer:
             members = where_()[np.isin(phi[where_()], fib_sorted)]
             lo = np.searchsorted(fib_sorted, phi[members], side="left")
             hi = np.searchsorted(fib_sorted, phi[members], side="right")
-            from hmdp.taskgraph._graph import _ranges
-
-            pos = order[_ranges(lo, hi - lo)]
+            pos = order[row_ranges(lo, hi - lo)]
             m = np.repeat(members, hi - lo)
             twin = shift(rn[pos], rs[pos], m)
             diff = ~E[twin]

@@ -39,8 +39,9 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from hmdp._csr import reachable_from
 from hmdp._errors import ExecutionError, ModelError, ModelTypeError
-from hmdp._mdp import TabularMDP, _reachable
+from hmdp._mdp import TabularMDP
 from hmdp._smdp import SMDP
 from hmdp._space import State
 from hmdp.execution._execute import _check_graph, _check_policy
@@ -239,7 +240,7 @@ def _check_ends(W: sp.csr_matrix, chain: _Chain, mdp: TabularMDP) -> None:
     n = W.shape[0]
     leak = np.asarray(W.sum(axis=1)).ravel() < 1.0 - 1e-12  # some mass leaves: the root returns from here
     coo = W.tocoo()
-    reached = _reachable(n, coo.col.astype(np.int64), coo.row.astype(np.int64), np.flatnonzero(leak))
+    reached = reachable_from(n, coo.col.astype(np.int64), coo.row.astype(np.int64), np.flatnonzero(leak))
     if not reached.all():
         k = int(np.flatnonzero(~reached)[0])
         node_state = np.concatenate(chain.node_state)

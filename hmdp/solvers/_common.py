@@ -60,6 +60,7 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
+from hmdp._csr import reachable_from
 from hmdp._errors import (
     ConvergenceError,
     ConvergenceWarning,
@@ -67,7 +68,7 @@ from hmdp._errors import (
     ModelTypeError,
     ValueOverflowWarning,
 )
-from hmdp._mdp import TabularMDP, _reachable
+from hmdp._mdp import TabularMDP
 from hmdp._smdp import SMDP
 from hmdp.solvers import _kernels as K
 
@@ -683,7 +684,7 @@ def check_proper(P: sp.csr_matrix, terminal: np.ndarray, what: str) -> None:
     leak = (np.asarray(P.sum(axis=1)).ravel() < UNDISCOUNTED) | terminal
     coo = P.tocoo()
     # states that reach a leaking state: search the reversed edges s' -> s from the leaks
-    reached = _reachable(S, coo.col.astype(np.int64), coo.row.astype(np.int64), np.flatnonzero(leak))
+    reached = reachable_from(S, coo.col.astype(np.int64), coo.row.astype(np.int64), np.flatnonzero(leak))
     if not reached.all():
         s = int(np.flatnonzero(~reached)[0])
         raise ModelError(

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.sparse as sp
 
+from hmdp._csr import row_ranges
 from hmdp._errors import ModelTypeError, TaskGraphError
 from hmdp._mdp import TabularMDP
 from hmdp._space import State
@@ -510,7 +511,7 @@ class TaskGraph:
             rows = (src[:, None] * A + acts[None, :]).reshape(-1)
             starts = T.indptr[rows]
             lens = T.indptr[rows + 1] - starts
-            pos = _ranges(starts, lens)
+            pos = row_ranges(starts, lens)
             succ = T.indices[pos].astype(np.int64)
             row_of = np.repeat(rows, lens)
             hit = target[succ]
@@ -520,7 +521,7 @@ class TaskGraph:
         tgt = np.flatnonzero(target)
         starts = TT.indptr[tgt]
         lens = TT.indptr[tgt + 1] - starts
-        pos = _ranges(starts, lens)
+        pos = row_ranges(starts, lens)
         rows = TT.indices[pos].astype(np.int64)
         dest = np.repeat(tgt, lens)
         s, a = rows // A, rows % A
@@ -640,18 +641,3 @@ class TaskGraph:
         from hmdp.abstraction._check import check_abstractions
 
         return check_abstractions(self)
-
-
-def _ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
-    """Concatenation of ``arange(starts[i], starts[i] + lens[i])``, int64."""
-    total = int(lens.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    nz = lens > 0
-    st = starts[nz].astype(np.int64)
-    ln = lens[nz].astype(np.int64)
-    out = np.ones(total, dtype=np.int64)
-    out[0] = st[0]
-    ends = np.cumsum(ln)[:-1]
-    out[ends] = st[1:] - (st[:-1] + ln[:-1]) + 1
-    return np.cumsum(out)
