@@ -212,3 +212,34 @@ def test_bfs_order_against_scipy_shortest_paths(seed, n, n_exits, n_cols):
     dist = shortest_path(sp.csr_matrix(adj), unweighted=True, indices=np.arange(n, n_states)).min(axis=0)
     expect = np.argsort(dist[:n], kind="stable")
     np.testing.assert_array_equal(order, expect)
+
+
+def test_two_threads_solving_one_graph_get_the_serial_values():
+    """The graph's shared scratch and plans (module caches) under two threads at once.
+
+    The kernels hold the GIL for a whole call and restore the shared exit-numbering scratch before
+    they return, so concurrent solves of one graph interleave only between kernel calls.
+    """
+    import threading
+
+    graph = taxi.make(10, 4, slip=0.2).graph
+    want = solve_hierarchy(graph, tol=1e-10)
+    s0 = graph.mdp.space.state(int(np.flatnonzero(graph.mdp.initial)[0]))
+    results: list[float] = []
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            for _ in range(3):
+                results.append(float(solve_hierarchy(graph, tol=1e-10).value(s0)))
+        except BaseException as exc:  # reported below, not lost in the thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(results) == 6
+    np.testing.assert_allclose(results, want.value(s0), rtol=0, atol=1e-9)
