@@ -42,3 +42,12 @@ def test_readme_example_runs(capsys) -> None:
     assert abs(flat.values[d.mdp.space.index(s)] - hs.value(s)) < 1e-6  # type: ignore[attr-defined]
     r = ns["r"]
     assert r["success_rate"] >= 0.99 and r["evd_fraction"] <= 0.05  # type: ignore[index]
+
+
+@pytest.mark.slow
+def test_unlabelled_page_code_runs() -> None:
+    """docs/unlabelled.md's example: EM on Taxi from hidden labels finds the true stacks."""
+    ns = run_page(ROOT / "docs" / "unlabelled.md")
+    res = ns["res"]
+    assert res.history[-1].label_accuracy == pytest.approx(1.0)  # type: ignore[attr-defined]
+    assert all(b >= a - 1e-6 for a, b in zip(res.objectives[1:], res.objectives[2:], strict=False))  # type: ignore[attr-defined]
