@@ -41,6 +41,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from chirl._errors import ConfigError
 from chirl.baselines import METHODS as LEARNERS
 from chirl.baselines import make_learner
@@ -388,8 +390,6 @@ def _heldout_nll(task: Any, learner: Any, kind: str, n: int, seed: int) -> tuple
     """Return the NLL per pair of ``n`` fresh expert trajectories under the learned reward, and the pairs."""
     if n == 0:
         return math.nan, 0
-    import numpy as np
-
     trajs = task.expert_trajectories(n, np.random.default_rng([seed, _HELDOUT_STREAM]))
     demos = task.demonstrations(trajs, kind)
     pairs = int(demos.n_pairs())

@@ -663,3 +663,14 @@ def test_real_cell_warms_up_once_per_method_and_task(monkeypatch: pytest.MonkeyP
     assert sorted(warm) == [("chirl", 1, 1), ("hirl", 1, 1)]
     assert [c for c in calls if c[1:] != (1, 1)] == [(c.method, 4, 3) for c in cells]
     assert calls.index(("hirl", 1, 1)) == calls.index(("hirl", 4, 3)) - 1
+
+
+def test_em_cells_take_the_chirl_cells_seed() -> None:
+    """EM and labelled CHIRL learn from the same trajectories: the seed of chirl's cell."""
+    cells = plan_cells("taxi", ["chirl", "chirl-em", "chirl-em-semi", "hirl"], [4, 16], 2, 3)
+    seed = {(c.method, c.repeat, c.trajectories): c.seed for c in cells}
+    for r in (0, 1):
+        for n in (4, 16):
+            want = derive_seed(r, "chirl", n)
+            assert seed[("chirl", r, n)] == seed[("chirl-em", r, n)] == seed[("chirl-em-semi", r, n)] == want
+            assert seed[("hirl", r, n)] == derive_seed(r, "hirl", n) != want

@@ -80,7 +80,7 @@ class Cell:
     domain: str  # domain name, e.g. "taxi", "goalnav", "jctnav"
     trajectories: int  # number of demonstrated trajectories
     repeat: int  # repeat index, 0-based
-    seed: int  # derive_seed(repeat, method, trajectories)
+    seed: int  # derive_seed(repeat, method, trajectories); an EM method's: chirl's
     epochs: int  # training epochs
     size: int | None = None  # grid side of a scalable domain (Taxi N x N); None: the domain's default
     options: tuple[tuple[str, Any], ...] = ()  # sorted extra keyword options for the cell function
@@ -186,7 +186,7 @@ def plan_cells(
                             domain=domain,
                             trajectories=n,
                             repeat=r,
-                            seed=derive_seed(r, m, n),
+                            seed=derive_seed(r, _data_method(m), n),
                             epochs=0 if _learns_nothing(m) else int(epochs),  # a null row trains nothing
                             size=None if size is None else int(size),
                             options=opts_of[m],
@@ -409,6 +409,17 @@ def machine_description() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
     }
+
+
+def _data_method(method: str) -> str:
+    """Return the method whose seed a cell of ``method`` takes: ``chirl`` for the EM methods.
+
+    An EM cell learns from the trajectories of the ``chirl`` cell of its repeat and data size,
+    with their labels hidden, so EM and labelled CHIRL are compared on the same data.
+    """
+    from chirl.training import EM_METHODS
+
+    return "chirl" if method in EM_METHODS else method
 
 
 def _learns_nothing(method: str) -> bool:

@@ -181,10 +181,10 @@ def run_bench(a: argparse.Namespace) -> int:
     epochs = a.epochs if a.epochs is not None else (QUICK.epochs if a.quick else FULL_EPOCHS)
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     sizes: Sequence[int | None] = a.sizes or [None]
+    from chirl.bench._tune import load_tuned  # here: _tune imports this module
+
     tuned: dict[str, dict[str, float]] = {}
     for src in a.tuned:
-        from chirl.bench._tune import load_tuned
-
         tuned.update(load_tuned(src, a.domain))
     cells = plan_cells(
         a.domain,

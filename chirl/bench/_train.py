@@ -8,10 +8,9 @@ evaluation (``episodes``, default 200; ``heldout``, held-out trajectories whose 
 ``heldout_nll`` column, default 0: none) and further learner keyword arguments
 (``learner_options``, a mapping). The EM options (:data:`EM_OPTIONS`) reach the EM cells only, so
 one sweep can hold ``chirl`` and ``chirl-em``: ``em_iterations`` every ``chirl-em*`` cell, and
-``labelled`` the ``chirl-em-semi`` cells (``chirl-em`` never uses a label). An EM cell trains on
-the trajectories of the ``chirl`` cell of its repeat and data size (seed
-``derive_seed(repeat, "chirl", trajectories)``, the ``seed`` of its JSON; the results file's
-``seed`` column stays the cell's), so EM and labelled CHIRL are compared on the same data. The
+``labelled`` the ``chirl-em-semi`` cells (``chirl-em`` never uses a label). An EM cell's seed is
+the ``chirl`` cell's of its repeat and data size (:func:`~chirl.bench.plan_cells`), so EM and
+labelled CHIRL are compared on the same trajectories. The
 option ``jsonl`` (a file path) appends every cell's whole :func:`~chirl.training.train` object as
 one JSON line, keys the results file has no column for (``label_accuracy``, ``em_loglik``). The task of a
 (domain, options) pair is built once per worker
@@ -99,19 +98,17 @@ def train_cell(cell: Cell) -> CellResult | Mapping[str, Any]:
         policy on the flat task, the final demonstration NLL, seconds per epoch, the success rate,
         and the run's other numbers in ``extra``.
     """
-    from chirl.bench._cells import derive_seed
-    from chirl.training import EM_METHODS, train
+    from chirl.training import train
 
     domain_opts, train_opts = _split(cell)
     jsonl = train_opts.pop("jsonl", None)
     _warm_up(cell, domain_opts, train_opts)
-    seed = derive_seed(cell.repeat, "chirl", cell.trajectories) if cell.method in EM_METHODS else cell.seed
     out = train(
         cell.domain,
         method=cell.method,
         trajectories=int(cell.trajectories),
         epochs=int(cell.epochs),
-        seed=int(seed),
+        seed=int(cell.seed),
         episodes=int(train_opts.pop("episodes", 200)),
         domain_options=domain_opts,
         progress=False,

@@ -32,6 +32,7 @@ import itertools
 import json
 import math
 import os
+import statistics
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -219,14 +220,11 @@ def summarize_tune(
 
 
 def _mean(xs: Sequence[float]) -> float:
-    return float(sum(xs) / len(xs)) if xs else math.nan
+    return statistics.fmean(xs) if xs else math.nan
 
 
 def _sd(xs: Sequence[float]) -> float:
-    if len(xs) < 2:
-        return math.nan
-    mu = _mean(xs)
-    return math.sqrt(sum((x - mu) ** 2 for x in xs) / (len(xs) - 1))
+    return statistics.stdev(xs) if len(xs) > 1 else math.nan  # sample sd
 
 
 def write_tune(result: TuneResult, directory: str | os.PathLike[str]) -> tuple[Path, Path]:
