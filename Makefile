@@ -11,7 +11,7 @@ $(STAMP): setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[chirl,gym,plot,test,bench,dist]"
+	$(BIN)/python -m pip install -q -e ".[chirl,gym,plot,roads,test,bench,dist]"
 	touch $(STAMP)
 
 demo: $(STAMP)

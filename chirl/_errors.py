@@ -13,6 +13,8 @@ __all__ = [
     "ConfigError",
     "ContextError",
     "DemonstrationError",
+    "RoadsDataError",
+    "RoadsError",
 ]
 
 
@@ -38,3 +40,11 @@ class DemonstrationError(CHIRLError, ValueError):
 
 class CheckpointError(CHIRLError, ValueError):
     """A learner checkpoint is missing, unreadable or inconsistent; the message names the path."""
+
+
+class RoadsError(CHIRLError, ValueError):
+    """The driving pipeline (:mod:`chirl.roads`) got a bad setting or could not run its simulator."""
+
+
+class RoadsDataError(RoadsError):
+    """A driving data set (images, paths, scene table, metadata) is malformed; the message names the file."""
