@@ -16,7 +16,9 @@ states) or, with ``--json``, one JSON object on stdout. Progress goes to stderr 
 phase takes longer than a second (``--no-progress`` turns it off): a tqdm bar of the
 sweeps and the current guaranteed error bound for flat solves (fed by the solver's
 ``callback``), an elapsed-time line while building and for hierarchical solves; stdout
-stays clean for ``--json``.
+stays clean for ``--json``. A phase that compiles numba kernels for more than 2 s (a first
+run, with an empty numba cache) says so in its line and ends with a line giving the seconds
+spent compiling.
 
 Size guards: before building, ``solve`` checks the domain's memory estimate
 (``memory_estimate(..., solve=True)`` of its module: the build and a flat solve) against
@@ -204,11 +206,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ---- progress ---------------------------------------------------------------------------------------
+#: a phase that compiles numba kernels for longer than this says so (a first run: an empty cache)
+_COMPILE_NOTE_S = 2.0
+
+
+def _compile_clock(enabled: bool) -> Any:
+    """Return a started :class:`hmdp._jit.CompileClock` when progress is shown, else None."""
+    if not enabled:
+        return None
+    from hmdp._jit import CompileClock
+
+    return CompileClock().__enter__()
+
+
+def _compile_note(clock: Any, what: str, elapsed: float) -> str:
+    """Stop ``clock``; return the closing line of a phase that compiled for long, or ""."""
+    if clock is None:
+        return ""
+    clock.__exit__(None, None, None)
+    c = clock.seconds()
+    if c <= _COMPILE_NOTE_S:
+        return ""
+    from hmdp._jit import COMPILE_NOTE
+
+    return f"hmdp: {what}: {elapsed:.1f} s, {c:.1f} s of it {COMPILE_NOTE}\n"
+
+
 class _Progress:
     """Elapsed time of a phase on stderr, once it has run for ``delay`` seconds.
 
     On a terminal one line rewritten every ``every`` seconds (erased at the end);
-    otherwise (a log file, CI) a plain line every ``log_every`` seconds.
+    otherwise (a log file, CI) a plain line every ``log_every`` seconds. While the phase
+    has compiled numba kernels for over :data:`_COMPILE_NOTE_S` (a first run) the line
+    says so, and a line at the end gives the seconds compiling.
     """
 
     def __init__(
@@ -223,13 +253,24 @@ class _Progress:
         )
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._clock: Any = None
 
     def __enter__(self) -> _Progress:
         if self.enabled:
             self._t0 = time.perf_counter()
+            self._clock = _compile_clock(True)
             self._thread = threading.Thread(target=self._run, daemon=True)
             self._thread.start()
         return self
+
+    def _line(self, digits: int) -> str:
+        line = f"{self.what}: {time.perf_counter() - self._t0:.{digits}f} s elapsed"
+        c = self._clock.seconds() if self._clock is not None else 0.0
+        if c > _COMPILE_NOTE_S:
+            from hmdp._jit import COMPILE_NOTE
+
+            line += f", {c:.{digits}f} s {COMPILE_NOTE}"
+        return line
 
     def _run(self) -> None:
         if self._stop.wait(self.delay):
@@ -237,13 +278,13 @@ class _Progress:
         stream = sys.stderr
         if not stream.isatty():  # a log, not a terminal: a plain line now and then
             while True:
-                stream.write(f"hmdp: {self.what}: {time.perf_counter() - self._t0:.0f} s elapsed\n")
+                stream.write(f"hmdp: {self._line(0)}\n")
                 stream.flush()
                 if self._stop.wait(self.log_every):
                     return
         width = 0
         while True:  # a terminal: one line, rewritten in place, erased at the end
-            line = f"{self.what}: {time.perf_counter() - self._t0:.1f} s elapsed"
+            line = self._line(1)
             width = max(width, len(line))
             stream.write("\r" + line.ljust(width))
             stream.flush()
@@ -256,6 +297,10 @@ class _Progress:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+            note = _compile_note(self._clock, self.what, time.perf_counter() - self._t0)
+            if note:
+                sys.stderr.write(note)
+                sys.stderr.flush()
 
 
 class _SweepProgress:
@@ -265,7 +310,8 @@ class _SweepProgress:
     nothing) and shows the sweeps done, their rate and the current guaranteed error
     bound against ``tol``; on a terminal it is redrawn in place and erased at the end,
     elsewhere (a log file, CI) a line is written at most every ``log_every`` seconds.
-    tqdm is imported only when a bar is shown.
+    tqdm is imported only when a bar is shown. A solve that compiled numba kernels for
+    over :data:`_COMPILE_NOTE_S` (a first run) ends with a line that says so.
     """
 
     def __init__(
@@ -274,9 +320,11 @@ class _SweepProgress:
         self.what, self.tol, self.enabled, self.delay, self.log_every = what, tol, enabled, delay, log_every
         self.bar: Any = None
         self._t0 = time.perf_counter()
+        self._clock: Any = None
 
     def __enter__(self) -> _SweepProgress:
         self._t0 = time.perf_counter()
+        self._clock = _compile_clock(self.enabled)
         return self
 
     def update(self, iteration: int, bound: float) -> None:
@@ -310,6 +358,10 @@ class _SweepProgress:
     def __exit__(self, *exc: object) -> None:
         if self.bar is not None:
             self.bar.close()
+        note = _compile_note(self._clock, self.what, time.perf_counter() - self._t0)
+        if note:
+            sys.stderr.write(note)
+            sys.stderr.flush()
 
 
 # ---- solve ----------------------------------------------------------------------------------------

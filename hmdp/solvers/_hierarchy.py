@@ -131,6 +131,8 @@ logger = logging.getLogger("hmdp.solvers")
 
 #: subtask SMDPs with fewer states are swept on one thread
 _PARALLEL_STATES = 200_000
+#: models with more active states than this solve value iteration on Z only (_solve_model)
+_SPLIT_STATES = 256
 #: subtask SMDPs are solved by Gauss-Seidel sweeps, visiting states by distance to the exits: a
 #: navigation subtask (a shortest path to its exit) converges in a few sweeps instead of its diameter
 _VI_METHOD = "gauss-seidel"
@@ -476,7 +478,7 @@ def solve_hierarchy(
     root_sol = solutions[(graph.root.name,)]
     proj = root_sol.projection
     rows = root_sol.lookup if proj.is_identity else root_sol.lookup[an.phi(proj)]
-    values = _hk.root_values(rows, root_sol.values)
+    values = np.append(root_sol.values, 0.0)[rows]  # rows -1 (terminal or unreachable): the 0 appended
     final = {id(sol): sol for sol in solutions.values()}
     stored: dict[str, int] = {}
     for sol in final.values():
@@ -801,7 +803,7 @@ class _Plan:
     batch: tuple[tuple[_Pattern | None, ...], _Batch] | None = None
     #: working arrays of the last solve that reused :attr:`pattern`, for the next one (None while in use)
     scratch: _Scratch | None = None
-    #: [n, n_prim] float64 read-only: the primitive columns' rewards of the model's own reward
+    #: [n, n_prim] float64, never written: the primitive columns' rewards of the model's own reward
     prim_R: np.ndarray | None = None
 
     def take_scratch(self) -> _Scratch:
@@ -855,8 +857,8 @@ class _Pattern:
     kid_ptrs: tuple[np.ndarray, ...]  # each macro child's kernel indptr, indices, exit keys: the key
     kid_idx: tuple[np.ndarray, ...]
     kid_keys: tuple[np.ndarray, ...]
-    indptr: np.ndarray  # [N * C + 1] int64 read-only, shared by the models (a leaf's model: copied)
-    indices: np.ndarray  # [nnz] int32 (read-only, shared; a leaf's model: copied)
+    indptr: np.ndarray  # [N * C + 1] int64, never written, shared by the models (a leaf's model: copied)
+    indices: np.ndarray  # [nnz] int32 (never written, shared; a leaf's model: copied)
     ksrc: np.ndarray  # [nnz] int32 each entry's entry in the children's kernels (concatenated), or
     #: -1 - its number among the primitive entries
     prim_w: np.ndarray  # [n_prim_entries] float64 gamma * T of each primitive entry
@@ -917,13 +919,21 @@ def _plan(graph: TaskGraph, an: Analyzer, node: Node, kids: Mapping[str, Subtask
                 groups.append(inv)
             m_group[jm] = groups.index(inv)
     SH = np.empty((n, len(groups)), dtype=np.int64 if graph.mdp.n_states >= 2**31 else np.int32)
-    for gi, inv in enumerate(groups):
-        _hk.shifts(reps, *_inv_arrays(an, inv), SH, gi)
-    for jm, k in enumerate(macro):
+    for gi, inv in enumerate(groups):  # the codes of the invariant variables at each rep, times radix
+        shift = np.zeros(n, dtype=np.int64)
+        for r, size in zip(*_inv_arrays(an, inv), strict=True):
+            shift += (reps // r) % size * r
+        SH[:, gi] = shift
+    for jm, k in enumerate(macro):  # the child's row at each rep (-1 where the child is terminal)
         sol = kids[k]
-        bad = _hk.child_rows(reps, an.phi(sol.projection), graph.subtask(k).terminal, sol.lookup, G, jm)
-        if bad >= 0:  # pragma: no cover - a callable child is active for its solution
-            raise HMDPError(f"internal: child {k!r} of {task.name!r} has no row for state {int(reps[bad])}")
+        g = sol.lookup[an.phi(sol.projection)[reps]]
+        term = graph.subtask(k).terminal[reps]
+        g[term] = -1
+        G[:, jm] = g
+        missing = np.flatnonzero((g < 0) & ~term)
+        if missing.size:  # pragma: no cover - a callable child is active for its solution
+            bad = int(reps[missing[0]])
+            raise HMDPError(f"internal: child {k!r} of {task.name!r} has no row for state {bad}")
     inv_radix, inv_shape = _inv_arrays(an, node.invariant)
     plan = _Plan(
         reps=reps,
@@ -987,8 +997,7 @@ def _build_node(
         # that builds its model later needs no copy of its own
         own = mdp.rewards[plan.reps[:, None], plan.prim_act[None, :]]
         if plan.prim_R is None or not np.array_equal(own, plan.prim_R):
-            plan.prim_R = np.ascontiguousarray(own)
-            plan.prim_R.flags.writeable = False
+            plan.prim_R = np.ascontiguousarray(own)  # never written (writable: one kernel type)
         prim_R = plan.prim_R
     else:
         prim_R = np.empty((n, plan.prim_act.size))
@@ -1101,14 +1110,12 @@ def _build_node(
         indptr[n * C + 1 :] = indices.size  # the exits' rows are empty and hold no reward
         R[n:] = 0.0
         avail[n:] = False
+        # the pattern's arrays are never written again, but stay writable: the kernels they go to
+        # compile one specialization for writable arrays (models show read-only views of them)
         if shared:
-            indptr.flags.writeable = False
-            indices.flags.writeable = False
             p_indptr, p_indices = indptr, indices
         else:
             p_indptr, p_indices = indptr.copy(), indices.copy()
-            p_indptr.flags.writeable = False
-            p_indices.flags.writeable = False
         plan.pattern = _Pattern(
             kid_ptrs=tuple(K.indptr.copy() for K in ks),
             kid_idx=tuple(K.indices.copy() for K in ks),
@@ -1363,7 +1370,10 @@ def _combine(smdps: Sequence[SMDP], ns: Sequence[int]) -> _Batch:
     counts = np.zeros(N * Cm + 1, dtype=np.int64)
     for i, (m, n) in enumerate(zip(smdps, ns, strict=True)):
         C = m.n_actions
-        _hk.block_counts(m._arrays.indptr, n, m.n_states, C, int(act[i]), int(ex[i]), n_act, Cm, counts)
+        # the block's row lengths at its batch rows: active state s at act[i] + s, exit e at n_act + ex[i] + e
+        st = np.arange(m.n_states, dtype=np.int64)
+        brow = np.where(st < n, int(act[i]) + st, n_act + int(ex[i]) - n + st)
+        counts[(brow[:, None] * Cm + np.arange(C)).ravel() + 1] = np.diff(m._arrays.indptr)
         a0, a1, e0, e1 = int(act[i]), int(act[i + 1]), n_act + int(ex[i]), n_act + int(ex[i + 1])
         rewards[a0:a1, :C] = m.rewards[:n]
         rewards[e0:e1, :C] = m.rewards[n:]
@@ -1525,7 +1535,7 @@ def _solve_model(
     (:func:`_hk.bfs_order`) when known; ``scratch``: working arrays to use (else new ones).
     """
     N, C = smdp.n_states, smdp.n_actions
-    use_split = n > 256 and zidx.size < 0.5 * n and top < 1.0 - 1e-12
+    use_split = n > _SPLIT_STATES and zidx.size < 0.5 * n and top < 1.0 - 1e-12
     if not use_split:
         policy, _, iterations, converged = _gauss_seidel(smdp, n, tol, max_iter, order)
         real, extra, kernel = _evaluate(smdp, n, C, policy, need_kernel, name)
@@ -1620,10 +1630,12 @@ def _gauss_seidel(
     v = smdp.terminal_values.copy()
     v[:n] = r_min / (1.0 - rho) + min(0.0, float(v.min()))
     coef = rho / (1.0 - rho)
-    it, res_, conv = _hk.gs_solve(ind, idx, w, R, avail, C, order, v, coef, float(tol), int(max_iter))
+    it, res_, conv, policy = _hk.gs_solve(
+        ind, idx, w, R, avail, n, C, order, v, coef, float(tol), int(max_iter)
+    )
     if not conv:
         not_converged("value_iteration", int(it), coef * float(res_), tol, False)
-    return _hk.greedy_policy(ind, idx, w, R, avail, n, C, v), v, int(it), bool(conv)
+    return policy, v, int(it), bool(conv)
 
 
 def _evaluate(

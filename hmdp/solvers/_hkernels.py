@@ -12,6 +12,8 @@ zeroing them would cost more than the work.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import njit
 
@@ -27,34 +29,7 @@ from hmdp.solvers._kernels import bfs_levels
 
 
 @njit(cache=True)
-def child_rows(reps, phi, terminal, lookup, G, jm):  # pragma: no cover - jitted
-    """Set ``G[i, jm]``, the child's row at ``reps[i]`` (-1: terminal); return the first i without, or -1."""
-    bad = -1
-    for i in range(reps.shape[0]):
-        s = reps[i]
-        if terminal[s]:
-            G[i, jm] = -1
-            continue
-        g = lookup[phi[s]]
-        if g < 0 and bad < 0:
-            bad = i
-        G[i, jm] = g
-    return bad
-
-
-@njit(cache=True)
-def shifts(reps, inv_radix, inv_shape, SH, grp):  # pragma: no cover - jitted
-    """``SH[i, grp] = sum_v code_v(reps[i]) * radix_v`` over the variables ``inv_radix`` / ``inv_shape``."""
-    for i in range(reps.shape[0]):
-        s = reps[i]
-        x = 0
-        for v in range(inv_radix.shape[0]):
-            x += ((s // inv_radix[v]) % inv_shape[v]) * inv_radix[v]
-        SH[i, grp] = x
-
-
-@njit(cache=True)
-def build_rows(
+def _build_rows(
     reps,
     colkind,
     t_indptr,
@@ -96,16 +71,12 @@ def build_rows(
     its exit keys are shifted by ``SH[i, m_group[jm]]`` (the codes of its invariant variables
     at ``reps[i]``; none where ``m_group[jm] < 0``). A successor in ``exit_mask``
     is an exit, keyed by its full index with the subtask's invariant variables zeroed;
-    ``scratch`` (int64 over the full states, all -1) numbers the keys and is restored.
+    ``scratch`` (int64 over the full states, all -1) numbers the keys.
 
-    Fills ``indptr`` over the ``n * C`` active rows; returns ``(indices, weights, exit_keys,
-    exit_full, zidx, top, bad, ksrc, prim_w, self_pos, self_row)``: the columns (exits
-    ``n + rank`` of their sorted keys) and weights, the sorted keys and one full state of each,
-    the active states that are another state's successor (``Z``, sorted), the largest
-    self-loop weight of a row, the first entry whose active successor has no row (-1 if
-    none), and for :func:`refill` where each weight came from (``ksrc``: the entry of the
-    concatenated kernels, or ``-1 - u`` for the ``u``-th primitive entry, weight ``prim_w[u]``)
-    and the self-loop entries with their rows.
+    Fills ``indptr`` over the ``n * C`` active rows; returns :func:`build_rows`' arrays before
+    the sorts: ``indices`` with each exit entry holding its exit's number (in order of first
+    appearance), ``keys`` / ``first`` by that number, ``expos`` the exit entries, ``zbuf`` the
+    states of ``Z`` unsorted; ``scratch`` still holds the numbers at ``keys``.
     """
     n = reps.shape[0]
     n_cols = colkind.shape[0]
@@ -219,32 +190,57 @@ def build_rows(
             indptr[i * n_cols + j + 1] = p
             if ws > top:
                 top = ws
-    order = np.argsort(keys[:ne], kind="mergesort")
-    rank = np.empty(ne, dtype=np.int64)
-    exit_keys = np.empty(ne, dtype=np.int64)
-    exit_full = np.empty(ne, dtype=np.int64)
-    for r in range(ne):
-        rank[order[r]] = r
-        exit_keys[r] = keys[order[r]]
-        exit_full[r] = first[order[r]]
-    for u in range(nex):
-        q = expos[u]
-        indices[q] = n + rank[indices[q]]
-    for e in range(ne):
-        scratch[keys[e]] = -1
-    zidx = np.sort(zbuf[:nz])
     return (
         indices,
         weights,
-        exit_keys,
-        exit_full,
-        zidx,
+        keys[:ne],
+        first[:ne],
+        expos[:nex],
+        zbuf[:nz],
         top,
         bad,
         ksrc,
         prim_w[:npw].copy(),
         self_pos[:nself].copy(),
         self_row[:nself].copy(),
+    )
+
+
+def build_rows(*args: Any) -> tuple[Any, ...]:
+    """Build the CSR of a subtask's model over its ``n`` active rows (:func:`_build_rows`, then ranked).
+
+    Takes :func:`_build_rows`' arguments; returns ``(indices, weights, exit_keys, exit_full,
+    zidx, top, bad, ksrc, prim_w, self_pos, self_row)``: the columns (exits ``n + rank`` of
+    their sorted keys) and weights, the sorted keys and one full state of each, the active
+    states that are another state's successor (``Z``, sorted), the largest self-loop weight of
+    a row, the first entry whose active successor has no row (-1 if none), and for
+    :func:`refill` where each weight came from (``ksrc``: the entry of the concatenated
+    kernels, or ``-1 - u`` for the ``u``-th primitive entry, weight ``prim_w[u]``) and the
+    self-loop entries with their rows. The sorts run in numpy: numba's sort implementations
+    cost more to compile (about 3 s on a first run) than they save on these short arrays.
+    """
+    reps, scratch = args[0], args[27]
+    indices, weights, keys, first, expos, zbuf, top, bad, ksrc, prim_w, self_pos, self_row = _build_rows(
+        *args
+    )
+    scratch[keys] = -1  # restore the exit numbering's scratch (all -1 again)
+    order = np.argsort(keys, kind="stable")
+    rank = np.empty(order.size, dtype=np.int64)
+    rank[order] = np.arange(order.size, dtype=np.int64)
+    if expos.size:
+        indices[expos] = reps.shape[0] + rank[indices[expos]]
+    return (
+        indices,
+        weights,
+        keys[order],
+        first[order],
+        np.sort(zbuf),
+        top,
+        bad,
+        ksrc,
+        prim_w,
+        self_pos,
+        self_row,
     )
 
 
@@ -296,15 +292,6 @@ def refill(
 
 
 @njit(cache=True)
-def block_counts(indptr, n, n_states, n_cols, act0, ex0, n_act, n_cols_out, counts):  # pragma: no cover
-    """Write a block's row lengths (``n`` of ``n_states`` active) at its batch rows (``counts[row + 1]``)."""
-    for s in range(n_states):
-        p = act0 + s if s < n else n_act + ex0 + (s - n)
-        for a in range(n_cols):
-            counts[p * n_cols_out + a + 1] = indptr[s * n_cols + a + 1] - indptr[s * n_cols + a]
-
-
-@njit(cache=True)
 def block_fill(
     indptr,
     indices,
@@ -348,6 +335,49 @@ def _sort_row(idx, w, lo, hi):  # pragma: no cover - jitted
             q -= 1
         idx[q + 1] = c
         w[q + 1] = x
+
+
+@njit("void(int64[::1], int64)", cache=True)
+def _sort_head(a, m):  # pragma: no cover - jitted
+    """Sort ``a[:m]`` (int64) in place: insertion sort up to 16 entries, heapsort above.
+
+    Hand-written, with its one signature given: numba's ``np.sort`` and the slice assignment
+    it needs took seconds to compile on a first run.
+    """
+    if m <= 16:
+        for p in range(1, m):
+            x = a[p]
+            q = p - 1
+            while q >= 0 and a[q] > x:
+                a[q + 1] = a[q]
+                q -= 1
+            a[q + 1] = x
+        return
+    # heapsort: build a max-heap, then move its top behind the shrinking heap
+    start = m // 2
+    end = m
+    while end > 1:
+        if start > 0:
+            start -= 1
+            root = start
+        else:
+            end -= 1
+            x = a[0]
+            a[0] = a[end]
+            a[end] = x
+            root = 0
+        x = a[root]
+        while True:
+            child = 2 * root + 1
+            if child >= end:
+                break
+            if child + 1 < end and a[child + 1] > a[child]:
+                child += 1
+            if a[child] <= x:
+                break
+            a[root] = a[child]
+            root = child
+        a[root] = x
 
 
 @njit(cache=True)
@@ -576,8 +606,7 @@ def split_pass(
             mark,
             touched,
         )
-        if nt > 1:
-            touched[:nt] = np.sort(touched[:nt])
+        _sort_head(touched, nt)
         d = 1.0 - pself[s]  # (1.0 where no self-loop: the division is exact)
         for u in range(nt):
             e = touched[u]
@@ -782,8 +811,7 @@ def eval_rows(
         extra[s] = y / d
         if not need_kernel:
             continue
-        if nt > 1:
-            touched[:nt] = np.sort(touched[:nt])
+        _sort_head(touched, nt)
         k_start[s] = used
         cnt = 0
         for u in range(nt):
@@ -889,17 +917,6 @@ def q_table(indptr, indices, weights, R, avail, n, n_cols, v):  # pragma: no cov
     return q, c
 
 
-@njit(cache=True)
-def root_values(rows, values):  # pragma: no cover - jitted
-    """``values[rows]`` where ``rows >= 0``, 0 elsewhere."""
-    out = np.zeros(rows.shape[0])
-    for i in range(rows.shape[0]):
-        r = rows[i]
-        if r >= 0:
-            out[i] = values[r]
-    return out
-
-
 # ---- Gauss-Seidel value iteration on a subtask model ------------------------------------------------
 
 
@@ -981,16 +998,20 @@ def discount_bounds(indptr, indices, weights, R, avail, n, n_cols):  # pragma: n
 
 
 @njit(cache=True)
-def gs_solve(indptr, indices, weights, R, avail, n_cols, order, v, coef, tol, max_iter):  # pragma: no cover
-    """In-place Gauss-Seidel sweeps over ``order`` until ``coef * max|change| <= tol``.
+def gs_solve(
+    indptr, indices, weights, R, avail, n, n_cols, order, v, coef, tol, max_iter
+):  # pragma: no cover - jitted
+    """Gauss-Seidel sweeps in place over ``order`` until ``coef * max|change| <= tol``; the greedy policy.
 
     ``v``: start values (the exits hold their fixed values). The bound is the sup-norm
     contraction bound of :func:`hmdp.solvers.value_iteration` (``coef = rho / (1 - rho)``),
     each row summed reward first, in CSR order, like its sweeps. Returns ``(sweeps,
-    residual, converged)``.
+    residual, converged, policy)``: ``policy`` [n] the first action maximising
+    ``R(s, a) + sum W(s, a, .) v`` at each of the ``n`` active states, from the final values.
     """
     it = 0
     res = np.inf
+    converged = False
     while it < max_iter:
         it += 1
         res = 0.0
@@ -1002,17 +1023,12 @@ def gs_solve(indptr, indices, weights, R, avail, n_cols, order, v, coef, tol, ma
                 res = d
             v[s] = best
         if coef * res <= tol:
-            return it, res, True
-    return it, res, False
-
-
-@njit(cache=True)
-def greedy_policy(indptr, indices, weights, R, avail, n, n_cols, v):  # pragma: no cover - jitted
-    """First action maximising ``R(s, a) + sum W(s, a, .) v`` at each active state (unavailable: skipped)."""
+            converged = True
+            break
     policy = np.zeros(n, dtype=np.int64)
     for s in range(n):
         policy[s] = _best_action(indptr, indices, weights, R, avail, s, n_cols, v)[1]
-    return policy
+    return it, res, converged, policy
 
 
 @njit(cache=True)

@@ -687,7 +687,8 @@ def vi_solve(
             if _macqueen_half_width(dmin, dmax, c_lo, c_hi) <= tol:
                 break
     if it % 2 == 1:
-        v[:] = tmp
+        for s in range(n_states):  # (a loop: ``v[:] = tmp`` compiles numba's broadcast checks)
+            v[s] = tmp[s]
     return it, dmin, dmax
 
 
@@ -737,7 +738,8 @@ def soft_solve(
         if tol > 0 and _macqueen_half_width(dmin, dmax, c_lo, c_hi) <= tol:
             break
     if it % 2 == 1:
-        v[:] = tmp
+        for s in range(n_states):  # (a loop: ``v[:] = tmp`` compiles numba's broadcast checks)
+            v[s] = tmp[s]
     return it, dmin, dmax
 
 
