@@ -20,7 +20,7 @@ The numba kernel (one grid per thread, ``prange`` over the batch) precomputes, o
 cell, ``E(s) = exp(gamma V(s) - c)`` with the grid's shift ``c = max(0, gamma max_s V(s))``, and the
 exit's ``exp(-c)``; then ``V(s) = r(s) + c + log sum_{a} E(s + m_a)``: one ``exp`` and one ``log``
 per cell instead of eight exponentials. The shift keeps every term at most 1 (no overflow); where
-the sum of a cell falls below 1e-290, so that underflow could cost precision, that cell falls back
+the sum of a cell falls below 1e-280, so that underflow could cost precision, that cell falls back
 to the max-shifted log-sum-exp of its own neighbours. The torch implementation does the same
 recursion on tensors (a zero-padded value tensor, 8 shifted views, ``torch.logsumexp``): it runs on
 CPU and on CUDA, and the tests check that both agree.
@@ -78,7 +78,7 @@ logger = logging.getLogger(__name__)
 MOVES = np.array([(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)], dtype=np.int64)
 MOVES.setflags(write=False)
 _MOVE_INDEX = {(int(dr), int(dc)): a for a, (dr, dc) in enumerate(MOVES)}
-_TINY = 1e-290  # below this a cell's sum of shifted exponentials may have lost precision to underflow
+_TINY = 1e-280  # below this a cell's sum of shifted exponentials may have lost precision to underflow
 BACKENDS = ("auto", "numba", "torch")
 
 
@@ -98,24 +98,102 @@ class GridSolution:
 
 
 # ---- numba kernels -----------------------------------------------------------------------------
+# exp and log as straight-line arithmetic, so that LLVM vectorises the row loops (numba has no
+# vectorised libm here). Both are within 1 ulp on the ranges used (the tests compare with numpy):
+# exp: Cody-Waite reduction x = k ln2 + r, |r| <= ln2 / 2, degree-13 Taylor polynomial, 2^k from
+# its exponent bits; log: s = 2^k m with m in [1/sqrt2, sqrt2), log m = 2 atanh((m - 1) / (m + 1)).
+# No "reassoc" in the fast-math flags: the reductions of the range reduction must stay as written.
+_FM = {"nnan", "ninf", "nsz", "contract"}
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2 (the high part has trailing zero bits)
+_LN2_LO = 1.90821492927058770002e-10
+_SHIFTER = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer held in the low bits
+_SHIFTER_BITS = int(np.array([_SHIFTER]).view(np.int64)[0])
+_TWO52_BITS = 0x4330000000000000  # bits of 2^52: OR-ing a small integer in gives 2^52 + integer
+_TWO52 = 4503599627370496.0
+_INV_SQRT2_BITS = int(np.array([math.sqrt(0.5)]).view(np.int64)[0])
+_EXP_MASK = -(1 << 52)  # 0xFFF0000000000000 as a signed int64: sign and exponent bits
+_EXP_FLOOR = -700.0  # exp arguments are clamped here: e^-700 * 8 < _TINY, so only fallback cells see it
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy")
+def _exp_row(x, out, tf, tb, p):  # pragma: no cover - jitted
+    """Write exp(max(x, -700)) of a row into ``out``; ``tf``/``p`` scratch (W,), ``tb`` = tf.view(int64)."""
+    n = x.shape[0]
+    for j in range(n):
+        xx = max(x[j], _EXP_FLOOR)
+        t = xx * _LOG2E + _SHIFTER
+        tf[j] = t
+        k = t - _SHIFTER
+        r = xx - k * _LN2_HI - k * _LN2_LO
+        q = 1.0 / 6227020800.0
+        q = q * r + 1.0 / 479001600.0
+        q = q * r + 1.0 / 39916800.0
+        q = q * r + 1.0 / 3628800.0
+        q = q * r + 1.0 / 362880.0
+        q = q * r + 1.0 / 40320.0
+        q = q * r + 1.0 / 5040.0
+        q = q * r + 1.0 / 720.0
+        q = q * r + 1.0 / 120.0
+        q = q * r + 1.0 / 24.0
+        q = q * r + 1.0 / 6.0
+        q = q * r + 0.5
+        q = q * r + 1.0
+        p[j] = q * r + 1.0
+    for j in range(n):
+        tb[j] = (tb[j] - _SHIFTER_BITS + 1023) << 52  # 2^k
+    for j in range(n):
+        out[j] = p[j] * tf[j]
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy")
+def _log_row(s, sb, kf, kb, mf, mb, out):  # pragma: no cover - jitted
+    """Write log(s) of a row of normal positive numbers into ``out``; ``sb``, ``kb``, ``mb`` int64 views."""
+    n = s.shape[0]
+    for j in range(n):
+        # s = 2^k m with m in [1/sqrt2, sqrt2): subtracting the bits of 1/sqrt2 puts k in the top bits
+        t = sb[j] - _INV_SQRT2_BITS
+        k = t >> 52
+        mb[j] = sb[j] - (t & _EXP_MASK)
+        kb[j] = (k + 2048) | _TWO52_BITS  # the float 2^52 + k + 2048
+    for j in range(n):
+        m = mf[j]
+        k = kf[j] - (_TWO52 + 2048.0)
+        f = (m - 1.0) / (m + 1.0)
+        f2 = f * f
+        q = 1.0 / 23.0
+        q = q * f2 + 1.0 / 21.0
+        q = q * f2 + 1.0 / 19.0
+        q = q * f2 + 1.0 / 17.0
+        q = q * f2 + 1.0 / 15.0
+        q = q * f2 + 1.0 / 13.0
+        q = q * f2 + 1.0 / 11.0
+        q = q * f2 + 1.0 / 9.0
+        q = q * f2 + 1.0 / 7.0
+        q = q * f2 + 1.0 / 5.0
+        q = q * f2 + 1.0 / 3.0
+        out[j] = k * _LN2_HI + (k * _LN2_LO + (2.0 * f + 2.0 * f * f2 * q))
+
+
 @njit(cache=True)
-def _fill_exp(v, e, gamma, H, W):  # pragma: no cover - jitted
+def _fill_exp(v, e, gamma, H, W, x, tf, p):  # pragma: no cover - jitted
     """E = exp(gamma V - c) into the padded ``e`` (border: the exit, exp(-c)); returns the shift c."""
     vmax = 0.0
     for i in range(1, H + 1):
         for j in range(1, W + 1):
-            if v[i, j] > vmax:
-                vmax = v[i, j]
+            vmax = max(vmax, v[i, j])
     c = gamma * vmax
     ex = math.exp(-c)
     for j in range(W + 2):
         e[0, j] = ex
         e[H + 1, j] = ex
+    tb = tf.view(np.int64)
     for i in range(1, H + 1):
         e[i, 0] = ex
         e[i, W + 1] = ex
-        for j in range(1, W + 1):
-            e[i, j] = math.exp(gamma * v[i, j] - c)
+        for j in range(W):
+            x[j] = gamma * v[i, j + 1] - c
+        _exp_row(x, e[i, 1 : W + 1], tf, tb, p)
     return c
 
 
@@ -126,9 +204,7 @@ def _lse_neighbours(v, i, j, gamma):  # pragma: no cover - jitted
     for di in range(-1, 2):
         for dj in range(-1, 2):
             if di != 0 or dj != 0:
-                q = gamma * v[i + di, j + dj]
-                if q > m:
-                    m = q
+                m = max(m, gamma * v[i + di, j + dj])
     acc = 0.0
     for di in range(-1, 2):
         for dj in range(-1, 2):
@@ -137,30 +213,52 @@ def _lse_neighbours(v, i, j, gamma):  # pragma: no cover - jitted
     return m + math.log(acc)
 
 
+@njit(cache=True, fastmath=_FM, error_model="numpy")
+def _row_sums(e0, e1, e2, srow):  # pragma: no cover - jitted
+    """Sum E over the 8 neighbours of each cell of a row (padded rows above, at, below); return the min."""
+    W = srow.shape[0]
+    for j in range(W):
+        srow[j] = e0[j] + e0[j + 1] + e0[j + 2] + e1[j] + e1[j + 2] + e2[j] + e2[j + 1] + e2[j + 2]
+    smin = srow[0]
+    for j in range(W):
+        smin = min(smin, srow[j])
+    if smin <= _TINY:
+        for j in range(W):
+            srow[j] = max(srow[j], _TINY)  # log stays finite; such cells are redone by the caller
+    return smin
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy")
+def _row_update(r, c, lrow, vold, vnew):  # pragma: no cover - jitted
+    """V_new = r + c + log(sum) on a row (``vold``/``vnew`` padded rows); returns max |V_new - V_old|."""
+    W = lrow.shape[0]
+    res = 0.0
+    for j in range(W):
+        v = r[j] + c + lrow[j]
+        res = max(res, abs(v - vold[j + 1]))
+        vnew[j + 1] = v
+    return res
+
+
 @njit(cache=True)
-def _sweep(r, vold, vnew, e, gamma, c, H, W):  # pragma: no cover - jitted
+def _sweep(r, vold, vnew, e, gamma, c, H, W, srow, kf, mf, lrow):  # pragma: no cover - jitted
     """One Jacobi sweep V_new = T V_old on one padded grid; returns max |V_new - V_old|."""
     res = 0.0
+    sb = srow.view(np.int64)
+    kb = kf.view(np.int64)
+    mb = mf.view(np.int64)
     for i in range(H):
-        for j in range(W):
-            s = (
-                e[i, j]
-                + e[i, j + 1]
-                + e[i, j + 2]
-                + e[i + 1, j]
-                + e[i + 1, j + 2]
-                + e[i + 2, j]
-                + e[i + 2, j + 1]
-                + e[i + 2, j + 2]
-            )
-            if s > _TINY:
-                v = r[i, j] + c + math.log(s)
-            else:
-                v = r[i, j] + _lse_neighbours(vold, i + 1, j + 1, gamma)
-            d = abs(v - vold[i + 1, j + 1])
-            if d > res:
-                res = d
-            vnew[i + 1, j + 1] = v
+        smin = _row_sums(e[i], e[i + 1], e[i + 2], srow)
+        _log_row(srow, sb, kf, kb, mf, mb, lrow)
+        row_res = _row_update(r[i], c, lrow, vold[i + 1], vnew[i + 1])
+        if smin <= _TINY:
+            # underflow: these cells get the max-shifted log-sum-exp of their old neighbours
+            row_res = 0.0
+            for j in range(W):
+                if srow[j] <= _TINY:
+                    vnew[i + 1, j + 1] = r[i, j] + _lse_neighbours(vold, i + 1, j + 1, gamma)
+                row_res = max(row_res, abs(vnew[i + 1, j + 1] - vold[i + 1, j + 1]))
+        res = max(res, row_res)
     return res
 
 
@@ -171,21 +269,26 @@ def _soft_vi_kernel(rewards, gamma, tol, max_iter, values, iterations, residual)
     for b in prange(B):
         buf = np.zeros((2, H + 2, W + 2))  # two padded value grids (border: the exit, value 0)
         e = np.empty((H + 2, W + 2))
+        scratch = np.empty((4, W))  # row buffers of the exp and log
+        x, tf, p, lrow = scratch[0], scratch[1], scratch[2], scratch[3]
+        srow = np.empty(W)
+        kf = np.empty(W)
+        mf = np.empty(W)
         r = rewards[b]
         for i in range(H):
             for j in range(W):
                 buf[0, i + 1, j + 1] = values[b, i, j]
-        c = _fill_exp(buf[0], e, gamma, H, W)
+        c = _fill_exp(buf[0], e, gamma, H, W, x, tf, p)
         cur = 0
         res = np.inf
         it = 0
         while it < max_iter:
-            res = _sweep(r, buf[cur], buf[1 - cur], e, gamma, c, H, W)
+            res = _sweep(r, buf[cur], buf[1 - cur], e, gamma, c, H, W, srow, kf, mf, lrow)
             cur = 1 - cur
             it += 1
             if res < tol:
                 break
-            c = _fill_exp(buf[cur], e, gamma, H, W)
+            c = _fill_exp(buf[cur], e, gamma, H, W, x, tf, p)
         for i in range(H):
             for j in range(W):
                 values[b, i, j] = buf[cur, i + 1, j + 1]
