@@ -391,3 +391,21 @@ def test_sample_paths_cut_at_max_steps_and_bad_inputs():
         sample_paths(lp, np.array([[1, 2]]), 0, seed=0)
     with pytest.raises(CHIRLTypeError, match="seed"):
         sample_paths(lp, np.array([[1, 2]]), 1, seed="x")  # type: ignore[arg-type]
+
+
+def test_vectorised_exp_and_log_rows_within_an_ulp_or_two():
+    from chirl.roads import _softvi as K
+
+    rng = np.random.default_rng(10)
+    x = np.concatenate([-720 * rng.random(5000), -rng.random(5000), [0.0, -700.0, -1e-300]])
+    out, tf, p = np.empty_like(x), np.empty_like(x), np.empty_like(x)
+    K._exp_row(x, out, tf, tf.view(np.int64), p)
+    ref = np.exp(np.maximum(x, -700.0))
+    assert np.max(np.abs(out - ref) / ref) < 5e-16
+    s = np.concatenate(
+        [np.exp(rng.uniform(np.log(1e-280), np.log(8.0), 10_000)), [1e-280, 0.5, 1.0, 2.0, 8.0]]
+    )
+    s[-6] = np.sqrt(0.5)
+    kf, mf, lo = np.empty_like(s), np.empty_like(s), np.empty_like(s)
+    K._log_row(s, s.view(np.int64), kf, kf.view(np.int64), mf, mf.view(np.int64), lo)
+    np.testing.assert_allclose(lo, np.log(s), rtol=5e-16, atol=3e-16)
