@@ -12,6 +12,7 @@
     chirl bench DOMAIN --methods ... --trajectories ... --repeats R --out DIR   (see chirl.bench)
     chirl tune DOMAIN --method M --grid lr=1e-3,1e-2 [--grid l1=...] --out DIR   (see chirl.bench)
     chirl plot DIR [DIR ...] [--out IMGDIR]                                     (see chirl.plots)
+    chirl roads {generate,import,train,bench,table,figure} ...                  (see chirl.roads)
 
 ``train`` builds the task (:mod:`chirl.tasks`), draws ``N`` expert trajectories with seed
 ``S``, turns them into context-labelled demonstrations on the leaf problems of the method
@@ -125,6 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
 
         pl = sub.add_parser("plot", help="the paper's figures from sweep results (chirl.plots)")
         add_plot_arguments(pl)
+    from chirl.roads._cli import add_roads_arguments
+
+    ro = sub.add_parser("roads", help="the driving section: cost maps from top-down images (chirl.roads)")
+    add_roads_arguments(ro)
     return p
 
 
@@ -159,6 +164,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
+    if a.command == "roads":
+        from chirl.roads._cli import run_roads
+
+        return run_roads(a)
     if a.command in ("bench", "tune", "plot"):
         from chirl.bench import run_bench, run_tune
         from chirl.plots import run_plot
