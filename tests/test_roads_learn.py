@@ -399,6 +399,14 @@ def test_cli_train_json_keys(fake_load, capsys):
     ):
         assert k in out, k
     assert out["epochs"] == 1 and out["peak_rss_mb"] > 0
+    assert main(["roads", "train", "DATA", "--method", "constant", "--json"]) == 0
+    text = capsys.readouterr().out
+
+    def no_nan(name):
+        raise AssertionError(f"not strict JSON: {name}")
+
+    out = json.loads(text, parse_constant=no_nan)
+    assert out["epochs"] == 0 and out["seconds_per_epoch"] is None
     assert main(["roads", "train", "DATA", "--method", "nope", "--json"]) == 2
 
 
@@ -468,3 +476,44 @@ def test_bench_sweep_resumes_and_table_and_figure_read_it(fake_load, tmp_path, c
     assert "Intersections" in capsys.readouterr().out
     png = cost_figure(sweep, fake_load, tmp_path / "fig.png")
     assert png.stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_cli_end_to_end_on_generated_scenes(tmp_path, capsys):
+    """generate -> train --json -> bench -> table -> figure on 16 highway-env scenes (256 x 256)."""
+    from chirl.cli import main
+
+    data = tmp_path / "data"
+    assert (
+        main(
+            [
+                "roads",
+                "generate",
+                "--out",
+                str(data),
+                "--scenes",
+                "16",
+                "--seed",
+                "3",
+                "--test-fraction",
+                "0.5",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    argv = ["roads", "train", str(data), "--method", "chirl", "--epochs", "1", "--batch-size", "8", "--json"]
+    assert main([*argv, "--samples", "2", "--out", str(tmp_path / "m")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["epochs"] == 1 and out["n_train"] + out["n_test"] == 16
+    assert all(math.isfinite(out[k]) for k in ("nll_full", "mhd_full", "seconds_per_epoch"))
+    assert load_model(out["model_path"]).grid == 64
+    sweep = tmp_path / "sweep"
+    bench = ["roads", "bench", str(data), "--methods", "chirl,constant", "--repeats", "1", "--epochs", "1"]
+    assert main([*bench, "--out", str(sweep), "--batch-size", "8", "--samples", "2", "--no-progress"]) == 0
+    assert main(["roads", "table", str(sweep)]) == 0
+    table = capsys.readouterr().out
+    assert "CHIRL" in table and "constant" in table
+    assert main(["roads", "figure", str(sweep), "--data", str(data), "--out", str(tmp_path / "f.png")]) == 0
+    assert (tmp_path / "f.png").stat().st_size > 10_000

@@ -14,7 +14,8 @@ r"""``chirl roads``: the driving section's command lines (parse, call, print).
 
 ``train --json`` prints one JSON object: ``nll_full``, ``mhd_full``, ``nll_junction``,
 ``mhd_junction`` (test split), ``seconds_per_epoch``, ``epochs``, ``peak_rss_mb`` and the run's
-settings. ``bench`` runs on the ``chirl bench`` harness (resumable; joblib or Dask).
+settings (strict JSON: a number that is not finite, such as a null row's seconds per epoch, is
+``null``). ``bench`` runs on the ``chirl bench`` harness (resumable; joblib or Dask).
 """
 
 from __future__ import annotations
@@ -103,6 +104,17 @@ def _fmt(x: Any, spec: str = ".4g") -> str:
     return "nan" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
 
+def _json_ready(x: Any) -> Any:
+    """NaN (a null row's seconds per epoch, a split without junctions) as JSON null: strict JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_ready(v) for v in x]
+    return x
+
+
 def _train(a: argparse.Namespace) -> int:
     from chirl.bench._cells import _thread_limit
     from chirl.roads._learn import train
@@ -119,7 +131,7 @@ def _train(a: argparse.Namespace) -> int:
         )
     d = res.to_dict()
     if a.json:
-        print(json.dumps(d))
+        print(json.dumps(_json_ready(d)))
         return 0
     print(f"chirl roads train {a.data} --method {res.method} --epochs {res.epochs} --seed {res.seed}")
     print(f"  scenes           {res.n_train} train, {res.n_test} test ({int(d['n_junction'])} at junctions)")

@@ -35,6 +35,8 @@ the uniform policy over the 8 moves (NLL exactly ``(L - 1) log 8``).
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import logging
 import math
 import os
@@ -42,7 +44,7 @@ import pickle
 import resource
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -119,6 +121,30 @@ def load_kernels() -> None:
     maxent_gradient(np.zeros((1, 4, 4)), [np.array([[1, 1], [0, 1], [-1, 1]], dtype=np.int64)])
     torch.set_num_threads(threads)
     _KERNELS_LOADED = True
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim() -> Callable[[int], int] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim  # type: ignore[no-any-return]  # a C function
+    except (OSError, AttributeError):  # not glibc (musl): nothing to trim this way
+        return None
+
+
+def _trim_heap() -> None:
+    """Hand the C heap's free pages back to the system after a step (glibc ``malloc_trim``).
+
+    glibc raises its mmap threshold after the first large buffer is freed, so the activation
+    buffers of later steps come from the heap and stay there when freed: the resident memory of
+    a 300-scene run grew from 907 MB to 1,464 MB over 60 batches of 16 and kept growing (measured,
+    RssAnon), with no object alive. Trimming after each step keeps it at 513 MB; a call takes
+    microseconds. No-op where the C library is not glibc.
+    """
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
 
 def _images_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -269,6 +295,8 @@ def fit(
             loss.backward()
             opt.step()
             total += float(torch.as_tensor(nll).sum())
+            del x, rewards, r64, g, loss
+            _trim_heap()
         history.append(total / n)
         seconds.append(time.perf_counter() - t0)
         bar.set_postfix(nll=f"{history[-1]:.2f}", refresh=False)
@@ -403,6 +431,7 @@ def score_scenes(
             )[0]
             d = _in_grid(demo, grid)
             mhds[start + k] = mpc * float(np.mean([mhd(d, _in_grid(s, grid)) for s in drawn]))
+        _trim_heap()
     junction = np.array([bool(ds.scenes[int(i)].junction) for i in idx_all], dtype=bool)
     return SceneScores(scenes=idx_all, nll=nlls, mhd=mhds, junction=junction)
 
@@ -464,7 +493,7 @@ class RoadsResult:
 
     method: str  # chirl, hirl, deepirl, constant or random
     metrics: dict[str, float]  # evaluate()'s scores on the test split
-    seconds_per_epoch: float  # mean wall time of one epoch (NaN for the null rows)
+    seconds_per_epoch: float  # mean wall time of an epoch's steps (NaN for null rows; no BN pass, no scoring)
     epochs: int  # epochs trained (0 for the null rows)
     peak_rss_mb: float  # peak resident memory of the process at the end of the run (MiB)
     seed: int  # the run's seed
