@@ -289,6 +289,10 @@ class ModularReward(RewardModel):
         Parameter dtype (float32 default).
     seed : int, optional
         Seeds the parameter initialisation (a local generator: the global RNG is untouched).
+    distinct_rows : bool
+        Run the root module on the distinct feature rows only (:meth:`_unique_rows`). Off for
+        inputs whose rows never repeat, such as one flattened image per row (:mod:`chirl.roads`):
+        finding them would sort every batch of images for nothing.
     """
 
     def __init__(
@@ -304,8 +308,10 @@ class ModularReward(RewardModel):
         device: str | torch.device | None = None,
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
+        distinct_rows: bool = True,
     ) -> None:
         super().__init__()
+        self.distinct_rows = bool(distinct_rows)
         if not isinstance(hierarchy, ContextHierarchy):
             raise CHIRLTypeError(f"hierarchy must be a ContextHierarchy; got {type(hierarchy).__name__}")
         self.hierarchy = hierarchy
@@ -401,7 +407,11 @@ class ModularReward(RewardModel):
             module = self.blocks[step.module]
             if step.values is None:  # one parameter set: rows concatenated into one product
                 parts = [outs[p] for p in step.parents]
-                rows = self._unique_rows(resolved, step, parts) if step.module == "root" else None
+                rows = (
+                    self._unique_rows(resolved, step, parts)
+                    if step.module == "root" and self.distinct_rows
+                    else None
+                )
                 if rows is None:
                     xin = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
                     y = module(xin.unsqueeze(0), step.value0).squeeze(0)
