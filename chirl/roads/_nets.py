@@ -459,7 +459,11 @@ class ModularImageReward(RoadsReward):
         else:
             raise ConfigError(f"ModularImageReward builds 'chirl' or 'hirl'; got {method!r}")
         self.method = method
-        self.net = ModularReward(self.net_hierarchy, 3 * s * s, factory=factory, device="cpu", seed=seed)
+        # image rows never repeat: no distinct-row search (it would sort every batch, and keep
+        # the last 16 batches, 200 MB, to look them up again)
+        self.net = ModularReward(
+            self.net_hierarchy, 3 * s * s, factory=factory, device="cpu", seed=seed, distinct_rows=False
+        )
 
     def _net_contexts(self, contexts: Sequence[Context]) -> list[Context]:
         if self.method == "chirl":
@@ -472,10 +476,6 @@ class ModularImageReward(RoadsReward):
         b, g = images.shape[0], self.grid
         rows = images.reshape(b, 1, -1)  # one feature row per image
         out = self.net.forward_groups([(rows, self._net_contexts(contexts))])[0]  # (B, 1, g*g)
-        # ModularReward keeps the root inputs of its last 16 calls to reuse their distinct rows
-        # (feature matrices are fixed in a tabular learner); image batches never come back, and 16
-        # of them are 200 MB (measured: resident memory grew by it over the first 16 batches)
-        self.net._unique.clear()
         return out.reshape(b, g, g)
 
     def penalty(self, contexts: Sequence[Context], l1: float, l2: float) -> torch.Tensor:
