@@ -155,6 +155,10 @@ def _report(r: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: seconds of numba compilation after which a run says it was compiling (as ``hmdp solve``)
+_COMPILE_NOTE_S = 2.0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``chirl`` console script; returns the exit status."""
     from chirl._errors import CHIRLError
@@ -186,33 +190,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         "rules": a.rules,
     }
     opts = {k: v for k, v in opts.items() if v is not None}
+    from hmdp._jit import COMPILE_NOTE, CompileClock
+
+    clock = CompileClock()
     try:
-        result = train(
-            a.domain,
-            method=a.method,
-            trajectories=a.trajectories,
-            epochs=a.epochs,
-            seed=a.seed,
-            lr=a.lr,
-            l1=a.l1,
-            l2=a.l2,
-            episodes=a.episodes,
-            heldout=a.heldout,
-            eval_every=a.eval_every,
-            out=a.out,
-            progress=not a.no_progress and not a.json and sys.stderr.isatty(),
-            device=a.device,
-            domain_options=opts,
-            learner_options=(
-                {} if a.contexts_per_epoch is None else {"contexts_per_epoch": a.contexts_per_epoch}
-            ),
-            unlabelled=a.unlabelled,
-            labelled=a.labelled,
-            em_iterations=a.em_iterations,
-        )
+        with clock:
+            result = train(
+                a.domain,
+                method=a.method,
+                trajectories=a.trajectories,
+                epochs=a.epochs,
+                seed=a.seed,
+                lr=a.lr,
+                l1=a.l1,
+                l2=a.l2,
+                episodes=a.episodes,
+                heldout=a.heldout,
+                eval_every=a.eval_every,
+                out=a.out,
+                progress=not a.no_progress and not a.json and sys.stderr.isatty(),
+                device=a.device,
+                domain_options=opts,
+                learner_options=(
+                    {} if a.contexts_per_epoch is None else {"contexts_per_epoch": a.contexts_per_epoch}
+                ),
+                unlabelled=a.unlabelled,
+                labelled=a.labelled,
+                em_iterations=a.em_iterations,
+            )
     except (CHIRLError, ValueError, TypeError) as exc:
         print(f"chirl train: error: {exc}", file=sys.stderr)
         return 2
+    if clock.seconds() > _COMPILE_NOTE_S and not a.no_progress:
+        # a first run (empty numba cache) spends most of its time here: say so, once
+        print(f"chirl train: {clock.seconds():.1f} s of this run was {COMPILE_NOTE}", file=sys.stderr)
     if a.json:
         print(json.dumps(result))
     else:

@@ -195,3 +195,18 @@ def test_train_one_context_per_epoch_and_heldout(tmp_path, capsys):
     assert len({h.contexts for h in learner.history}) > 1  # sampled, not always the same context
     code, text, _ = run(capsys, *argv)
     assert code == 0 and json.loads(text)["heldout_nll"] is None  # none asked for
+
+
+@pytest.mark.parametrize("compiled", [0.5, 3.0])
+def test_train_says_when_it_compiled(capsys, monkeypatch, compiled):
+    # a first run (empty numba cache) says how long it compiled; a warm run says nothing
+    from hmdp._jit import COMPILE_NOTE, CompileClock
+
+    monkeypatch.setattr(CompileClock, "seconds", lambda self: compiled)
+    code, _, err = run(
+        capsys, "train", "goalnav", "--trajectories", "2", "--epochs", "1", "--episodes", "5", "--json"
+    )
+    assert code == 0
+    assert (COMPILE_NOTE in err) == (compiled > 2.0)
+    if compiled > 2.0:
+        assert "3.0 s of this run" in err
