@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from chirl.bench._cells import BenchError, plan_cells
-from chirl.bench._sweep import run_sweep
+from chirl.bench._sweep import SweepReport, run_sweep
 
 __all__ = ["QUICK", "QuickSettings", "add_bench_arguments", "option_argument", "parse_int_list", "run_bench"]
 
@@ -210,6 +210,11 @@ def run_bench(a: argparse.Namespace) -> int:
         progress=not a.no_progress,
         command=sys.argv,
     )
+    return print_report(report, as_json=a.json)
+
+
+def print_report(report: SweepReport, *, as_json: bool) -> int:
+    """Print a sweep's report (one JSON object on stdout, or a line on stderr); 1 if a cell failed, else 0."""
     summary = {
         "results": str(report.results),
         "planned": report.planned,
@@ -218,7 +223,7 @@ def run_bench(a: argparse.Namespace) -> int:
         "failed": [list(f) for f in report.failed],
         "seconds": round(report.seconds, 3),
     }
-    if a.json:
+    if as_json:
         print(json.dumps(summary))
     else:
         print(

@@ -144,6 +144,7 @@ def _train(a: argparse.Namespace) -> int:
 
 
 def _bench(a: argparse.Namespace) -> int:
+    from chirl.bench._cli import print_report
     from chirl.roads._bench import plan_roads, run_roads_sweep
 
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
@@ -151,25 +152,7 @@ def _bench(a: argparse.Namespace) -> int:
     report = run_roads_sweep(
         cells, a.out, jobs=a.jobs, scheduler=a.scheduler, progress=not a.no_progress, command=sys.argv
     )
-    summary = {
-        "results": str(report.results),
-        "planned": report.planned,
-        "skipped": report.skipped,
-        "completed": report.completed,
-        "failed": [list(f) for f in report.failed],
-        "seconds": round(report.seconds, 3),
-    }
-    if a.json:
-        print(json.dumps(summary))
-    else:
-        print(
-            f"{report.results}: {report.completed} cells run, {report.skipped} already done, "
-            f"{len(report.failed)} failed, {report.seconds:.1f} s",
-            file=sys.stderr,
-        )
-        for label, err in report.failed:
-            print(f"  failed: {label}: {err}", file=sys.stderr)
-    return 1 if report.failed else 0
+    return print_report(report, as_json=a.json)
 
 
 def run_roads(a: argparse.Namespace) -> int:
