@@ -222,3 +222,29 @@ def test_row_ranges_and_reachable_from_against_plain_python():
     src, dst = np.array([0, 1, 3, 4]), np.array([1, 2, 4, 0])
     got = reachable_from(6, src, dst, np.array([3]))
     assert got.tolist() == [True, True, True, True, True, False]  # 3 -> 4 -> 0 -> 1 -> 2; 5 never
+
+
+def test_changed_variables_from_the_code_table_and_from_the_radix_match_plain_python():
+    from hmdp.abstraction._kernels import changed_variables
+
+    space = FactoredSpace([("x", 3), ("y", 4), ("z", 2)])
+    S, A = space.size, 2
+    rng = np.random.default_rng(1)
+    succ = [
+        [sorted(rng.choice(S, size=int(rng.integers(0, 4)), replace=False)) for _ in range(A)]
+        for _ in range(S)
+    ]
+    indptr = np.concatenate([[0], np.cumsum([len(row) for rows in succ for row in rows])]).astype(np.int64)
+    indices = np.array([j for rows in succ for row in rows for j in row], dtype=np.int32)
+    codes = np.array(list(np.ndindex(3, 4, 2)), dtype=np.int32)  # state s = 8 x + 2 y + z
+    radix, shape = space.radix.astype(np.int64), np.asarray(space.shape, dtype=np.int64)
+    states = np.arange(S, dtype=np.int64)
+    for a in range(A):
+        want = [
+            sum(1 << v for v in range(3) if any(codes[s, v] != codes[j, v] for j in succ[s][a]))
+            for s in range(S)
+        ]
+        for table in (codes, np.empty((0, 3), dtype=np.int32)):  # the code table, then codes from the radix
+            out = np.zeros(S, dtype=np.int64)
+            changed_variables(indptr, indices, A, a, states, table, radix, shape, out)
+            assert out.tolist() == want

@@ -295,12 +295,13 @@ class Analyzer:
         bits = np.zeros(states.size, dtype=np.int64)
         found = 0
         for a in acts:
-            _k.changed_variables_div(
+            _k.changed_variables(
                 T.indptr,
                 T.indices,
                 self.mdp.n_actions,
                 int(a),
                 np.ascontiguousarray(states, dtype=np.int64),
+                np.empty((0, len(self.space.shape)), dtype=np.int32),  # no table: codes from the radix
                 self.space.radix.astype(np.int64),
                 np.asarray(self.space.shape, dtype=np.int64),
                 bits,
@@ -322,6 +323,8 @@ class Analyzer:
                 int(a),
                 U,
                 self.codes,
+                self.space.radix.astype(np.int64),
+                np.asarray(self.space.shape, dtype=np.int64),
                 bits,
             )
             hit = {}

@@ -37,12 +37,15 @@ def reachable(indptr, indices, n_actions, start, out):  # pragma: no cover - jit
 
 
 @njit(cache=True)
-def changed_variables(indptr, indices, n_actions, a, states, codes, out):  # pragma: no cover - jitted
+def changed_variables(indptr, indices, n_actions, a, states, codes, radix, shape, out):  # pragma: no cover
     """``out[i]`` (int64 bit mask): the variables that action ``a`` can change from ``states[i]``.
 
-    ``codes`` (int32 [S, k]) holds every state's value codes.
+    ``codes`` (int32 [S, k]) holds every state's value codes; with no rows (int32 [0, k])
+    the codes are computed from the mixed radix ``radix`` / ``shape`` (int64 [k]) instead
+    (no code table). One kernel for both: one compile on a first run.
     """
-    nv = codes.shape[1]
+    nv = radix.shape[0]
+    table = codes.shape[0] > 0
     for i in range(states.shape[0]):
         s = states[i]
         row = s * n_actions + a
@@ -50,7 +53,10 @@ def changed_variables(indptr, indices, n_actions, a, states, codes, out):  # pra
         for k in range(indptr[row], indptr[row + 1]):
             j = indices[k]
             for v in range(nv):
-                if codes[s, v] != codes[j, v]:
+                if table:
+                    if codes[s, v] != codes[j, v]:
+                        mask |= 1 << v
+                elif (s // radix[v]) % shape[v] != (j // radix[v]) % shape[v]:
                     mask |= 1 << v
         out[i] = mask
 
@@ -94,19 +100,3 @@ def row_mismatch(
                 if bad:
                     break
         out[i] = bad
-
-
-@njit(cache=True)
-def changed_variables_div(indptr, indices, n_actions, a, states, radix, shape, out):  # pragma: no cover
-    """As :func:`changed_variables`, computing codes from the mixed radix (no code table)."""
-    nv = radix.shape[0]
-    for i in range(states.shape[0]):
-        s = states[i]
-        row = s * n_actions + a
-        mask = 0
-        for k in range(indptr[row], indptr[row + 1]):
-            j = indices[k]
-            for v in range(nv):
-                if (s // radix[v]) % shape[v] != (j // radix[v]) % shape[v]:
-                    mask |= 1 << v
-        out[i] = mask

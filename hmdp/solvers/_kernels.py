@@ -51,7 +51,9 @@ def row_mass(indptr, indices, weights, terminal, total_out, live_out):  # pragma
 @njit(cache=True)
 def bfs_levels(indptr, indices, seeds, n):  # pragma: no cover - jitted
     """Breadth-first distance [n] from ``seeds`` along the CSR graph; n + 1 where unreached."""
-    dist = np.full(n, n + 1, dtype=np.int64)
+    dist = np.empty(n, dtype=np.int64)
+    for _i in range(dist.shape[0]):  # not np.full: one allocation overload fewer to compile
+        dist[_i] = n + 1
     queue = np.empty(n, dtype=np.int64)
     tail = 0
     for i in range(seeds.shape[0]):
@@ -775,9 +777,13 @@ def policy_system_csr(indptr, indices, weights, terminal, probs, perm, inv):  # 
     cap = indptr[indptr.shape[0] - 1] + n_states
     ptr = np.empty(n_states + 1, dtype=np.int64)
     cols = np.empty(cap, dtype=np.int32)
-    vals = np.empty(cap)
-    acc = np.zeros(n_states)
-    mark = np.full(n_states, -1, dtype=np.int64)
+    vals = np.empty(cap, dtype=np.float64)
+    acc = np.empty(n_states, dtype=np.float64)
+    for _i in range(acc.shape[0]):  # not np.zeros: one allocation overload fewer to compile
+        acc[_i] = 0.0
+    mark = np.empty(n_states, dtype=np.int64)
+    for _i in range(mark.shape[0]):  # not np.full: one allocation overload fewer to compile
+        mark[_i] = -1
     nnz = 0
     for i in range(n_states):
         s = perm[i]

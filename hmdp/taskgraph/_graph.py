@@ -412,7 +412,7 @@ class TaskGraph:
         tutorial's ``Nav(goal)``, called once the door is open) is checked there only. What
         a subtask can do is over-approximated by every primitive of its subtree.
         """
-        from hmdp.taskgraph._kernels import can_terminate, running
+        from hmdp.taskgraph._kernels import termination_bits
 
         subs = self.subtasks
         T = self.mdp.transitions
@@ -432,8 +432,7 @@ class TaskGraph:
             for c in t.subtask_children:
                 children[i] |= bit_of.get(c, np.uint64(0))
         run = np.where(self.reachable & ~self.root.terminal, bit_of[self.root.name], np.uint64(0))
-        running(T.indptr, T.indices, T.data, A, active, actions, children, run)
-        can_terminate(T.indptr, T.indices, T.data, A, active, actions, ok)
+        termination_bits(T.indptr, T.indices, T.data, A, active, actions, children, run, ok)
         for t in subs:
             if not getattr(t.spec, "must_terminate", True):
                 continue
