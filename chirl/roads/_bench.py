@@ -427,7 +427,7 @@ def cost_figure(
 
     One row per context (8): a test image of that context with its demonstrated path, then the
     cost map (``-reward``) of CHIRL, HIRL and DeepIRL (repeat 0's models in ``SWEEP/models/``),
-    each on its own colour scale, with the path drawn over it.
+    each on its own colour scale (bright: low cost, as in the paper), with the path dotted over it.
 
     Parameters
     ----------
@@ -484,10 +484,12 @@ def cost_figure(
             else:
                 with torch.no_grad():
                     r = model(_images_tensor(img, torch.device("cpu")), [ctx])[0].numpy()
-                ax.imshow(-r, cmap="viridis")
-                ax.plot(inside[:, 1], inside[:, 0], color="red", lw=0.8)
+                # bright = low cost (high reward), as in the paper's figure; the path dotted so
+                # the cells under it stay visible
+                ax.imshow(-r, cmap="viridis_r")
+                ax.plot(inside[:, 1], inside[:, 0], color="red", lw=0.6, ls=":")
             if row == 0:
-                ax.set_title(f"{METHOD_NAMES[m]} cost", fontsize=9)
+                ax.set_title(f"{METHOD_NAMES[m]} cost (bright: low)", fontsize=9)
         if row == 0:
             axes[0, 0].set_title(f"image ({split} scene)", fontsize=9)
     for ax in axes.flat:
