@@ -51,3 +51,13 @@ def test_unlabelled_page_code_runs() -> None:
     res = ns["res"]
     assert res.history[-1].label_accuracy == pytest.approx(1.0)  # type: ignore[attr-defined]
     assert all(b >= a - 1e-6 for a, b in zip(res.objectives[1:], res.objectives[2:], strict=False))  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
+def test_driving_page_code_runs() -> None:
+    """docs/driving.md's example: generate a small set, train CHIRL two epochs, plan a batch."""
+    ns = run_page(ROOT / "docs" / "driving.md")
+    ds, res, sol = ns["ds"], ns["res"], ns["sol"]
+    assert ds.n_scenes == 16 and ds.images([0]).shape == (1, 256, 256, 3)  # type: ignore[attr-defined]
+    assert res.train_nll[1] < res.train_nll[0]  # type: ignore[attr-defined]
+    assert sol.values.shape == (1, 64, 64) and sol.converged.all()  # type: ignore[attr-defined]
