@@ -115,12 +115,34 @@ def load_kernels() -> None:
     global _KERNELS_LOADED
     if _KERNELS_LOADED:
         return
+    _limit_arenas()
     from chirl.roads._softvi import maxent_gradient
 
     threads = torch.get_num_threads()
     maxent_gradient(np.zeros((1, 4, 4)), [np.array([[1, 1], [0, 1], [-1, 1]], dtype=np.int64)])
     torch.set_num_threads(threads)
     _KERNELS_LOADED = True
+
+
+#: glibc's ``mallopt`` parameter for the number of malloc arenas
+_M_ARENA_MAX = -8
+
+
+def _limit_arenas(n: int = 2) -> None:
+    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``, as ``MALLOC_ARENA_MAX=n``).
+
+    Each thread that allocates (torch's intra-op pool, numba's workers) otherwise gets an arena of
+    its own, which ``malloc_trim`` does not shrink as well as the main one: with two threads a CHIRL
+    run's peak resident memory grew with the number of training scenes (1.03 GB at 256, 1.64 GB at
+    800; measured), and with the cap it stays flat (0.95 and 1.07 GB, the difference the image
+    memmap's pages). Set before the first parallel launch. No-op where the C library is not glibc.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(_M_ARENA_MAX, int(n))
+    except (OSError, AttributeError):  # not glibc (musl): nothing to set
+        return
 
 
 @functools.lru_cache(maxsize=1)
