@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from hmdp.solvers._kernels import bfs_levels
+from hmdp.solvers._kernels import bfs_levels, falses, minus_ones_i64, zeros_f64, zeros_i64
 
 # ---- building a subtask's model ---------------------------------------------------------------------
 # One pass over the model's rows in CSR order (representative i, child column j): each column is a
@@ -98,9 +98,7 @@ def _build_rows(
     indptr[0] = 0
     indices = np.empty(m, dtype=np.int32)
     weights = np.empty(m, dtype=np.float64)
-    zmark = np.empty(n, dtype=np.bool_)
-    for _i in range(zmark.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        zmark[_i] = False
+    zmark = falses(n)
     zbuf = np.empty(n, dtype=np.int64)
     nz = 0
     keys = np.empty(m, dtype=np.int64)  # at most one exit per entry; only the first ne are touched
@@ -394,9 +392,7 @@ def sub_model(indptr, indices, weights, zidx, n, n_states, n_cols):  # pragma: n
     pos = np.empty(n, dtype=np.int64)  # read only at successors, which are in zidx
     for i in range(nz):
         pos[zidx[i]] = i
-    out_ptr = np.empty((nz + ne) * n_cols + 1, dtype=np.int64)
-    for _i in range(out_ptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        out_ptr[_i] = 0
+    out_ptr = zeros_i64((nz + ne) * n_cols + 1)
     for i in range(nz):
         s = zidx[i]
         for a in range(n_cols):
@@ -461,9 +457,7 @@ def _greedy(indptr, indices, weights, R, avail, s, n_cols, v):  # pragma: no cov
 @njit(cache=True)
 def closed_form_policy(indptr, indices, weights, R, avail, n, n_cols, v):  # pragma: no cover - jitted
     """Greedy action (:func:`_greedy`) of every active state from the values ``v`` of its successors."""
-    policy = np.empty(n, dtype=np.int64)
-    for _i in range(policy.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        policy[_i] = 0
+    policy = zeros_i64(n)
     for s in range(n):
         policy[s] = _greedy(indptr, indices, weights, R, avail, s, n_cols, v)[0]
     return policy
@@ -578,19 +572,13 @@ def split_pass(
         real[s] = x
         if with_extra:
             extra[s] = y
-    k_ptr = np.empty(n + 1 if need_kernel else 1, dtype=np.int64)
-    for _i in range(k_ptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        k_ptr[_i] = 0
+    k_ptr = zeros_i64(n + 1 if need_kernel else 1)
     if not need_kernel:
         return policy, k_ptr, np.empty(0, dtype=np.int32), np.empty(0, dtype=np.float64)
     k_idx = np.empty(bound, dtype=np.int32)
     k_val = np.empty(bound, dtype=np.float64)
-    acc = np.empty(ne, dtype=np.float64)
-    for _i in range(acc.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        acc[_i] = 0.0
-    mark = np.empty(ne, dtype=np.int64)
-    for _i in range(mark.shape[0]):  # not np.full: one allocation overload fewer to compile
-        mark[_i] = -1
+    acc = zeros_f64(ne)
+    mark = minus_ones_i64(ne)
     touched = np.empty(ne, dtype=np.int64)
     used = 0
     for s in range(n):
@@ -654,25 +642,15 @@ def policy_rows(indptr, indices, weights, n, n_actions, policy, tv):  # pragma: 
                 n_ex += 1
             elif j != s:
                 n_in += 1
-    in_indptr = np.empty(n + 1, dtype=np.int64)
-    for _i in range(in_indptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        in_indptr[_i] = 0
-    ex_indptr = np.empty(n + 1, dtype=np.int64)
-    for _i in range(ex_indptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        ex_indptr[_i] = 0
+    in_indptr = zeros_i64(n + 1)
+    ex_indptr = zeros_i64(n + 1)
     in_cols = np.empty(n_in, dtype=np.int32)
     in_data = np.empty(n_in, dtype=np.float64)
     ex_cols = np.empty(n_ex, dtype=np.int32)
     ex_data = np.empty(n_ex, dtype=np.float64)
-    pself = np.empty(n, dtype=np.float64)
-    for _i in range(pself.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        pself[_i] = 0.0
-    ex_tv = np.empty(n, dtype=np.float64)
-    for _i in range(ex_tv.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        ex_tv[_i] = 0.0
-    zmark = np.empty(n, dtype=np.bool_)
-    for _i in range(zmark.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        zmark[_i] = False
+    pself = zeros_f64(n)
+    ex_tv = zeros_f64(n)
+    zmark = falses(n)
     nz = 0
     a = 0
     b = 0
@@ -715,9 +693,7 @@ def peel(in_indptr, in_cols, inner, everything):  # pragma: no cover - jitted
         for i in range(m):
             pos[inner[i]] = i
     outdeg = np.empty(m, dtype=np.int64)
-    pred_ptr = np.empty(m + 1, dtype=np.int64)
-    for _i in range(pred_ptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        pred_ptr[_i] = 0
+    pred_ptr = zeros_i64(m + 1)
     for i in range(m):
         s = inner[i]
         outdeg[i] = in_indptr[s + 1] - in_indptr[s]
@@ -793,12 +769,8 @@ def eval_rows(
     the buffers are never reallocated here: rebinding arrays in the loop costs reference
     counting on every access).
     """
-    acc = np.empty(n_exits, dtype=np.float64)
-    for _i in range(acc.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        acc[_i] = 0.0
-    mark = np.empty(n_exits, dtype=np.int64)
-    for _i in range(mark.shape[0]):  # not np.full: one allocation overload fewer to compile
-        mark[_i] = -1
+    acc = zeros_f64(n_exits)
+    mark = minus_ones_i64(n_exits)
     touched = np.empty(n_exits, dtype=np.int64)
     cap = k_cols.shape[0]
     for t in range(start, order.shape[0]):
@@ -858,9 +830,7 @@ def eval_rows(
 def compact_rows(k_start, k_len, k_cols, k_vals):  # pragma: no cover - jitted
     """CSR arrays (indptr int64, indices int32, data) of the rows stored at ``k_start`` / ``k_len``."""
     n = k_start.shape[0]
-    indptr = np.empty(n + 1, dtype=np.int64)
-    for _i in range(indptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        indptr[_i] = 0
+    indptr = zeros_i64(n + 1)
     for s in range(n):
         indptr[s + 1] = indptr[s] + k_len[s]
     indices = np.empty(indptr[n], dtype=np.int32)
@@ -883,9 +853,7 @@ def z_system(in_indptr, in_cols, in_data, pself, zidx, everything):  # pragma: n
     if not everything:
         for i in range(m):
             pos[zidx[i]] = i
-    indptr = np.empty(m + 1, dtype=np.int64)
-    for _i in range(indptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        indptr[_i] = 0
+    indptr = zeros_i64(m + 1)
     for i in range(m):
         s = zidx[i]
         indptr[i + 1] = indptr[i] + 1 + in_indptr[s + 1] - in_indptr[s]
@@ -909,9 +877,7 @@ def z_system(in_indptr, in_cols, in_data, pself, zidx, everything):  # pragma: n
 def gather_rows(ex_indptr, ex_cols, ex_data, zidx):  # pragma: no cover - jitted
     """CSR of the rows ``zidx`` of the policy's exit entries."""
     m = zidx.shape[0]
-    indptr = np.empty(m + 1, dtype=np.int64)
-    for _i in range(indptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        indptr[_i] = 0
+    indptr = zeros_i64(m + 1)
     for i in range(m):
         s = zidx[i]
         indptr[i + 1] = indptr[i] + ex_indptr[s + 1] - ex_indptr[s]
@@ -961,9 +927,7 @@ def bfs_order(indptr, indices, weights, avail, n, n_states, n_cols):  # pragma: 
     Index order within a distance; states that cannot reach an exit last (the order of
     ``hmdp.solvers``' Gauss-Seidel, exits left out).
     """
-    pred_ptr = np.empty(n_states + 1, dtype=np.int64)
-    for _i in range(pred_ptr.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        pred_ptr[_i] = 0
+    pred_ptr = zeros_i64(n_states + 1)
     for s in range(n):
         for a in range(n_cols):
             if not avail[s, a]:
@@ -994,9 +958,7 @@ def bfs_order(indptr, indices, weights, avail, n, n_states, n_cols):  # pragma: 
     dist = bfs_levels(pred_ptr, pred, seeds, n_states)  # from the exits, backwards
     # stable counting sort of the active states by distance
     top = n_states + 2
-    count = np.empty(top + 1, dtype=np.int64)
-    for _i in range(count.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        count[_i] = 0
+    count = zeros_i64(top + 1)
     for s in range(n):
         count[dist[s] + 1] += 1
     for d in range(top):
@@ -1068,9 +1030,7 @@ def gs_solve(
         if coef * res <= tol:
             converged = True
             break
-    policy = np.empty(n, dtype=np.int64)
-    for _i in range(policy.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        policy[_i] = 0
+    policy = zeros_i64(n)
     for s in range(n):
         policy[s] = _best_action(indptr, indices, weights, R, avail, s, n_cols, v)[1]
     return it, res, converged, policy
@@ -1128,9 +1088,7 @@ def components(in_indptr, in_cols, zidx, everything):  # pragma: no cover - jitt
                 else:
                     parent[a] = b
     label = np.empty(m, dtype=np.int64)
-    ids = np.empty(m, dtype=np.int64)
-    for _i in range(ids.shape[0]):  # not np.full: one allocation overload fewer to compile
-        ids[_i] = -1
+    ids = minus_ones_i64(m)
     nc = 0
     for i in range(m):
         a = i

@@ -20,6 +20,49 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+# ---- allocation ---------------------------------------------------------------------------------
+# np.zeros / np.full inside a kernel compile numba's allocation overloads for every dtype and shape
+# they meet (about 1 s of a cold hierarchical solve, measured); kernels allocate through these four
+# instead, each with one signature (a length), compiled once. The fill value is not an argument: a
+# constant argument can compile a specialisation of its own.
+
+
+@njit(cache=True)
+def zeros_i64(n):  # pragma: no cover - jitted
+    """``np.zeros(n, np.int64)``."""
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        out[i] = 0
+    return out
+
+
+@njit(cache=True)
+def minus_ones_i64(n):  # pragma: no cover - jitted
+    """``np.full(n, -1, np.int64)``."""
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        out[i] = -1
+    return out
+
+
+@njit(cache=True)
+def zeros_f64(n):  # pragma: no cover - jitted
+    """``np.zeros(n)``."""
+    out = np.empty(n, dtype=np.float64)
+    for i in range(n):
+        out[i] = 0.0
+    return out
+
+
+@njit(cache=True)
+def falses(n):  # pragma: no cover - jitted
+    """``np.zeros(n, np.bool_)``."""
+    out = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        out[i] = False
+    return out
+
+
 # ---- checks and row statistics ---------------------------------------------------------
 
 
@@ -778,12 +821,8 @@ def policy_system_csr(indptr, indices, weights, terminal, probs, perm, inv):  # 
     ptr = np.empty(n_states + 1, dtype=np.int64)
     cols = np.empty(cap, dtype=np.int32)
     vals = np.empty(cap, dtype=np.float64)
-    acc = np.empty(n_states, dtype=np.float64)
-    for _i in range(acc.shape[0]):  # not np.zeros: one allocation overload fewer to compile
-        acc[_i] = 0.0
-    mark = np.empty(n_states, dtype=np.int64)
-    for _i in range(mark.shape[0]):  # not np.full: one allocation overload fewer to compile
-        mark[_i] = -1
+    acc = zeros_f64(n_states)
+    mark = minus_ones_i64(n_states)
     nnz = 0
     for i in range(n_states):
         s = perm[i]
