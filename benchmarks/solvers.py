@@ -144,6 +144,47 @@ def time_ours(prep: Any, repeats: int) -> dict[str, float]:
     return res
 
 
+#: sweeps in the per-call comparison (issue 23: ``value_iteration(mdp, max_iter=20)``)
+CALL_SWEEPS = 20
+
+
+def time_per_call(
+    mdp: TabularMDP, prep: Any, P: sp.csr_matrix, R: np.ndarray, repeats: int
+) -> dict[str, float]:
+    """20 sweeps three ways, 2 threads: bare kernel loop, the public ``value_iteration``, scipy.
+
+    ``value_iteration(tol=0, max_iter=20)`` runs exactly 20 Jacobi sweeps and then the greedy
+    ``q`` and policy; its model preparation is cached on the model (as in any repeated call), so
+    the difference to the bare loop is the per-call work around the sweeps.
+    """
+    S = prep.n_states
+    v0 = np.zeros(S)
+
+    def bare() -> np.ndarray:
+        v, out = v0.copy(), np.empty(S)
+        for _ in range(CALL_SWEEPS):
+            chunked(prep, K.sweep_range, K.bellman_sweep, *prep.hard_args, v, out)
+            v, out = out, v
+        return v
+
+    def public() -> np.ndarray:
+        return value_iteration(mdp, tol=0, max_iter=CALL_SWEEPS).values
+
+    def stacked() -> np.ndarray:
+        v = v0.copy()
+        for _ in range(CALL_SWEEPS):
+            v = (R + GAMMA * (P @ v).reshape(R.shape)).max(axis=0)
+        return v
+
+    gap = float(np.abs(public() - bare()).max())  # the same 20 iterates (no midpoint shift at tol=0)
+    return {
+        "bare_20": median_time(bare, repeats),
+        "vi_20": median_time(public, repeats),
+        "scipy_20": median_time(stacked, repeats),
+        "vi_vs_bare_maxdiff": gap,
+    }
+
+
 def time_scipy(P: sp.csr_matrix, R: np.ndarray, repeats: int) -> float:
     S = R.shape[1]
     v = np.random.default_rng(1).random(S)
@@ -268,6 +309,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-qe-solve", action="store_true", help="skip QuantEcon's full value iteration")
     ap.add_argument("--no-taxi", action="store_true", help="skip the Taxi 50x50 row")
     ap.add_argument("--sweeps-only", action="store_true", help="time sweeps and probes only (no solves)")
+    ap.add_argument(
+        "--per-call",
+        action="store_true",
+        help="time 20-sweep calls at every size (default: the parallel sizes)",
+    )
     ap.add_argument("--json", default=None, help="write raw numbers to this file")
     args = ap.parse_args(argv)
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
@@ -301,6 +347,10 @@ def main(argv: list[str] | None = None) -> int:
         r.update(time_ours(prep, repeats))
         P, R = action_major(mdp)
         r["scipy"] = time_scipy(P, R, repeats)
+        if S >= PARALLEL_MIN_STATES or args.per_call:
+            numba.set_num_threads(2 if numba.config.NUMBA_NUM_THREADS >= 2 else 1)
+            r["per_call"] = time_per_call(mdp, prep, P, R, max(3, repeats // 2))
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
         del P, R
         ddp = quantecon_ddp(mdp)
         r["quantecon"] = time_quantecon(ddp, S, repeats)
@@ -412,6 +462,34 @@ def main(argv: list[str] | None = None) -> int:
             ]
         )
     print(table(hdr, rows))
+
+    pc = [r for r in sweep_rows if "per_call" in r]
+    if pc:
+        print(f"\n## Per-call overhead: {CALL_SWEEPS} sweeps on 2 threads (median)\n")
+        hdr = [
+            "S",
+            f"{CALL_SWEEPS} bare kernel sweeps",
+            f"value_iteration(max_iter={CALL_SWEEPS})",
+            "public / bare",
+            f"scipy {CALL_SWEEPS} sweeps",
+            "scipy / public",
+            "max |diff| public vs bare",
+        ]
+        rows = []
+        for r in pc:
+            c = r["per_call"]
+            rows.append(
+                [
+                    f"{r['S']:.0e}",
+                    fmt_t(c["bare_20"]),
+                    fmt_t(c["vi_20"]),
+                    f"{c['vi_20'] / c['bare_20']:.2f}x",
+                    fmt_t(c["scipy_20"]),
+                    f"{c['scipy_20'] / c['vi_20']:.2f}x",
+                    f"{c['vi_vs_bare_maxdiff']:.1e}",
+                ]
+            )
+        print(table(hdr, rows))
 
     print("\n## Throughput and bandwidth (bytes of weights + indices + indptr + rewards per sweep)\n")
     hdr = ["S", "MB/sweep", "nnz/s 1t", "nnz/s 2t", "GB/s 1t", "GB/s 2t", "% of 2t stream", "% of 1t stream"]
