@@ -8,11 +8,11 @@ states; 680,000 at N = 50, k = 16), one run:
 - flat: :func:`hmdp.solvers.value_iteration` (Jacobi, tol 1e-8), the faster of 1 and all
   numba threads (on a shared, loaded machine the parallel sweep can lose);
 - hierarchical: :func:`hmdp.solvers.solve_hierarchy` with state abstraction and the safety
-  check: the first solve of a graph (it runs the check and finds the abstract state sets,
-  cached per graph, like the model) and later solves (best of three), split into building
-  the abstract subtask models and solving them; then, timed apart, the full-state pass over
-  the states outside the checked scope (not reachable from ``mdp.initial``), run on first
-  use of their values;
+  check: the first solve of a graph with a fresh ``HierarchyCache`` (it runs the check and finds
+  the abstract state sets, kept in the cache) and later solves with the same cache (best of
+  three), split into building the abstract subtask models and solving them; then, timed
+  apart, the full-state pass over the states outside the checked scope (not reachable from
+  ``mdp.initial``), run on first use of their values;
 - wall and CPU (``time.process_time``) seconds and the load average (JSON ``load_avg``), peak
   traced memory (``tracemalloc``, numpy allocations included), stored values (flat: S x A Q
   values; hierarchical: completion values C(i, s, a) over active abstract states and callable
@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from hmdp.domains import taxi, taxi_graph
-from hmdp.solvers import solve_hierarchy, value_iteration
+from hmdp.solvers import HierarchyCache, solve_hierarchy, value_iteration
 
 DIETTERICH = {"flat Q values": 3000, "MAXQ values with abstraction": 632}
 
@@ -77,21 +77,22 @@ def run_one(n: int, k: int, slip: float, tol: float) -> dict[str, Any]:
     value_iteration(mdp, tol=tol, n_threads=1)
     f_mem = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
-    # first solve: the safety check and the abstract state sets (cached per graph), then the solve
+    # first solve: the safety check and the abstract state sets (kept in the fresh cache), then the solve
+    cache = HierarchyCache()
     t0, c0 = time.perf_counter(), time.process_time()
-    first = solve_hierarchy(graph, check=True, tol=1e-9)
+    first = solve_hierarchy(graph, check=True, tol=1e-9, cache=cache)
     first_wall, first_cpu = time.perf_counter() - t0, time.process_time() - c0
-    # later solves of the same graph (the analysis reused): the best of three
+    # later solves of the same graph with the same cache (the analysis reused): the best of three
     best = (np.inf, np.inf, None)
     for _ in range(3):
         t0, c0 = time.perf_counter(), time.process_time()
-        hs = solve_hierarchy(graph, check=True, tol=1e-9)
+        hs = solve_hierarchy(graph, check=True, tol=1e-9, cache=cache)
         w, c = time.perf_counter() - t0, time.process_time() - c0
         if w < best[0]:
             best = (w, c, hs)
     h_wall, h_cpu, hs = best
     tracemalloc.start()
-    solve_hierarchy(graph, check=True, tol=1e-9)
+    solve_hierarchy(graph, check=True, tol=1e-9, cache=cache)
     h_mem = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
     live = ~mdp.terminal & graph.reachable

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from chirl._maxent import state_reward_model
 from chirl._problems import LeafProblem, _exit_keys, leaf_rewards_to_abstract
 from hmdp import SMDP
 from hmdp._hpolicy import HierarchicalPolicy
+
+if TYPE_CHECKING:
+    from hmdp.solvers import HierarchyCache
 
 __all__ = [
     "TIE_TOLERANCE",
@@ -193,6 +196,7 @@ def plan(
     rewards: Mapping[Context, np.ndarray] | Mapping[str, np.ndarray],
     *,
     tol: float = 1e-10,
+    cache: HierarchyCache | None = None,
 ) -> PlanResult:
     """Plan with learned leaf rewards into a :class:`LearnedPolicy` (see the module docstring).
 
@@ -204,6 +208,10 @@ def plan(
         Learned leaf rewards on each problem's leaf states (:meth:`chirl.CHIRL.rewards`).
     tol : float
         Tolerance of the solves.
+    cache : hmdp.solvers.HierarchyCache, optional
+        Passed to ``solve_hierarchy``: a caller that plans on the same graph again and again
+        (every epoch's evaluation) keeps one beside the graph, so later plans skip the
+        graph's analysis and reuse the models' structure. The numbers are the same without it.
     """
     from hmdp.solvers import solve_hierarchy, value_iteration
 
@@ -232,6 +240,7 @@ def plan(
         tol=tol,
         rewards={k: v[0] for k, v in path_rewards.items()},
         terminal_rewards={k: v[1] for k, v in path_rewards.items()},
+        cache=cache,
     )
     leaves: dict[tuple[str, ...], tuple[Any, Sequence[str], np.ndarray]] = {}
     values: dict[tuple[str, ...], np.ndarray] = {}

@@ -21,13 +21,14 @@ import importlib, json, pkgutil
 import numpy as np, numba
 import hmdp
 from hmdp.domains import taxi
-from hmdp.solvers import solve_hierarchy, value_iteration
+from hmdp.solvers import HierarchyCache, solve_hierarchy, value_iteration
 for slip in (0.0, 0.2):
     dom = taxi.make(size=5, terminals=4, slip=slip)
     value_iteration(dom.mdp)
-    solve_hierarchy(dom.graph)
-    solve_hierarchy(dom.graph)
-    solve_hierarchy(dom.graph, rewards={"Nav(R)": np.linspace(-1.0, 0.0, 25)})
+    cache = HierarchyCache()
+    solve_hierarchy(dom.graph, cache=cache)
+    solve_hierarchy(dom.graph, cache=cache)
+    solve_hierarchy(dom.graph, rewards={"Nav(R)": np.linspace(-1.0, 0.0, 25)}, cache=cache)
 sigs = {}
 for m in pkgutil.walk_packages(hmdp.__path__, "hmdp."):
     if m.name.endswith("__main__"):

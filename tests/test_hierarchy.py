@@ -160,22 +160,25 @@ def test_taxi_states_outside_the_checked_scope_are_solved_on_full_states():
 
 
 def test_check_and_fibers_are_cached_per_graph():
-    import hmdp.solvers._hierarchy as H
     from hmdp import AbstractionError
+    from hmdp.solvers import HierarchyCache
 
     d = taxi.make(5, 4, slip=0.2)
-    first = solve_hierarchy(d.graph)
-    an = H._analysis(d.graph, True, True)[0]
-    again = solve_hierarchy(d.graph, rewards={"Nav(R)": -2 * np.ones(25)})
-    assert H._analysis(d.graph, True, True)[0] is an  # reused, not recomputed
-    base = solve_hierarchy(d.graph)
+    cache = HierarchyCache()
+    first = solve_hierarchy(d.graph, cache=cache)
+    an = cache._analyses[(True, True)][0]
+    again = solve_hierarchy(d.graph, rewards={"Nav(R)": -2 * np.ones(25)}, cache=cache)
+    assert cache._analyses[(True, True)][0] is an  # reused, not recomputed
+    base = solve_hierarchy(d.graph, cache=cache)
     np.testing.assert_allclose(base.values, first.values, atol=1e-12)
     assert not np.allclose(again.solution("Nav(R)").values, first.solution("Nav(R)").values)
     # an unsafe graph is not cached: it raises every time
     fickle = taxi.make(5, 4, fickle=True)
+    unsafe = HierarchyCache()
     for _ in range(2):
         with pytest.raises(AbstractionError):
-            solve_hierarchy(fickle.graph)
+            solve_hierarchy(fickle.graph, cache=unsafe)
+    assert not unsafe._analyses
 
 
 def test_gymnasium_taxi_model():

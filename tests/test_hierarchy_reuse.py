@@ -1,7 +1,7 @@
 """solve_hierarchy's fast paths: structure reused across solves, its Gauss-Seidel, its exact evaluation.
 
 Every check is against an independent answer: a solve on a freshly built graph (nothing cached),
-``value_iteration`` itself, or a dense linear solve.
+``value_iteration`` itself, or a dense linear solve. The repeated solves share one ``HierarchyCache``.
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import hmdp.solvers._hierarchy as H
 from hmdp import SMDP
 from hmdp.domains import taxi
-from hmdp.solvers import solve_hierarchy, value_iteration
+from hmdp.solvers import HierarchyCache, solve_hierarchy, value_iteration
+from hmdp.solvers._hierarchy._evaluation import _evaluate, _gauss_seidel
 
 
 def _assert_same_solution(a, b) -> None:
@@ -56,8 +56,9 @@ def test_resolves_reuse_structure_and_equal_fresh_solves(slip):
         None,
     ]
     kept = []
+    cache = HierarchyCache()
     for rewards in overrides:
-        again = solve_hierarchy(d.graph, rewards=rewards)
+        again = solve_hierarchy(d.graph, rewards=rewards, cache=cache)
         fresh = solve_hierarchy(taxi.make(10, 4, slip=slip).graph, rewards=rewards)
         _assert_same_solution(again, fresh)
         if rewards is None:
@@ -85,12 +86,10 @@ def test_models_built_on_first_use_are_the_models_solved():
     # solution's objective and policy, and a solve on a fresh graph the same tables
     d = taxi.make(10, 4)
     overrides = [{"Nav(R)": -2 * np.ones(100)}, None, {"Nav(G)": -3 * np.ones(100)}]
-    sols = [solve_hierarchy(d.graph, rewards=r) for r in overrides]
+    cache = HierarchyCache()
+    sols = [solve_hierarchy(d.graph, rewards=r, cache=cache) for r in overrides]
     working = [
-        buf
-        for plan in list(H._PLANS.values())
-        if plan.scratch is not None
-        for buf in plan.scratch.bufs.values()
+        buf for plan in cache.plans.values() if plan.scratch is not None for buf in plan.scratch.bufs.values()
     ]
     assert working  # the plans kept their working arrays
     for hs in sols[:2]:
@@ -112,15 +111,17 @@ def test_models_built_on_first_use_are_the_models_solved():
 
 def test_structure_is_reused_only_for_the_same_children_patterns():
     d = taxi.make(10, 4)
-    an = H._analysis(d.graph, True, True)[0]
-    solve_hierarchy(d.graph)
+    cache = HierarchyCache()
+    solve_hierarchy(d.graph, cache=cache)
+    an = cache._analyses[(True, True)][0]
     get = an.nodes[an.path_key[("Root", "Get")]]
     nav = an.nodes[an.path_key[("Root", "Get", "Nav(R)")]]
-    p_get, p_nav = H._PLANS[get].pattern, H._PLANS[nav].pattern
-    solve_hierarchy(d.graph, rewards={"Nav(R)": -2 * np.ones(100)})  # same exits, new weights
-    assert H._PLANS[get].pattern is p_get and H._PLANS[nav].pattern is p_nav
-    solve_hierarchy(d.graph, rewards={"Nav(R)": np.ones(100)})  # Nav(R) never exits: Get's entries change
-    assert H._PLANS[get].pattern is not p_get and H._PLANS[nav].pattern is p_nav
+    p_get, p_nav = cache.plans[get].pattern, cache.plans[nav].pattern
+    solve_hierarchy(d.graph, rewards={"Nav(R)": -2 * np.ones(100)}, cache=cache)  # same exits, new weights
+    assert cache.plans[get].pattern is p_get and cache.plans[nav].pattern is p_nav
+    # Nav(R) never exits: Get's entries change
+    solve_hierarchy(d.graph, rewards={"Nav(R)": np.ones(100)}, cache=cache)
+    assert cache.plans[get].pattern is not p_get and cache.plans[nav].pattern is p_nav
 
 
 def _random_model(rng: np.random.Generator, n: int, ne: int, C: int, gamma: float) -> SMDP:
@@ -151,7 +152,7 @@ def test_gauss_seidel_matches_value_iteration(seed):
     rng = np.random.default_rng(seed)
     m = _random_model(rng, n=int(rng.integers(5, 60)), ne=int(rng.integers(0, 5)), C=3, gamma=0.9)
     n = int((~m.terminal).sum())
-    policy, values, sweeps, converged = H._gauss_seidel(m, n, 1e-10, 10_000)
+    policy, values, sweeps, converged = _gauss_seidel(m, n, 1e-10, 10_000)
     ref = value_iteration(m, tol=1e-10, method="gauss-seidel")
     np.testing.assert_allclose(values, ref.values, rtol=0, atol=1e-12)
     assert sweeps == ref.iterations and converged == ref.converged
@@ -172,7 +173,7 @@ def test_exact_evaluation_against_a_dense_solve(seed, acyclic):
             W, m.rewards, terminal=m.terminal, terminal_values=m.terminal_values, available=m.available
         )
     policy = np.asarray([int(np.flatnonzero(m.available[s])[0]) for s in range(n)])
-    real, extra, kernel = H._evaluate(m, n, C, policy, True, "test")
+    real, extra, kernel = _evaluate(m, n, C, policy, True, "test")
     P = m.weight_matrix().toarray()[np.arange(n) * C + policy]
     A = np.eye(n) - P[:, :n]
     r = m.rewards[np.arange(n), policy]
@@ -215,15 +216,12 @@ def test_bfs_order_against_scipy_shortest_paths(seed, n, n_exits, n_cols):
 
 
 def test_two_threads_solving_one_graph_get_the_serial_values():
-    """The graph's shared scratch and plans (module caches) under two threads at once.
-
-    The kernels hold the GIL for a whole call and restore the shared exit-numbering scratch before
-    they return, so concurrent solves of one graph interleave only between kernel calls.
-    """
+    """One graph's solves from two threads at once, sharing one cache (more: test_hierarchy_cache.py)."""
     import threading
 
     graph = taxi.make(10, 4, slip=0.2).graph
     want = solve_hierarchy(graph, tol=1e-10)
+    cache = HierarchyCache()
     s0 = graph.mdp.space.state(int(np.flatnonzero(graph.mdp.initial)[0]))
     results: list[float] = []
     errors: list[BaseException] = []
@@ -231,7 +229,7 @@ def test_two_threads_solving_one_graph_get_the_serial_values():
     def work() -> None:
         try:
             for _ in range(3):
-                results.append(float(solve_hierarchy(graph, tol=1e-10).value(s0)))
+                results.append(float(solve_hierarchy(graph, tol=1e-10, cache=cache).value(s0)))
         except BaseException as exc:  # reported below, not lost in the thread
             errors.append(exc)
 

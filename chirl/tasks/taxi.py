@@ -104,14 +104,17 @@ class TaxiTask(IRLTask):
     ) -> None:
         super().__init__()
         from hmdp.domains import taxi
-        from hmdp.solvers import solve_hierarchy
+        from hmdp.solvers import HierarchyCache, solve_hierarchy
 
         self.domain = taxi.make(size=size, terminals=terminals, slip=slip, gamma=gamma, rules=rules)
         self.graph = self.domain.graph
+        # every solve of the graph (the expert's, each evaluation's plan) shares its analysis and
+        # models' structure: an evaluation per epoch re-solves it with the learned rewards
+        self.hierarchy_cache = HierarchyCache()
         self.hierarchy = ContextHierarchy.from_taskgraph(self.graph)
         self.flat_hierarchy = ContextHierarchy({"task": ["taxi"]})
         self.max_steps = check_count(max_steps, "max_steps")
-        self.solution = solve_hierarchy(self.graph, abstraction=True)
+        self.solution = solve_hierarchy(self.graph, abstraction=True, cache=self.hierarchy_cache)
         self._solution_full: Any = None
         self.space = self.mdp.space
         self.encoder = OneHotFeatures(self.space)
@@ -170,7 +173,7 @@ class TaxiTask(IRLTask):
         from hmdp.solvers import solve_hierarchy
 
         if self._solution_full is None:
-            self._solution_full = solve_hierarchy(self.graph, abstraction=False)
+            self._solution_full = solve_hierarchy(self.graph, abstraction=False, cache=self.hierarchy_cache)
         return self._solution_full
 
     # -- expert
@@ -229,7 +232,9 @@ class TaxiTask(IRLTask):
             raise ConfigError(
                 "taxi: flat rewards are planned on the flat MDP (flat_policy), not the task graph"
             )
-        return plan(self.graph, self.problems(kind), self.rewards_by_label(rewards, kind))
+        return plan(
+            self.graph, self.problems(kind), self.rewards_by_label(rewards, kind), cache=self.hierarchy_cache
+        )
 
     def flat_policy(self, rewards: Mapping[Any, np.ndarray]) -> np.ndarray:
         """Return the flat learners' policy: optimal for the learned flat reward, ties split, (S, A)."""

@@ -10,6 +10,8 @@ summing to less than 1, terminal states held at ``terminal_values``).
 - :func:`soft_value_iteration` (log-sum-exp, temperature, reward override, finite horizon)
 - :func:`occupancy` (discounted expected visits from a possibly signed start vector)
 - :class:`SolverCache` (memory carried between the solves of one model in a sequence)
+- :func:`solve_hierarchy` (MAXQ on a task graph) and :class:`HierarchyCache` (what its repeated
+  solves of one graph share)
 - :func:`threads` / :func:`max_threads` (the numba threads the kernels run on, for a block of solves)
 
 The maths and the stopping rules are in the module docstrings of
@@ -26,9 +28,17 @@ from hmdp.solvers._results import PolicyIterationResult, SoftValueIterationResul
 from hmdp.solvers._soft import soft_value_iteration
 
 if TYPE_CHECKING:
-    from hmdp.solvers._hierarchy import HierarchySolution, SolvedPolicy, SubtaskSolution, solve_hierarchy
+    from hmdp.solvers._hierarchy import (
+        HierarchyCache,
+        HierarchySolution,
+        SolvedPolicy,
+        SubtaskSolution,
+        solve_hierarchy,
+    )
 
-_LAZY = frozenset({"HierarchySolution", "SolvedPolicy", "SubtaskSolution", "solve_hierarchy"})
+_LAZY = frozenset(
+    {"HierarchyCache", "HierarchySolution", "SolvedPolicy", "SubtaskSolution", "solve_hierarchy"}
+)
 
 
 def __getattr__(name: str) -> Any:
@@ -43,6 +53,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "HierarchyCache",
     "HierarchySolution",
     "PolicyIterationResult",
     "SoftValueIterationResult",
