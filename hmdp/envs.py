@@ -66,9 +66,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.sparse as sp
 
+from hmdp._episodes import EPISODE, EPISODE_VALUES, ended_layout
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP, _gym_space_and_actions
-from hmdp._space import FactoredSpace
 
 if TYPE_CHECKING:
     from hmdp._gym_env import TabularEnv
@@ -83,11 +83,6 @@ __all__ = [
     "make_env",
     "register_envs",
 ]
-
-#: name and values of the variable :func:`from_gymnasium` puts first when it adds ended copies
-EPISODE = "episode"
-EPISODE_VALUES: tuple[str, str] = ("running", "ended")
-
 
 #: gymnasium ids of our registered environments -> the entry point that builds each
 ENV_IDS: dict[str, str] = {
@@ -266,12 +261,10 @@ def from_gymnasium(env: Any, gamma: float) -> TabularMDP:
         )
     # Ended copies: episode is the first variable, so index S + s' is the copy of s' and the
     # first S indices keep gymnasium's order.
-    big = FactoredSpace([(EPISODE, EPISODE_VALUES), *((v.name, v.values) for v in space.variables)])
-    cols2 = np.where(redirect, cols + S, cols)
+    big, cols2, terminal = ended_layout(space, cols, redirect, inert)
     T = sp.csr_matrix((probs, (rows, cols2)), shape=(2 * S * A, 2 * S))
     R = np.zeros((2 * S, A))
     R[:S] = rsum.reshape(S, A)
-    terminal = np.concatenate([inert, np.ones(S, dtype=bool)])
     init2 = None if initial is None else np.concatenate([initial, np.zeros(S)])
     return TabularMDP(T, R, gamma, terminal=terminal, initial=init2, space=big, actions=actions)
 

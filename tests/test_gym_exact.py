@@ -91,7 +91,8 @@ def test_our_taxi_equals_gymnasium_on_every_state_an_episode_visits(rainy):
     delivery ends it. Our model makes the 4 delivered states terminal (value 0, as
     gymnasium's ``terminated``), where P values them at -1 + 20 gamma (pick up and deliver
     again); the 96 others reach those 4 by moves, so their values differ too. The exact
-    model with the ended copies is :func:`hmdp.envs.from_gymnasium`.
+    models with the ended copies are :func:`hmdp.envs.from_gymnasium` and
+    ``taxi.make_mdp(ended_copies=True)`` (tested below).
     """
     P = gym.make("Taxi-v4", is_rainy=rainy).unwrapped.P
     ref = p_value_iteration(P, GAMMA)
@@ -105,3 +106,29 @@ def test_our_taxi_equals_gymnasium_on_every_state_an_episode_visits(rainy):
     np.testing.assert_array_equal(delivered, [0, 85, 410, 475])
     np.testing.assert_allclose(ref[delivered], -1 + 20 * GAMMA, atol=1e-9)
     assert np.all(ours[delivered] == 0)
+
+
+@pytest.mark.parametrize("rainy", [False, True])
+def test_our_taxi_with_ended_copies_equals_gymnasium_at_every_state(rainy):
+    """``make_mdp(ended_copies=True)``: the delivered states live, deliveries enter terminal copies."""
+    P = gym.make("Taxi-v4", is_rainy=rainy).unwrapped.P
+    ref = p_value_iteration(P, GAMMA)
+    mdp = taxi.make_mdp(slip=0.2 if rainy else 0.0, gamma=GAMMA, ended_copies=True)
+    assert mdp.n_states == 1000 and gymnasium_states(mdp) == 500
+    assert not mdp.terminal[:500].any() and mdp.terminal[500:].all()
+    ours = value_iteration(mdp, tol=1e-12).values[:500]
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9)
+    # the same model as the conversion of gymnasium's own table, entry for entry
+    conv = from_gymnasium(gym.make("Taxi-v4", is_rainy=rainy), GAMMA)
+    np.testing.assert_allclose(mdp.transitions.toarray(), conv.transitions.toarray(), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(mdp.rewards, conv.rewards, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(mdp.terminal, conv.terminal)
+    np.testing.assert_allclose(mdp.initial, conv.initial, atol=1e-15)
+    assert mdp.space.names == conv.space.names
+
+
+def test_ended_copies_needs_a_bool_and_counts_its_memory():
+    with pytest.raises(TypeError, match="ended_copies must be a bool"):
+        taxi.make_mdp(ended_copies=1)
+    plain = taxi.memory_estimate(50, 16, model_only=True)
+    assert taxi.memory_estimate(50, 16, model_only=True, ended_copies=True) > plain

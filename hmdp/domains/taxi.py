@@ -78,8 +78,13 @@ Termination: the delivery. The terminal states are the k states reached by it (t
 the destination with the passenger there), exactly the states gymnasium enters with
 ``terminated=True``; their value is 0. The other states with the passenger at the
 destination cannot occur in an episode (gymnasium's docstring counts 400 + 4 reachable
-states) and keep gymnasium's transitions, so the model equals ``env.P`` on every
-non-terminal state. Truncation (gymnasium's 200 steps) is not part of the model.
+states) and keep gymnasium's transitions. Values therefore equal those of ``env.P`` on the 400
+states an episode visits; on the other 100 they differ, because ``P`` values the delivered
+states at ``-1 + 20 gamma`` (its episode ends on the delivery transition, not in the state).
+``make_mdp(..., ended_copies=True)`` is the model that equals ``P`` at every state: it keeps
+the delivered states live and sends each delivery to a terminal copy (1,000 states at size 5,
+the layout of :func:`hmdp.envs.from_gymnasium`). Truncation (gymnasium's 200 steps) is not
+part of the model.
 
 ## Fickle Taxi
 ``fickle=True`` is Dietterich's Fickle Taxi (2000, section 7.1) as a true MDP: the
@@ -121,6 +126,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hmdp._episodes import ended_layout
 from hmdp._errors import ModelError, ModelTypeError
 from hmdp._mdp import TabularMDP
 from hmdp._space import FactoredSpace, check_allocation, model_bytes, solve_bytes, table_build_bytes
@@ -186,6 +192,7 @@ def memory_estimate(
     *,
     model_only: bool = False,
     solve: bool = False,
+    ended_copies: bool = False,
 ) -> int:
     """Estimate the peak bytes of :func:`make` (``model_only``: of :func:`make_mdp`).
 
@@ -199,6 +206,8 @@ def memory_estimate(
         Estimate :func:`make_mdp` alone (no features, no task graph).
     solve : bool
         Add the working memory of a flat solve (``hmdp._space.solve_bytes``).
+    ended_copies : bool
+        As for :func:`make_mdp` (``model_only``): twice the states, the same entries.
 
     Returns
     -------
@@ -209,7 +218,7 @@ def memory_estimate(
     S = n * n * (k + 1) * k * (2 if fickle else 1)
     m = 3 if float(slip) > 0 else 1
     entries = int(S * (4 * m * (1.5 if fickle else 1.0) + 2))
-    build = table_build_bytes(S, len(ACTIONS), entries)
+    build = table_build_bytes(2 * S if ended_copies else S, len(ACTIONS), entries)
     if model_only:
         return build
     v = 5 if fickle else 4
@@ -219,11 +228,13 @@ def memory_estimate(
     return max(build, resident)
 
 
-def _guard(n: int, k: int, slip: float, fickle: bool, *, model_only: bool) -> None:
+def _guard(
+    n: int, k: int, slip: float, fickle: bool, *, model_only: bool, ended_copies: bool = False
+) -> None:
     S = n * n * (k + 1) * k * (2 if fickle else 1)
     call = "make_mdp" if model_only else "make"
     check_allocation(
-        memory_estimate(n, k, slip, fickle, model_only=model_only),
+        memory_estimate(n, k, slip, fickle, model_only=model_only, ended_copies=ended_copies),
         what=f"taxi.{call}(size={n}, terminals={k}{', fickle=True' if fickle else ''})",
         size=f"{S:,} states x {len(ACTIONS)} actions",
     )
@@ -253,6 +264,7 @@ def make_mdp(
     *,
     fickle_probability: float = 0.3,
     rules: str = "gymnasium",
+    ended_copies: bool = False,
 ) -> TabularMDP:
     """Build the flat Taxi model (see the module docstring); :func:`make` wraps it in a :class:`Domain`.
 
@@ -275,11 +287,24 @@ def make_mdp(
         a landmark other than the destination set the passenger down there for -1;
         ``"dietterich"`` counts every ``dropoff`` but the delivery as illegal (-10, the
         passenger stays where it is).
+    ended_copies : bool
+        gymnasium's episode ends on the delivery *transition*; the delivered state itself is live
+        there (``P`` values it at ``-1 + 20 gamma``: pick up and deliver again), and so are the
+        states that reach it by moves. With ``ended_copies`` the model says the same: the
+        delivered states are live, every delivery enters the terminal copy of the state it
+        reaches instead, and the space gets the first variable ``episode`` (``"running"``,
+        ``"ended"``; the layout of :func:`hmdp.envs.from_gymnasium`, :mod:`hmdp._episodes`).
+        Values of states ``0 .. S-1`` then equal those of gymnasium's ``P`` at *every* state
+        (``size=5, terminals=4``: Taxi-v4, ``slip=0.2``: its ``is_rainy``). Without it (the
+        MAXQ model, what :func:`make` and the task graph use) the delivered states are terminal
+        with value 0, and the 100 states with the passenger waiting at its destination, which no
+        episode visits, differ from ``P``.
 
     Returns
     -------
     TabularMDP
-        ``S = N^2 (k+1) k`` states (twice that with ``fickle``), 6 actions.
+        ``S = N^2 (k+1) k`` states (twice that with ``fickle``), 6 actions; ``2 S`` states with
+        ``ended_copies`` (the copies terminal, with no rows).
 
     Raises
     ------
@@ -292,7 +317,9 @@ def make_mdp(
     rules = _check_rules(rules)
     if not isinstance(fickle, (bool, np.bool_)):
         raise ModelTypeError(f"fickle must be a bool; got {type(fickle).__name__}")
-    _guard(n, k, slip, bool(fickle), model_only=True)
+    if not isinstance(ended_copies, (bool, np.bool_)):
+        raise ModelTypeError(f"ended_copies must be a bool; got {type(ended_copies).__name__}")
+    _guard(n, k, slip, bool(fickle), model_only=True, ended_copies=bool(ended_copies))
     sp_ = space(n, k, bool(fickle))
     S = sp_.size
     codes = sp_.decode()  # [S, 4 or 5]
@@ -363,14 +390,21 @@ def make_mdp(
     if flag is not None:
         start &= flag == 0
     initial = start / start.sum()
+    src, act, nxt_all = np.concatenate(parts_s), np.concatenate(parts_a), np.concatenate(parts_s2)
+    rew = np.concatenate(parts_r)
+    if ended_copies:
+        # the delivery (the only dropoff that pays DELIVERY_REWARD) is gymnasium's done transition
+        done = (act == 5) & (rew == DELIVERY_REWARD)
+        sp_, nxt_all, terminal = ended_layout(sp_, nxt_all, done, np.zeros(S, dtype=bool))
+        initial = np.concatenate([initial, np.zeros(S)])
     return TabularMDP.from_table(
         sp_,
         ACTIONS,
-        state=np.concatenate(parts_s),
-        action=np.concatenate(parts_a),
-        next_state=np.concatenate(parts_s2),
+        state=src,
+        action=act,
+        next_state=nxt_all,
         probability=np.concatenate(parts_p),
-        reward=np.concatenate(parts_r),
+        reward=rew,
         gamma=gamma,
         terminal=terminal,
         initial=initial,
