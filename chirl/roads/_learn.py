@@ -351,6 +351,7 @@ def _recalibrate_batch_norm(
         for start in range(0, indices.size, batch_size):
             idx = indices[start : start + batch_size]
             model(_images_tensor(ds.images(idx), device), _contexts(ds.hierarchy, ds, idx))
+            _trim_heap()  # as after a training step: else the freed activations pile up in the heap
     for m, mom in zip(norms, saved, strict=True):
         m.momentum = mom
     model.eval()
