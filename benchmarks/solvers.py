@@ -177,10 +177,23 @@ def time_per_call(
         return v
 
     gap = float(np.abs(public() - bare()).max())  # the same 20 iterates (no midpoint shift at tol=0)
+    stacked()
+    # interleaved rounds: the three see the same machine state (memory bandwidth drifts on a shared VM)
+    rounds = []
+    for _ in range(repeats):
+        row = []
+        for fn in (bare, public, stacked):
+            t = time.perf_counter()
+            fn()
+            row.append(time.perf_counter() - t)
+        rounds.append(row)
+    cols = list(zip(*rounds, strict=True))
     return {
-        "bare_20": median_time(bare, repeats),
-        "vi_20": median_time(public, repeats),
-        "scipy_20": median_time(stacked, repeats),
+        "bare_20": statistics.median(cols[0]),
+        "vi_20": statistics.median(cols[1]),
+        "scipy_20": statistics.median(cols[2]),
+        "vi_over_bare": statistics.median(r[1] / r[0] for r in rounds),
+        "scipy_over_vi": statistics.median(r[2] / r[1] for r in rounds),
         "vi_vs_bare_maxdiff": gap,
     }
 
@@ -349,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         r["scipy"] = time_scipy(P, R, repeats)
         if S >= PARALLEL_MIN_STATES or args.per_call:
             numba.set_num_threads(2 if numba.config.NUMBA_NUM_THREADS >= 2 else 1)
-            r["per_call"] = time_per_call(mdp, prep, P, R, max(3, repeats // 2))
+            r["per_call"] = time_per_call(mdp, prep, P, R, repeats)
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
         del P, R
         ddp = quantecon_ddp(mdp)
@@ -465,14 +478,14 @@ def main(argv: list[str] | None = None) -> int:
 
     pc = [r for r in sweep_rows if "per_call" in r]
     if pc:
-        print(f"\n## Per-call overhead: {CALL_SWEEPS} sweeps on 2 threads (median)\n")
+        print(f"\n## Per-call overhead: {CALL_SWEEPS} sweeps on 2 threads (interleaved rounds, medians)\n")
         hdr = [
             "S",
             f"{CALL_SWEEPS} bare kernel sweeps",
             f"value_iteration(max_iter={CALL_SWEEPS})",
-            "public / bare",
+            "public / bare (per round)",
             f"scipy {CALL_SWEEPS} sweeps",
-            "scipy / public",
+            "scipy / public (per round)",
             "max |diff| public vs bare",
         ]
         rows = []
@@ -483,9 +496,9 @@ def main(argv: list[str] | None = None) -> int:
                     f"{r['S']:.0e}",
                     fmt_t(c["bare_20"]),
                     fmt_t(c["vi_20"]),
-                    f"{c['vi_20'] / c['bare_20']:.2f}x",
+                    f"{c['vi_over_bare']:.2f}x",
                     fmt_t(c["scipy_20"]),
-                    f"{c['scipy_20'] / c['vi_20']:.2f}x",
+                    f"{c['scipy_over_vi']:.2f}x",
                     f"{c['vi_vs_bare_maxdiff']:.1e}",
                 ]
             )
