@@ -274,6 +274,16 @@ class TabularMDP:
             return int(state)
         return self.space.index(state)  # type: ignore[arg-type]  # State or tuple, validated there
 
+    def _csr_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(indptr, indices, data)`` of :attr:`transitions`, read-only, without building a matrix.
+
+        The same arrays (dtypes, read-only flags) that ``transitions`` wraps, for kernels called
+        once per subtask and solve, where a scipy matrix's construction and format check would
+        cost more than the kernel on a small model.
+        """
+        v = self._views
+        return v["indptr"], v["indices"], v["data"]
+
     def successors(self, state: int, action: int) -> tuple[np.ndarray, np.ndarray]:
         """Successor indices and probabilities of ``(state, action)`` (empty for terminal states)."""
         row = state * self.n_actions + action

@@ -247,7 +247,7 @@ def _build_node(
     plan = _plan(graph, an, node, kids, cache)
     n = int(reps.size)
     C = len(task.children)
-    T = mdp.transitions
+    t_ptr, t_idx, t_dat = mdp._csr_views()  # no scipy matrix per solve: a small model's cost
     if reward is None:
         # the model's own rewards: kept (read-only) while they stay the same, so that a solution
         # that builds its model later needs no copy of its own
@@ -319,9 +319,9 @@ def _build_node(
             _hk.build_rows(
                 plan.reps,
                 plan.colkind,
-                T.indptr,
-                T.indices,
-                T.data,
+                t_ptr,
+                t_idx,
+                t_dat,
                 mdp.n_actions,
                 plan.prim_act,
                 float(mdp.gamma),

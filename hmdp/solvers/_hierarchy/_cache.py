@@ -21,6 +21,7 @@ finds them taken allocates its own.
 
 from __future__ import annotations
 
+import math
 import threading
 import weakref
 from collections.abc import Callable
@@ -179,7 +180,7 @@ class _Scratch:
     def get(self, name: str, shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
         """Return an uninitialised array of this shape and dtype (the last one of that name if it fits)."""
         dt = np.dtype(dtype)
-        size = int(np.prod(shape))
+        size = math.prod(shape)  # plain ints: np.prod costs more than the rest of a small solve's call
         buf = self.bufs.get(name)
         if buf is None or buf.dtype != dt or buf.size < size:
             buf = self.bufs[name] = np.empty(size, dtype=dt)
