@@ -544,7 +544,11 @@ class Analyzer:
             fib = phi[rs]
             order = np.argsort(fib, kind="stable")
             fib_sorted = fib[order]
-            members = where_()[np.isin(phi[where_()], fib_sorted)]
+            # a lookup over abstract states, not np.isin (which sorts both arrays): O(states)
+            exiting = np.zeros(proj.size, dtype=bool)
+            exiting[fib_sorted] = True
+            w = where_()
+            members = w[exiting[phi[w]]]
             lo = np.searchsorted(fib_sorted, phi[members], side="left")
             hi = np.searchsorted(fib_sorted, phi[members], side="right")
             pos = order[row_ranges(lo, hi - lo)]
