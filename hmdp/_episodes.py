@@ -46,6 +46,7 @@ def ended_layout(
     """
     S = space.size
     big = FactoredSpace([(EPISODE, EPISODE_VALUES), *((v.name, v.values) for v in space.variables)])
-    cols = np.where(np.asarray(done, dtype=bool), np.asarray(next_state, dtype=np.int64) + S, next_state)
+    nxt = np.asarray(next_state, dtype=np.int64)
+    cols = np.where(np.asarray(done, dtype=bool), nxt + S, nxt)
     term = np.concatenate([np.asarray(terminal, dtype=bool), np.ones(S, dtype=bool)])
-    return big, cols.astype(np.int64), term
+    return big, cols, term
