@@ -133,12 +133,11 @@ def time_ours(prep: Any, repeats: int) -> dict[str, float]:
     S = prep.n_states
     v = np.random.default_rng(1).random(S)
     out = np.empty(S)
+    serial, par = K.hard_sweeps(S, greedy=False)  # the kernels value_iteration picks at this size
     res = {}
     for nt in (1, 2):
         numba.set_num_threads(nt)
-        res[f"ours_{nt}t"] = median_time(
-            lambda: chunked(prep, K.sweep_range, K.bellman_sweep, *prep.hard_args, v, out), repeats
-        )
+        res[f"ours_{nt}t"] = median_time(lambda: chunked(prep, serial, par, *prep.hard_args, v, out), repeats)
         res[f"gather_{nt}t"] = median_time(lambda: _gather_probe(prep.indices, prep.weights, v), repeats)
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     return res
@@ -159,11 +158,12 @@ def time_per_call(
     """
     S = prep.n_states
     v0 = np.zeros(S)
+    serial, par = K.hard_sweeps(S, greedy=False)
 
     def bare() -> np.ndarray:
         v, out = v0.copy(), np.empty(S)
         for _ in range(CALL_SWEEPS):
-            chunked(prep, K.sweep_range, K.bellman_sweep, *prep.hard_args, v, out)
+            chunked(prep, serial, par, *prep.hard_args, v, out)
             v, out = out, v
         return v
 

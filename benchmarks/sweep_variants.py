@@ -1,13 +1,15 @@
 """Probe of Bellman-sweep kernel variants at S = 1e6 (docs/benchmarks.md, "Flat solvers").
 
-Same random model as ``benchmarks/solvers.py``. Times (medians of 7, ms) at 1 and 2 numba
-threads: scipy's action-major baseline, the gather-only probe, the production kernel
-(``sweep_range`` serial, ``bellman_sweep`` over 256 chunks), the same loop with
-``fastmath`` + ``error_model="numpy"``, with fixed-trip ``for`` rows, with 2 / 16 chunks,
-and with a software prefetch of ``v[idx[k + D]]`` (LLVM ``llvm.prefetch``). Every variant
+Same random model as ``benchmarks/solvers.py``. Times (medians of interleaved rounds, ms) at 1 and 2 numba
+threads: scipy's action-major baseline, the gather-only probe, the production kernel at this
+size (``hard_sweeps(S)``: from ``PREFETCH_MIN_STATES`` states on the prefetching
+``sweep_range_far`` serial and ``bellman_sweep_far`` over 256 chunks), the plain loop
+without prefetching (``sweep_range`` / ``bellman_sweep``, with 2 / 16 / 256 chunks), that loop with
+``fastmath`` + ``error_model="numpy"``, with fixed-trip ``for`` rows, and with a software
+prefetch of ``v[idx[k + D]]`` at D = 8 and 128 (the production distance is 32). Every variant
 is checked to give the production kernel's values (exactly; fastmath to rounding). Usage::
 
-    python benchmarks/sweep_variants.py [S]
+    python benchmarks/sweep_variants.py [S] [rounds]
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from numba.core import cgutils, types
 from numba.extending import intrinsic
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchmarks.solvers import _gather_probe, action_major, random_model, time_scipy
+from benchmarks.solvers import GAMMA, _gather_probe, action_major, random_model
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import prepare
 
@@ -109,18 +111,26 @@ def _parallel(kern: Callable[..., Any]) -> Callable[..., Any]:
     return par
 
 
-def _median(fn: Callable[[], Any], repeats: int = 7) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+def _interleaved(cells: dict[str, Callable[[], Any]], rounds: int) -> dict[str, float]:
+    """Median ms of each cell over ``rounds`` rounds that run every cell once, in turn.
+
+    Round-robin rather than one cell's repeats in a row: on a shared VM the memory system's
+    speed drifts by 2x within a minute, and a drift then lands on all cells alike.
+    """
+    for fn in cells.values():
         fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+    ts: dict[str, list[float]] = {k: [] for k in cells}
+    for _ in range(rounds):
+        for k, fn in cells.items():
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    return {k: statistics.median(x) * 1e3 for k, x in ts.items()}
 
 
 def main() -> int:
     S = int(float(sys.argv[1])) if len(sys.argv) > 1 else 1_000_000
+    rounds = int(sys.argv[2]) if len(sys.argv) > 2 else 11
     mdp, _ = random_model(S)
     p = prepare(mdp)
     v = np.random.default_rng(1).random(S)
@@ -128,13 +138,16 @@ def main() -> int:
     out = np.empty(S)
     K.sweep_range(*p.hard_args, v, ref, 0, S)
     P, R = action_major(mdp)
+    serial, par = K.hard_sweeps(S, greedy=False)
     variants = {
-        "production": K.sweep_range,
+        "production": serial,
+        "no-prefetch": K.sweep_range,
         "fastmath": _variant(True, False, 0),
         "for-rows": _variant(False, True, 0),
-        "prefetch32": _variant(False, False, 32),
+        "prefetch8": _variant(False, False, 8),
         "prefetch128": _variant(False, False, 128),
     }
+    parallel = {"production": par, "no-prefetch": K.bellman_sweep}
     for name, kern in variants.items():
         kern(*p.hard_args, v, out, 0, S)
         # fastmath may reassociate the row sums: equal to rounding, the others bit for bit
@@ -142,20 +155,22 @@ def main() -> int:
             np.allclose(out, ref, rtol=1e-13, atol=0) if name == "fastmath" else np.array_equal(out, ref)
         ), name
     print(f"# S = {S:,}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    sv = np.random.default_rng(1).random(S)
     for nt in (1, 2):
         numba.set_num_threads(nt)
-        row = {
-            "scipy": time_scipy(P, R, 7) * 1e3,
-            "gather": _median(lambda: _gather_probe(p.indices, p.weights, v)),
+        cells: dict[str, Callable[[], Any]] = {
+            "scipy": lambda: (R + GAMMA * (P @ sv).reshape(R.shape)).max(axis=0),
+            "gather": lambda: _gather_probe(p.indices, p.weights, v),
         }
         for name, kern in variants.items():
-            par = K.bellman_sweep if name == "production" else _parallel(kern)
-            row[f"{name} serial"] = _median(lambda kern=kern: kern(*p.hard_args, v, out, 0, S))
-            for nc in (256,) if name != "production" else (2, 16, 256):
+            wrap = parallel[name] if name in parallel else _parallel(kern)
+            cells[f"{name} serial"] = lambda kern=kern: kern(*p.hard_args, v, out, 0, S)
+            for nc in (2, 16, 256) if name == "no-prefetch" else (256,):
                 lo, hi = np.empty(nc), np.empty(nc)
-                row[f"{name} {nc} chunks"] = _median(
-                    lambda par=par, nc=nc, lo=lo, hi=hi: par(*p.hard_args, v, out, nc, lo, hi)
+                cells[f"{name} {nc} chunks"] = lambda wrap=wrap, nc=nc, lo=lo, hi=hi: wrap(
+                    *p.hard_args, v, out, nc, lo, hi
                 )
+        row = _interleaved(cells, rounds)
         print(f"{nt} thread(s): " + ", ".join(f"{k} {x:.1f} ms" for k, x in row.items()), flush=True)
     print(f"# load average at end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0

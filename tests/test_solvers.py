@@ -133,6 +133,66 @@ def test_gauss_seidel_ordered_solves_shortest_paths_in_few_sweeps():
     np.testing.assert_allclose(jac.values[perm], expect, atol=1e-9)
 
 
+@SETTINGS
+@given(model=any_model, data=st.data())
+def test_prefetching_sweeps_equal_plain_sweeps_and_dense_bellman(model, data):
+    # the *_far kernels (large models) and the plain ones must agree bit for bit, and with a dense
+    # Bellman backup; any state range, any start vector
+    from hmdp.solvers import _kernels as K
+    from hmdp.solvers._common import prepare
+
+    p = prepare(model)
+    d = ref.dense(model)
+    S = d.S
+    v = data.draw(start_vectors(S))
+    lo = data.draw(st.integers(0, S))
+    hi = data.draw(st.integers(lo, S))
+    q = d.R + np.einsum("sat,t->sa", d.W, v)
+    q[~d.available] = -np.inf
+    want = np.where(d.terminal, d.tv, q.max(axis=1))
+    outs = []
+    for serial in (K.sweep_range, K.sweep_range_far):
+        out = np.full(S, np.nan)
+        serial(*p.hard_args, v, out, lo, hi)
+        outs.append(out)
+    for serial in (K.greedy_range, K.greedy_range_far):
+        out, pol = np.full(S, np.nan), np.full(S, -1, dtype=np.int64)
+        serial(*p.hard_args, v, out, pol, lo, hi)
+        outs.append(out)
+        live = ~d.terminal[lo:hi]
+        np.testing.assert_array_equal(pol[lo:hi][live], np.argmax(q[lo:hi][live], axis=1))
+    for out in outs:
+        np.testing.assert_array_equal(out, outs[0])
+        np.testing.assert_allclose(out[lo:hi], want[lo:hi], rtol=1e-12, atol=1e-12 * _scale(want))
+        assert np.isnan(out[:lo]).all() and np.isnan(out[hi:]).all()
+
+
+def test_large_model_sweeps_prefetch_and_solve_exactly():
+    # from PREFETCH_MIN_STATES states value_iteration sweeps with the prefetching kernels, serial
+    # (one compiled solve) and parallel; a ring of that size (each state moves on by 1 at reward 1
+    # or by 2 at reward 0.5) has V = 1 / (1 - gamma), reached by both paths
+    from hmdp.solvers import _kernels as K
+    from hmdp.solvers import max_threads
+    from hmdp.solvers._prefetch import PREFETCH_MIN_STATES
+
+    S, gamma = PREFETCH_MIN_STATES, 0.5
+    assert K.hard_sweeps(S, False) == (K.sweep_range_far, K.bellman_sweep_far)
+    assert K.hard_sweeps(S, True) == (K.greedy_range_far, K.greedy_sweep_far)
+    assert K.hard_sweeps(S - 1, True) == (K.greedy_range, K.greedy_sweep)
+    assert K.vi_solver(S) is K.vi_solve_far and K.vi_solver(S - 1) is K.vi_solve
+    s = np.arange(S)
+    T = sp.csr_matrix((np.ones(2 * S), (np.arange(2 * S), np.stack([(s + 1) % S, (s + 2) % S], 1).ravel())))
+    model = TabularMDP(T, np.stack([np.ones(S), np.full(S, 0.5)], 1), gamma)
+    for n in sorted({1, min(2, max_threads())}):
+        res = value_iteration(model, tol=1e-10, n_threads=n)
+        assert res.converged
+        np.testing.assert_allclose(res.values, 1 / (1 - gamma), rtol=0, atol=1e-10)
+        assert (res.policy == 0).all()
+    assert K.vi_solve_far.signatures  # the serial path ran the prefetching solve
+    if max_threads() > 1:
+        assert K.bellman_sweep_far.signatures
+
+
 def test_results_reproducible_and_thread_independent():
     model = _random_mdp(5000, seed=1)
     a = value_iteration(model, n_threads=1)

@@ -17,8 +17,12 @@ the soft kernels take the (possibly overridden) rewards and test ``available``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import njit, prange
+
+from hmdp.solvers._prefetch import AHEAD, PREFETCH_MIN_STATES, prefetch
 
 # ---- allocation ---------------------------------------------------------------------------------
 # np.zeros / np.full inside a kernel compile numba's allocation overloads for every dtype and shape
@@ -125,40 +129,99 @@ def bfs_levels(indptr, indices, seeds, n):  # pragma: no cover - jitted
 # lets LLVM optimize it as well as a plain @njit loop (inlined prange bodies ran ~1.5x
 # slower). Indices are read as uint32 (validated non-negative), which drops the
 # negative-index wraparound test from the gather; argmax is branch-free.
+# Each serial kernel comes in two compiled forms from one source: without prefetching, and
+# (``*_far``, for models of PREFETCH_MIN_STATES states and more) prefetching the value AHEAD
+# entries ahead (hmdp.solvers._prefetch says why). ``ahead`` is a closure constant, so the
+# form without prefetching compiles to the plain loop; both forms cache on disk.
 
 
-@njit(cache=True)
-def sweep_range(
-    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi
-):  # pragma: no cover
-    """Jacobi sweep ``v_out = max_a R + W v`` on states [lo, hi); returns (min, max) of ``v_out - v``.
+def _make_sweep_range(ahead: int) -> Any:
+    @njit(cache=True)
+    def sweep_range(
+        indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi
+    ):  # pragma: no cover
+        """Jacobi sweep ``v_out = max_a R + W v`` on states [lo, hi); returns (min, max) of ``v_out - v``.
 
-    ``rmask`` [S, A] is the reward with -inf at unavailable pairs (so no availability test
-    is needed); the min / max run over non-terminal states (+inf / -inf when there are none).
-    """
-    n_actions = rmask.shape[1]
-    dmin = np.inf
-    dmax = -np.inf
-    row = lo * n_actions
-    k = indptr[row]
-    for s in range(lo, hi):
-        best = -np.inf
-        for a in range(n_actions):
-            end = indptr[row + 1]
-            acc = rmask[s, a]
-            while k < end:
-                acc += weights[k] * v[np.uint32(indices[k])]
-                k += 1
-            best = max(best, acc)
-            row += 1
-        if terminal[s]:
-            best = terminal_values[s]
-        else:
-            d = best - v[s]
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-        v_out[s] = best
-    return dmin, dmax
+        ``rmask`` [S, A] is the reward with -inf at unavailable pairs (so no availability test
+        is needed); the min / max run over non-terminal states (+inf / -inf when there are none).
+        """
+        n_actions = rmask.shape[1]
+        stop = indices.shape[0] - ahead  # prefetch while k + ahead is an entry
+        dmin = np.inf
+        dmax = -np.inf
+        row = lo * n_actions
+        k = indptr[row]
+        for s in range(lo, hi):
+            best = -np.inf
+            for a in range(n_actions):
+                end = indptr[row + 1]
+                acc = rmask[s, a]
+                while k < end:
+                    if ahead > 0 and k < stop:
+                        prefetch(v, np.uint32(indices[k + ahead]))
+                    acc += weights[k] * v[np.uint32(indices[k])]
+                    k += 1
+                best = max(best, acc)
+                row += 1
+            if terminal[s]:
+                best = terminal_values[s]
+            else:
+                d = best - v[s]
+                dmin = min(dmin, d)
+                dmax = max(dmax, d)
+            v_out[s] = best
+        return dmin, dmax
+
+    return sweep_range
+
+
+def _make_greedy_range(ahead: int) -> Any:
+    @njit(cache=True)
+    def greedy_range(
+        indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
+    ):  # pragma: no cover - jitted
+        """:func:`sweep_range` that also writes the greedy action (first maximizer) to ``policy_out``.
+
+        At terminal states the action is 0.
+        """
+        n_actions = rmask.shape[1]
+        stop = indices.shape[0] - ahead
+        dmin = np.inf
+        dmax = -np.inf
+        row = lo * n_actions
+        k = indptr[row]
+        for s in range(lo, hi):
+            best = -np.inf
+            arg = 0
+            for a in range(n_actions):
+                end = indptr[row + 1]
+                acc = rmask[s, a]
+                while k < end:
+                    if ahead > 0 and k < stop:
+                        prefetch(v, np.uint32(indices[k + ahead]))
+                    acc += weights[k] * v[np.uint32(indices[k])]
+                    k += 1
+                arg = a if acc > best else arg
+                best = max(best, acc)
+                row += 1
+            if terminal[s]:
+                best = terminal_values[s]
+                arg = 0
+            else:
+                d = best - v[s]
+                dmin = min(dmin, d)
+                dmax = max(dmax, d)
+            v_out[s] = best
+            policy_out[s] = arg
+        return dmin, dmax
+
+    return greedy_range
+
+
+sweep_range = _make_sweep_range(0)
+sweep_range_far = _make_sweep_range(AHEAD)
+greedy_range = _make_greedy_range(0)
+greedy_range_far = _make_greedy_range(AHEAD)
 
 
 @njit(cache=True, parallel=True)
@@ -175,41 +238,18 @@ def bellman_sweep(
         dmax_out[c] = b
 
 
-@njit(cache=True)
-def greedy_range(
-    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
+@njit(cache=True, parallel=True)
+def bellman_sweep_far(
+    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, n_chunks, dmin_out, dmax_out
 ):  # pragma: no cover - jitted
-    """:func:`sweep_range` that also writes the greedy action (first maximizer) to ``policy_out``.
-
-    At terminal states the action is 0.
-    """
-    n_actions = rmask.shape[1]
-    dmin = np.inf
-    dmax = -np.inf
-    row = lo * n_actions
-    k = indptr[row]
-    for s in range(lo, hi):
-        best = -np.inf
-        arg = 0
-        for a in range(n_actions):
-            end = indptr[row + 1]
-            acc = rmask[s, a]
-            while k < end:
-                acc += weights[k] * v[np.uint32(indices[k])]
-                k += 1
-            arg = a if acc > best else arg
-            best = max(best, acc)
-            row += 1
-        if terminal[s]:
-            best = terminal_values[s]
-            arg = 0
-        else:
-            d = best - v[s]
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-        v_out[s] = best
-        policy_out[s] = arg
-    return dmin, dmax
+    """:func:`bellman_sweep` with :func:`sweep_range_far` (prefetching) in each chunk."""
+    n_states = rmask.shape[0]
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        a, b = sweep_range_far(indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi)
+        dmin_out[c] = a
+        dmax_out[c] = b
 
 
 @njit(cache=True, parallel=True)
@@ -237,6 +277,40 @@ def greedy_sweep(
         )
         dmin_out[c] = a
         dmax_out[c] = b
+
+
+@njit(cache=True, parallel=True)
+def greedy_sweep_far(
+    indptr,
+    indices,
+    weights,
+    rmask,
+    terminal,
+    terminal_values,
+    v,
+    v_out,
+    policy_out,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """:func:`greedy_sweep` with :func:`greedy_range_far` (prefetching) in each chunk."""
+    n_states = rmask.shape[0]
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        a, b = greedy_range_far(
+            indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
+
+
+def hard_sweeps(n_states: int, greedy: bool) -> tuple[Any, Any]:
+    """Return the (serial, parallel) Jacobi sweep kernels for ``n_states`` (``greedy``: with argmax)."""
+    if n_states >= PREFETCH_MIN_STATES:
+        return (greedy_range_far, greedy_sweep_far) if greedy else (sweep_range_far, bellman_sweep_far)
+    return (greedy_range, greedy_sweep) if greedy else (sweep_range, bellman_sweep)
 
 
 @njit(cache=True)
@@ -705,36 +779,54 @@ def _macqueen_half_width(dmin, dmax, c_lo, c_hi):  # pragma: no cover - jitted
     return (hi - lo) / 2
 
 
-@njit(cache=True)
-def vi_solve(
-    indptr, indices, weights, rmask, terminal, terminal_values, v, tmp, c_lo, c_hi, tol, max_iter
-):  # pragma: no cover - jitted
-    """Jacobi value iteration with :func:`sweep_range` until the MacQueen half-width is ``<= tol``.
+def _make_vi_solve(far: bool) -> Any:
+    @njit(cache=True)
+    def vi_solve(
+        indptr, indices, weights, rmask, terminal, terminal_values, v, tmp, c_lo, c_hi, tol, max_iter
+    ):  # pragma: no cover - jitted
+        """Jacobi value iteration with :func:`sweep_range` until the MacQueen half-width is ``<= tol``.
 
-    ``tol <= 0`` runs exactly ``max_iter`` sweeps. ``tmp`` is a scratch buffer [S]; the last
-    iterate ends in ``v``. Returns ``(sweeps, dmin, dmax)`` of the last sweep.
-    """
-    n_states = v.shape[0]
-    cur = v
-    nxt = tmp
-    dmin = 0.0
-    dmax = 0.0
-    it = 0
-    while it < max_iter:
-        it += 1
-        dmin, dmax = sweep_range(
-            indptr, indices, weights, rmask, terminal, terminal_values, cur, nxt, 0, n_states
-        )
-        cur, nxt = nxt, cur
-        if tol > 0:
-            if not np.isfinite(dmin):
-                break
-            if _macqueen_half_width(dmin, dmax, c_lo, c_hi) <= tol:
-                break
-    if it % 2 == 1:
-        for s in range(n_states):  # (a loop: ``v[:] = tmp`` compiles numba's broadcast checks)
-            v[s] = tmp[s]
-    return it, dmin, dmax
+        ``tol <= 0`` runs exactly ``max_iter`` sweeps. ``tmp`` is a scratch buffer [S]; the last
+        iterate ends in ``v``. Returns ``(sweeps, dmin, dmax)`` of the last sweep.
+        """
+        n_states = v.shape[0]
+        cur = v
+        nxt = tmp
+        dmin = 0.0
+        dmax = 0.0
+        it = 0
+        while it < max_iter:
+            it += 1
+            if far:  # a closure constant: numba prunes the other branch (and its callee)
+                dmin, dmax = sweep_range_far(
+                    indptr, indices, weights, rmask, terminal, terminal_values, cur, nxt, 0, n_states
+                )
+            else:
+                dmin, dmax = sweep_range(
+                    indptr, indices, weights, rmask, terminal, terminal_values, cur, nxt, 0, n_states
+                )
+            cur, nxt = nxt, cur
+            if tol > 0:
+                if not np.isfinite(dmin):
+                    break
+                if _macqueen_half_width(dmin, dmax, c_lo, c_hi) <= tol:
+                    break
+        if it % 2 == 1:
+            for s in range(n_states):  # (a loop: ``v[:] = tmp`` compiles numba's broadcast checks)
+                v[s] = tmp[s]
+        return it, dmin, dmax
+
+    return vi_solve
+
+
+vi_solve = _make_vi_solve(False)
+#: :func:`vi_solve` with :func:`sweep_range_far` (models of PREFETCH_MIN_STATES states and more)
+vi_solve_far = _make_vi_solve(True)
+
+
+def vi_solver(n_states: int) -> Any:
+    """:func:`vi_solve` for a model of ``n_states``: prefetching from PREFETCH_MIN_STATES states on."""
+    return vi_solve_far if n_states >= PREFETCH_MIN_STATES else vi_solve
 
 
 @njit(cache=True)
