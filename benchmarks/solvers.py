@@ -128,18 +128,69 @@ def sweep_bytes(prep: Any) -> int:
 
 
 # ---- measurements ------------------------------------------------------------------------------
-def time_ours(prep: Any, repeats: int) -> dict[str, float]:
-    """Our sweep as value_iteration runs it (serial below PARALLEL_MIN_STATES or on 1 thread)."""
+def interleaved(cells: dict[str, tuple[int, Callable[[], Any]]], rounds: int) -> dict[str, list[float]]:
+    """Seconds of each cell ``name -> (numba threads, fn)`` in each of ``rounds`` rounds.
+
+    Every round runs every cell once, in turn (after one warm-up call each), rather than one
+    cell's repeats in a row: on a shared VM the memory system's speed drifts by 2x within a
+    minute, and a drift then lands on all cells alike. Per-round ratios and medians of the
+    times are the numbers to compare.
+    """
+    for nt, fn in cells.values():
+        numba.set_num_threads(nt)
+        fn()
+    ts: dict[str, list[float]] = {k: [] for k in cells}
+    for _ in range(rounds):
+        for k, (nt, fn) in cells.items():
+            numba.set_num_threads(nt)
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    return ts
+
+
+def per_round(top: list[float], bottom: list[float]) -> float:
+    """Median over rounds of ``top / bottom`` (two cells' times from :func:`interleaved`)."""
+    return statistics.median(t / b for t, b in zip(top, bottom, strict=True))
+
+
+def time_sweeps(prep: Any, P: sp.csr_matrix, R: np.ndarray, repeats: int) -> dict[str, float]:
+    """Medians: our sweep as value_iteration runs it, the gather probe, on 1 and 2 threads; scipy's.
+
+    Ours is serial below PARALLEL_MIN_STATES or on 1 thread, and the prefetching form on large
+    scattered models (``prep.scattered``); all five alternate in each round (:func:`interleaved`).
+    """
     S = prep.n_states
     v = np.random.default_rng(1).random(S)
     out = np.empty(S)
-    serial, par = K.hard_sweeps(S, greedy=False)  # the kernels value_iteration picks at this size
-    res = {}
-    for nt in (1, 2):
-        numba.set_num_threads(nt)
-        res[f"ours_{nt}t"] = median_time(lambda: chunked(prep, serial, par, *prep.hard_args, v, out), repeats)
-        res[f"gather_{nt}t"] = median_time(lambda: _gather_probe(prep.indices, prep.weights, v), repeats)
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    serial, par = K.hard_sweeps(prep.scattered, greedy=False)  # the kernels value_iteration picks
+
+    def ours() -> Any:
+        return chunked(prep, serial, par, *prep.hard_args, v, out)
+
+    def gather() -> Any:
+        return _gather_probe(prep.indices, prep.weights, v)
+
+    def stacked() -> Any:
+        return (R + GAMMA * (P @ v).reshape(R.shape)).max(axis=0)
+
+    two = 2 if numba.config.NUMBA_NUM_THREADS >= 2 else 1
+    cells = {
+        "ours_1t": (1, ours),
+        "ours_2t": (two, ours),
+        "gather_1t": (1, gather),
+        "gather_2t": (two, gather),
+    }
+    cells["scipy"] = (1, stacked)
+    ts = interleaved(cells, repeats)
+    res = {k: statistics.median(x) for k, x in ts.items()}
+    res["scipy_over_ours_1t"] = statistics.median(
+        b / a for a, b in zip(ts["ours_1t"], ts["scipy"], strict=True)
+    )
+    res["scipy_over_ours_2t"] = statistics.median(
+        b / a for a, b in zip(ts["ours_2t"], ts["scipy"], strict=True)
+    )
     return res
 
 
@@ -158,7 +209,7 @@ def time_per_call(
     """
     S = prep.n_states
     v0 = np.zeros(S)
-    serial, par = K.hard_sweeps(S, greedy=False)
+    serial, par = K.hard_sweeps(prep.scattered, greedy=False)
 
     def bare() -> np.ndarray:
         v, out = v0.copy(), np.empty(S)
@@ -177,35 +228,16 @@ def time_per_call(
         return v
 
     gap = float(np.abs(public() - bare()).max())  # the same 20 iterates (no midpoint shift at tol=0)
-    stacked()
-    # interleaved rounds: the three see the same machine state (memory bandwidth drifts on a shared VM)
-    rounds = []
-    for _ in range(repeats):
-        row = []
-        for fn in (bare, public, stacked):
-            t = time.perf_counter()
-            fn()
-            row.append(time.perf_counter() - t)
-        rounds.append(row)
-    cols = list(zip(*rounds, strict=True))
+    nt = numba.get_num_threads()
+    ts = interleaved({"bare": (nt, bare), "vi": (nt, public), "scipy": (nt, stacked)}, repeats)
     return {
-        "bare_20": statistics.median(cols[0]),
-        "vi_20": statistics.median(cols[1]),
-        "scipy_20": statistics.median(cols[2]),
-        "vi_over_bare": statistics.median(r[1] / r[0] for r in rounds),
-        "scipy_over_vi": statistics.median(r[2] / r[1] for r in rounds),
+        "bare_20": statistics.median(ts["bare"]),
+        "vi_20": statistics.median(ts["vi"]),
+        "scipy_20": statistics.median(ts["scipy"]),
+        "vi_over_bare": per_round(ts["vi"], ts["bare"]),
+        "scipy_over_vi": per_round(ts["scipy"], ts["vi"]),
         "vi_vs_bare_maxdiff": gap,
     }
-
-
-def time_scipy(P: sp.csr_matrix, R: np.ndarray, repeats: int) -> float:
-    S = R.shape[1]
-    v = np.random.default_rng(1).random(S)
-
-    def sweep() -> np.ndarray:
-        return (R + GAMMA * (P @ v).reshape(R.shape)).max(axis=0)
-
-    return median_time(sweep, repeats)
 
 
 def quantecon_ddp(mdp: TabularMDP) -> Any:
@@ -357,9 +389,8 @@ def main(argv: list[str] | None = None) -> int:
         nnz = int(prep.indices.shape[0])
         nbytes = sweep_bytes(prep)
         r: dict[str, Any] = {"S": S, "nnz": nnz, "build_s": t_build, "bytes": nbytes}
-        r.update(time_ours(prep, repeats))
         P, R = action_major(mdp)
-        r["scipy"] = time_scipy(P, R, repeats)
+        r.update(time_sweeps(prep, P, R, repeats))
         if S >= PARALLEL_MIN_STATES or args.per_call:
             numba.set_num_threads(2 if numba.config.NUMBA_NUM_THREADS >= 2 else 1)
             r["per_call"] = time_per_call(mdp, prep, P, R, repeats)
@@ -424,9 +455,8 @@ def main(argv: list[str] | None = None) -> int:
                 "build_s": t_build,
                 "bytes": sweep_bytes(prep),
             }
-            taxi_row.update(time_ours(prep, repeats))
             P, R = action_major(tm)
-            taxi_row["scipy"] = time_scipy(P, R, repeats)
+            taxi_row.update(time_sweeps(prep, P, R, repeats))
             if not args.sweeps_only:
                 for nt in (1, 2):
                     t = time.perf_counter()
@@ -440,7 +470,9 @@ def main(argv: list[str] | None = None) -> int:
             raw["taxi"] = taxi_row
 
     # ---- tables
-    print(f"\n## Time per Bellman sweep (median of {repeats})\n")
+    print(
+        f"\n## Time per Bellman sweep (interleaved rounds, median of {repeats}; ratios: median per round)\n"
+    )
     print(f"(ours 2t: below {PARALLEL_MIN_STATES:,} states the solvers run the serial kernel on any threads)")
     hdr = [
         "S",
@@ -467,8 +499,8 @@ def main(argv: list[str] | None = None) -> int:
                 fmt_t(r["scipy"]),
                 fmt_t(r.get("quantecon")),
                 fmt_t(r.get("mdptoolbox")),
-                f"{r['scipy'] / r['ours_2t']:.2f}x",
-                f"{r['scipy'] / r['ours_1t']:.2f}x",
+                f"{r['scipy_over_ours_2t']:.2f}x",
+                f"{r['scipy_over_ours_1t']:.2f}x",
                 f"{r['quantecon'] / r['ours_2t']:.1f}x" if "quantecon" in r else "-",
                 fmt_t(r["gather_2t"]),
                 f"{r['scipy'] / r['gather_2t']:.2f}x",

@@ -1,8 +1,8 @@
 """Probe of Bellman-sweep kernel variants at S = 1e6 (docs/benchmarks.md, "Flat solvers").
 
 Same random model as ``benchmarks/solvers.py``. Times (medians of interleaved rounds, ms) at 1 and 2 numba
-threads: scipy's action-major baseline, the gather-only probe, the production kernel at this
-size (``hard_sweeps(S)``: from ``PREFETCH_MIN_STATES`` states on the prefetching
+threads: scipy's action-major baseline, the gather-only probe, the production kernel for this
+model (``hard_sweeps(prep.scattered)``: on a large scattered model the prefetching
 ``sweep_range_far`` serial and ``bellman_sweep_far`` over 256 chunks), the plain loop
 without prefetching (``sweep_range`` / ``bellman_sweep``, with 2 / 16 / 256 chunks), that loop with
 ``fastmath`` + ``error_model="numpy"``, with fixed-trip ``for`` rows, and with a software
@@ -17,7 +17,6 @@ from __future__ import annotations
 import os
 import statistics
 import sys
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -29,7 +28,7 @@ from numba.core import cgutils, types
 from numba.extending import intrinsic
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchmarks.solvers import GAMMA, _gather_probe, action_major, random_model
+from benchmarks.solvers import GAMMA, _gather_probe, action_major, interleaved, random_model
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import prepare
 
@@ -111,23 +110,6 @@ def _parallel(kern: Callable[..., Any]) -> Callable[..., Any]:
     return par
 
 
-def _interleaved(cells: dict[str, Callable[[], Any]], rounds: int) -> dict[str, float]:
-    """Median ms of each cell over ``rounds`` rounds that run every cell once, in turn.
-
-    Round-robin rather than one cell's repeats in a row: on a shared VM the memory system's
-    speed drifts by 2x within a minute, and a drift then lands on all cells alike.
-    """
-    for fn in cells.values():
-        fn()
-    ts: dict[str, list[float]] = {k: [] for k in cells}
-    for _ in range(rounds):
-        for k, fn in cells.items():
-            t = time.perf_counter()
-            fn()
-            ts[k].append(time.perf_counter() - t)
-    return {k: statistics.median(x) * 1e3 for k, x in ts.items()}
-
-
 def main() -> int:
     S = int(float(sys.argv[1])) if len(sys.argv) > 1 else 1_000_000
     rounds = int(sys.argv[2]) if len(sys.argv) > 2 else 11
@@ -138,7 +120,7 @@ def main() -> int:
     out = np.empty(S)
     K.sweep_range(*p.hard_args, v, ref, 0, S)
     P, R = action_major(mdp)
-    serial, par = K.hard_sweeps(S, greedy=False)
+    serial, par = K.hard_sweeps(p.scattered, greedy=False)
     variants = {
         "production": serial,
         "no-prefetch": K.sweep_range,
@@ -158,19 +140,20 @@ def main() -> int:
     sv = np.random.default_rng(1).random(S)
     for nt in (1, 2):
         numba.set_num_threads(nt)
-        cells: dict[str, Callable[[], Any]] = {
-            "scipy": lambda: (R + GAMMA * (P @ sv).reshape(R.shape)).max(axis=0),
-            "gather": lambda: _gather_probe(p.indices, p.weights, v),
+        cells: dict[str, tuple[int, Callable[[], Any]]] = {
+            "scipy": (1, lambda: (R + GAMMA * (P @ sv).reshape(R.shape)).max(axis=0)),
+            "gather": (nt, lambda: _gather_probe(p.indices, p.weights, v)),
         }
         for name, kern in variants.items():
             wrap = parallel[name] if name in parallel else _parallel(kern)
-            cells[f"{name} serial"] = lambda kern=kern: kern(*p.hard_args, v, out, 0, S)
+            cells[f"{name} serial"] = (nt, lambda kern=kern: kern(*p.hard_args, v, out, 0, S))
             for nc in (2, 16, 256) if name == "no-prefetch" else (256,):
                 lo, hi = np.empty(nc), np.empty(nc)
-                cells[f"{name} {nc} chunks"] = lambda wrap=wrap, nc=nc, lo=lo, hi=hi: wrap(
-                    *p.hard_args, v, out, nc, lo, hi
+                cells[f"{name} {nc} chunks"] = (
+                    nt,
+                    lambda wrap=wrap, nc=nc, lo=lo, hi=hi: wrap(*p.hard_args, v, out, nc, lo, hi),
                 )
-        row = _interleaved(cells, rounds)
+        row = {k: statistics.median(x) * 1e3 for k, x in interleaved(cells, rounds).items()}
         print(f"{nt} thread(s): " + ", ".join(f"{k} {x:.1f} ms" for k, x in row.items()), flush=True)
     print(f"# load average at end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0

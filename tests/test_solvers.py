@@ -167,30 +167,38 @@ def test_prefetching_sweeps_equal_plain_sweeps_and_dense_bellman(model, data):
         assert np.isnan(out[:lo]).all() and np.isnan(out[hi:]).all()
 
 
-def test_large_model_sweeps_prefetch_and_solve_exactly():
-    # from PREFETCH_MIN_STATES states value_iteration sweeps with the prefetching kernels, serial
-    # (one compiled solve) and parallel; a ring of that size (each state moves on by 1 at reward 1
-    # or by 2 at reward 0.5) has V = 1 / (1 - gamma), reached by both paths
+def test_large_scattered_models_sweep_with_prefetching_and_solve_exactly():
+    # a ring of PREFETCH_MIN_STATES states where each state moves on by 1 (reward 1) or by 2
+    # (reward 0.5) has V = 1 / (1 - gamma); its successors lie next to their states, so its sweeps
+    # do not prefetch; the same ring with half-way jumps is scattered and sweeps with the prefetching
+    # kernels, serial (one compiled solve) and parallel. Both reach the exact values
     from hmdp.solvers import _kernels as K
     from hmdp.solvers import max_threads
+    from hmdp.solvers._common import prepare
     from hmdp.solvers._prefetch import PREFETCH_MIN_STATES
 
     S, gamma = PREFETCH_MIN_STATES, 0.5
-    assert K.hard_sweeps(S, False) == (K.sweep_range_far, K.bellman_sweep_far)
-    assert K.hard_sweeps(S, True) == (K.greedy_range_far, K.greedy_sweep_far)
-    assert K.hard_sweeps(S - 1, True) == (K.greedy_range, K.greedy_sweep)
-    assert K.vi_solver(S) is K.vi_solve_far and K.vi_solver(S - 1) is K.vi_solve
+    assert K.hard_sweeps(True, False) == (K.sweep_range_far, K.bellman_sweep_far)
+    assert K.hard_sweeps(True, True) == (K.greedy_range_far, K.greedy_sweep_far)
+    assert K.hard_sweeps(False, True) == (K.greedy_range, K.greedy_sweep)
     s = np.arange(S)
-    T = sp.csr_matrix((np.ones(2 * S), (np.arange(2 * S), np.stack([(s + 1) % S, (s + 2) % S], 1).ravel())))
-    model = TabularMDP(T, np.stack([np.ones(S), np.full(S, 0.5)], 1), gamma)
-    for n in sorted({1, min(2, max_threads())}):
-        res = value_iteration(model, tol=1e-10, n_threads=n)
-        assert res.converged
-        np.testing.assert_allclose(res.values, 1 / (1 - gamma), rtol=0, atol=1e-10)
-        assert (res.policy == 0).all()
+    R = np.stack([np.ones(S), np.full(S, 0.5)], 1)
+    for jump, far in ((1, False), (S // 2, True)):
+        succ = np.stack([(s + jump) % S, (s + jump + 1) % S], 1).ravel()
+        model = TabularMDP(sp.csr_matrix((np.ones(2 * S), (np.arange(2 * S), succ))), R, gamma)
+        assert prepare(model).scattered is far
+        for n in sorted({1, min(2, max_threads())}):
+            res = value_iteration(model, tol=1e-10, n_threads=n)
+            assert res.converged
+            np.testing.assert_allclose(res.values, 1 / (1 - gamma), rtol=0, atol=1e-10)
+            assert (res.policy == 0).all()
     assert K.vi_solve_far.signatures  # the serial path ran the prefetching solve
     if max_threads() > 1:
         assert K.bellman_sweep_far.signatures
+    small = TabularMDP(
+        sp.csr_matrix((np.ones(2 * 1000), (np.arange(2000), np.arange(2000) // 2 % 1000))), R[:1000], gamma
+    )
+    assert not prepare(small).scattered  # below PREFETCH_MIN_STATES: never
 
 
 def test_results_reproducible_and_thread_independent():

@@ -71,6 +71,7 @@ from hmdp._errors import (
 from hmdp._mdp import TabularMDP
 from hmdp._smdp import SMDP
 from hmdp.solvers import _kernels as K
+from hmdp.solvers._prefetch import scattered
 
 logger = logging.getLogger("hmdp.solvers")
 
@@ -122,6 +123,14 @@ class Prepared:
     def n_chunks(self) -> int:
         """Number of state chunks the parallel kernels use (independent of the thread count)."""
         return max(1, min(256, self.n_states // 1024))
+
+    @property
+    def scattered(self) -> bool:
+        """Whether the hard sweeps prefetch (:func:`hmdp.solvers._prefetch.scattered`; decided once)."""
+        got = self.lazy.get("scattered")
+        if got is None:
+            got = self.lazy["scattered"] = scattered(self.indptr, self.indices, self.n_actions)
+        return bool(got)
 
     @property
     def hard_args(self) -> tuple[np.ndarray, ...]:

@@ -102,7 +102,7 @@ class _Sweeper:
     def sweep(self, v: np.ndarray) -> tuple[np.ndarray, float, float]:
         """``T v`` (a new buffer swapped with ``v``), and min / max of ``T v - v`` off terminals."""
         p = self.prep
-        serial, par = K.hard_sweeps(p.n_states, self.record)
+        serial, par = K.hard_sweeps(p.scattered, self.record)
         if self.record:
             dmin, dmax = chunked(p, serial, par, *p.hard_args, v, self.out, self.greedy)
         else:
@@ -239,7 +239,8 @@ def _vi_jacobi(
         # small model: every sweep and the stopping test in one compiled call (same arithmetic)
         c_lo = prep.rho_lo / (1.0 - prep.rho_lo)
         c_hi = prep.rho_hi / (1.0 - prep.rho_hi)
-        it, dmin, dmax = K.vi_solver(prep.n_states)(*prep.hard_args, v, sw.out, c_lo, c_hi, tol, max_iter)
+        solve = K.vi_solve_far if prep.scattered else K.vi_solve
+        it, dmin, dmax = solve(*prep.hard_args, v, sw.out, c_lo, c_hi, tol, max_iter)
         it, dmin, dmax = int(it), float(dmin), float(dmax)
         if tol > 0:
             shift, bound, _ = sw.bound(dmin, dmax, tol, certify=False)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numba import njit, prange
 
-from hmdp.solvers._prefetch import AHEAD, PREFETCH_MIN_STATES, prefetch
+from hmdp.solvers._prefetch import AHEAD, prefetch
 
 # ---- allocation ---------------------------------------------------------------------------------
 # np.zeros / np.full inside a kernel compile numba's allocation overloads for every dtype and shape
@@ -130,8 +130,8 @@ def bfs_levels(indptr, indices, seeds, n):  # pragma: no cover - jitted
 # slower). Indices are read as uint32 (validated non-negative), which drops the
 # negative-index wraparound test from the gather; argmax is branch-free.
 # Each serial kernel comes in two compiled forms from one source: without prefetching, and
-# (``*_far``, for models of PREFETCH_MIN_STATES states and more) prefetching the value AHEAD
-# entries ahead (hmdp.solvers._prefetch says why). ``ahead`` is a closure constant, so the
+# (``*_far``, for large scattered models: hmdp.solvers._prefetch.scattered) prefetching the
+# value AHEAD entries ahead (hmdp.solvers._prefetch says why). ``ahead`` is a closure constant, so the
 # form without prefetching compiles to the plain loop; both forms cache on disk.
 
 
@@ -306,9 +306,9 @@ def greedy_sweep_far(
         dmax_out[c] = b
 
 
-def hard_sweeps(n_states: int, greedy: bool) -> tuple[Any, Any]:
-    """Return the (serial, parallel) Jacobi sweep kernels for ``n_states`` (``greedy``: with argmax)."""
-    if n_states >= PREFETCH_MIN_STATES:
+def hard_sweeps(far: bool, greedy: bool) -> tuple[Any, Any]:
+    """Return the (serial, parallel) Jacobi sweep kernels (``far``: prefetching; ``greedy``: with argmax)."""
+    if far:
         return (greedy_range_far, greedy_sweep_far) if greedy else (sweep_range_far, bellman_sweep_far)
     return (greedy_range, greedy_sweep) if greedy else (sweep_range, bellman_sweep)
 
@@ -820,13 +820,8 @@ def _make_vi_solve(far: bool) -> Any:
 
 
 vi_solve = _make_vi_solve(False)
-#: :func:`vi_solve` with :func:`sweep_range_far` (models of PREFETCH_MIN_STATES states and more)
+#: :func:`vi_solve` with :func:`sweep_range_far` (large scattered models)
 vi_solve_far = _make_vi_solve(True)
-
-
-def vi_solver(n_states: int) -> Any:
-    """:func:`vi_solve` for a model of ``n_states``: prefetching from PREFETCH_MIN_STATES states on."""
-    return vi_solve_far if n_states >= PREFETCH_MIN_STATES else vi_solve
 
 
 @njit(cache=True)

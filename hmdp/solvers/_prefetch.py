@@ -1,30 +1,66 @@
-"""A software prefetch for the Bellman sweeps' gathers on large models.
+"""A software prefetch for the Bellman sweeps' gathers on large scattered models.
 
-At a million states a Jacobi sweep is bound by the latency of its random gathers
-``v[indices[k]]`` (``v`` is 8 MB, beyond the L2 cache): each one waits on memory.
-Prefetching the value ``AHEAD`` entries ahead overlaps those waits. Measured on a
-2-core AMD EPYC VM (``benchmarks/sweep_variants.py``, interleaved rounds): at 1e6 states
-the sweep runs 1.1-2.5x faster on one thread, and up to 1.4x on two; at 1e4 and 1e5 states,
-where ``v`` fits in cache, the extra load and test per entry make it 1.0-1.4x slower. So
-the sweeps prefetch from :data:`PREFETCH_MIN_STATES` states on only (a separate compiled
-kernel, so small models pay nothing, not even its compile time).
+On a large model whose successors lie far from their states (a random model of a
+million states) a Jacobi sweep is bound by the latency of its random gathers
+``v[indices[k]]``: ``v`` (8 MB) is beyond the L2 cache and each gather waits on memory.
+Prefetching the value ``AHEAD`` entries ahead overlaps those waits. Measured on a 2-core
+AMD EPYC VM in interleaved rounds (``benchmarks/sweep_variants.py``): at 1e6 random states
+1.2-1.3x faster on one thread and 1.3-1.7x on two. Where the gathers hit the cache the
+extra load and test per entry only cost: 1.0-1.4x slower at 1e4 and 1e5 random states, and
+1.4-1.5x slower on Taxi 50x50 with 16 terminals (680,000 states whose successors lie a few
+hundred states away). So the sweeps prefetch only on models that :func:`scattered` finds
+large and scattered (a separate compiled kernel: other models pay nothing, not even its
+compile time).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["AHEAD", "PREFETCH_MIN_STATES", "prefetch"]
+__all__ = ["AHEAD", "FAR_JUMP", "FAR_SHARE", "PREFETCH_MIN_STATES", "prefetch", "scattered"]
 
 #: entries ahead of the one being summed whose value is prefetched (16 to 64 measured alike)
 AHEAD = 32
-#: models with at least this many states sweep with prefetching kernels (``v`` of 2 MB and more)
+#: only models with at least this many states can sweep with prefetching kernels (``v`` of 2 MB)
 PREFETCH_MIN_STATES = 262_144
+#: an entry is far when its successor is this many states (256 KB of values) or more from its state
+FAR_JUMP = 32_768
+#: a model is scattered when at least this share of its sampled entries is far
+FAR_SHARE = 0.25
+#: entries sampled (evenly spaced) to decide
+_SAMPLE = 4096
+
+
+def scattered(indptr: np.ndarray, indices: np.ndarray, n_actions: int) -> bool:
+    """Whether Bellman sweeps of this model should prefetch (the model is large and scattered).
+
+    Parameters
+    ----------
+    indptr : np.ndarray
+        [S * A + 1] int64, row ``s * A + a`` holds the entries of pair ``(s, a)``.
+    indices : np.ndarray
+        [nnz] successor states.
+    n_actions : int
+
+    Returns
+    -------
+    bool
+        True when ``S >= PREFETCH_MIN_STATES`` and at least ``FAR_SHARE`` of 4,096 evenly
+        spaced entries lead ``FAR_JUMP`` states or more away from their own state.
+    """
+    n_states = (indptr.size - 1) // max(n_actions, 1)
+    if n_states < PREFETCH_MIN_STATES or indices.size == 0:
+        return False
+    k = np.linspace(0, indices.size - 1, _SAMPLE).astype(np.int64)
+    states = (np.searchsorted(indptr, k, side="right") - 1) // n_actions
+    jump = np.abs(indices[k].astype(np.int64) - states)
+    return bool(np.count_nonzero(jump >= FAR_JUMP) >= FAR_SHARE * k.size)
 
 
 def _prefetch(typingctx: Any, arr: Any, idx: Any) -> Any:
