@@ -4,15 +4,18 @@ Random sparse MDPs (S states, 6 actions, 4 successors per pair drawn uniformly w
 replacement, Dirichlet-like probabilities, rewards uniform in [0, 1), gamma 0.95), and
 Taxi 50x50 with 16 terminals when :mod:`hmdp.domains.taxi` is present. Compared:
 
-- ours: ``hmdp.solvers._kernels.bellman_sweep`` at 1 and 2 numba threads;
+- ours: the sweep ``value_iteration`` runs (``hmdp.solvers._kernels.hard_sweeps``: serial
+  ``sweep_range`` on 1 thread or below 20,000 states, else ``bellman_sweep``; their prefetching
+  ``*_far`` forms on large scattered models) at 1 and 2 numba threads;
 - scipy: stacked CSR in action-major layout (rows ``a*S + s``), ``max_a R + gamma P v``;
 - QuantEcon ``DiscreteDP`` in its state-action-pair form (``bellman_operator``);
 - pymdptoolbox ``ValueIteration`` (sweep time at 1e3; stock construct + solve at 1e3, 1e4);
 - probes: streaming memory bandwidth (numpy sum over a 1 GB array; numba ``prange`` sum at
   1 and 2 threads) and a gather-only kernel (``sum_k w[k] v[idx[k]]``, no rows, rewards or
-  max) that bounds what a sweep over the same arrays can reach.
+  max, prefetching where the sweep does) that bounds what a sweep over the same arrays can reach.
 
-Timings are medians over ``--repeats`` runs. Usage::
+Sweeps are timed in interleaved rounds (ours, the probe and scipy alternate in each round);
+timings are medians over ``--repeats`` rounds, ratios medians of per-round ratios. Usage::
 
     python benchmarks/solvers.py                       # full: 1e3..1e6, ~5 minutes
     python benchmarks/solvers.py --sizes 1e3,1e4 --quick
@@ -42,6 +45,7 @@ from hmdp import TabularMDP
 from hmdp.solvers import _kernels as K
 from hmdp.solvers import policy_iteration, value_iteration
 from hmdp.solvers._common import PARALLEL_MIN_STATES, chunked, prepare
+from hmdp.solvers._prefetch import AHEAD, prefetch
 
 GAMMA = 0.95
 A = 6
@@ -62,17 +66,32 @@ def _par_sum(x):  # pragma: no cover - jitted (fastmath: a vectorized, bandwidth
     return part.sum()
 
 
-@njit(parallel=True, cache=True)
-def _gather_probe(indices, weights, v):  # pragma: no cover - jitted
-    n_chunks = 64
-    part = np.zeros(n_chunks)
-    n = indices.shape[0]
-    for c in prange(n_chunks):
-        acc = 0.0
-        for k in range(n * c // n_chunks, n * (c + 1) // n_chunks):
-            acc += weights[k] * v[indices[k]]
-        part[c] = acc
-    return part.sum()
+def _make_gather_probe(ahead: int) -> Any:
+    @njit(parallel=True, cache=True)
+    def probe(indices, weights, v):  # pragma: no cover - jitted
+        """``sum_k w[k] * v[idx[k]]``: a sweep's gathers alone (``ahead`` > 0: prefetched as the sweep)."""
+        n_chunks = 64
+        part = np.zeros(n_chunks)
+        n = indices.shape[0]
+        for c in prange(n_chunks):
+            acc = 0.0
+            for k in range(n * c // n_chunks, n * (c + 1) // n_chunks):
+                if ahead > 0 and k + ahead < n:  # a closure constant: compiled away at 0
+                    prefetch(v, np.uint32(indices[k + ahead]))
+                acc += weights[k] * v[np.uint32(indices[k])]
+            part[c] = acc
+        return part.sum()
+
+    return probe
+
+
+_gather_plain = _make_gather_probe(0)
+_gather_far = _make_gather_probe(AHEAD)
+
+
+def gather_probe(prep: Any, v: np.ndarray) -> float:
+    """Run the gather probe as the model's sweeps gather (prefetching on large scattered models)."""
+    return float((_gather_far if prep.scattered else _gather_plain)(prep.indices, prep.weights, v))
 
 
 def median_time(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
@@ -170,7 +189,7 @@ def time_sweeps(prep: Any, P: sp.csr_matrix, R: np.ndarray, repeats: int) -> dic
         return chunked(prep, serial, par, *prep.hard_args, v, out)
 
     def gather() -> Any:
-        return _gather_probe(prep.indices, prep.weights, v)
+        return gather_probe(prep, v)
 
     def stacked() -> Any:
         return (R + GAMMA * (P @ v).reshape(R.shape)).max(axis=0)

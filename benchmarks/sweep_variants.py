@@ -28,7 +28,7 @@ from numba.core import cgutils, types
 from numba.extending import intrinsic
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchmarks.solvers import GAMMA, _gather_probe, action_major, interleaved, random_model
+from benchmarks.solvers import GAMMA, action_major, gather_probe, interleaved, random_model
 from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import prepare
 
@@ -142,7 +142,7 @@ def main() -> int:
         numba.set_num_threads(nt)
         cells: dict[str, tuple[int, Callable[[], Any]]] = {
             "scipy": (1, lambda: (R + GAMMA * (P @ sv).reshape(R.shape)).max(axis=0)),
-            "gather": (nt, lambda: _gather_probe(p.indices, p.weights, v)),
+            "gather": (nt, lambda: gather_probe(p, v)),
         }
         for name, kern in variants.items():
             wrap = parallel[name] if name in parallel else _parallel(kern)
