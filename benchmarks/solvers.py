@@ -17,7 +17,7 @@ Taxi 50x50 with 16 terminals when :mod:`hmdp.domains.taxi` is present. Compared:
 Sweeps are timed in interleaved rounds (ours, the probe and scipy alternate in each round);
 timings are medians over ``--repeats`` rounds, ratios medians of per-round ratios. Usage::
 
-    python benchmarks/solvers.py                       # full: 1e3..1e6, ~5 minutes
+    python benchmarks/solvers.py                       # full: 1e3..1e6, ~7 minutes
     python benchmarks/solvers.py --sizes 1e3,1e4 --quick
 """
 
@@ -333,6 +333,8 @@ def our_solves(mdp: TabularMDP, eps: float, repeats: int) -> dict[str, Any]:
     )
     for name, thread_counts, reps, fn in runs:
         for nt in thread_counts:
+            if name != "vi_gs":
+                fn(nt)  # warm-up: a first call loads its kernels (the "1st call" column times that)
             times = []
             for _ in range(max(1, reps)):
                 t = time.perf_counter()

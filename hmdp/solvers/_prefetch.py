@@ -5,9 +5,9 @@ million states) a Jacobi sweep is bound by the latency of its random gathers
 ``v[indices[k]]``: ``v`` (8 MB) is beyond the L2 cache and each gather waits on memory.
 Prefetching the value ``AHEAD`` entries ahead overlaps those waits. Measured on a 2-core
 AMD EPYC VM in interleaved rounds (``benchmarks/sweep_variants.py``): at 1e6 random states
-1.2-1.3x faster on one thread and 1.3-1.7x on two. Where the gathers hit the cache the
-extra load and test per entry only cost: 1.0-1.4x slower at 1e4 and 1e5 random states, and
-1.4-1.5x slower on Taxi 50x50 with 16 terminals (680,000 states whose successors lie a few
+1.2-1.8x faster on one thread and 1.1-1.7x on two. Where the gathers hit the cache the
+extra load and test per entry only cost: 1.3-1.7x slower at 1e4 random states, level at 1e5,
+and 1.4-1.5x slower on Taxi 50x50 with 16 terminals (680,000 states whose successors lie a few
 hundred states away). So the sweeps prefetch only on models that :func:`scattered` finds
 large and scattered (a separate compiled kernel: other models pay nothing, not even its
 compile time).
