@@ -135,7 +135,7 @@ def test_gauss_seidel_ordered_solves_shortest_paths_in_few_sweeps():
 
 @SETTINGS
 @given(model=any_model, data=st.data())
-def test_prefetching_sweeps_equal_plain_sweeps_and_dense_bellman(model, data):
+def test_prefetching_sweeps_equal_plain_sweeps_and_dense_references(model, data):
     # the *_far kernels (large models) and the plain ones must agree bit for bit, and with a dense
     # Bellman backup; any state range, any start vector
     from hmdp.solvers import _kernels as K
@@ -165,6 +165,17 @@ def test_prefetching_sweeps_equal_plain_sweeps_and_dense_bellman(model, data):
         np.testing.assert_array_equal(out, outs[0])
         np.testing.assert_allclose(out[lo:hi], want[lo:hi], rtol=1e-12, atol=1e-12 * _scale(want))
         assert np.isnan(out[:lo]).all() and np.isnan(out[hi:]).all()
+    # a deterministic policy's sweep: R_pi + W_pi v off terminals, both forms bit for bit
+    pol = np.asarray(data.draw(policies(model, stochastic=False)), dtype=np.int64)
+    rows = np.arange(S)
+    want_pi = np.where(d.terminal, d.tv, d.R[rows, pol] + d.W[rows, pol] @ v)
+    pouts = []
+    for serial in (K.policy_range, K.policy_range_far):
+        out = np.full(S, np.nan)
+        serial(*p.hard_args, pol, v, out, lo, hi)
+        pouts.append(out)
+    np.testing.assert_array_equal(pouts[1], pouts[0])
+    np.testing.assert_allclose(pouts[0][lo:hi], want_pi[lo:hi], rtol=1e-12, atol=1e-12 * _scale(want_pi))
 
 
 def test_large_scattered_models_sweep_with_prefetching_and_solve_exactly():
@@ -192,9 +203,15 @@ def test_large_scattered_models_sweep_with_prefetching_and_solve_exactly():
             assert res.converged
             np.testing.assert_allclose(res.values, 1 / (1 - gamma), rtol=0, atol=1e-10)
             assert (res.policy == 0).all()
-    assert K.vi_solve_far.signatures  # the serial path ran the prefetching solve
+            mpi = policy_iteration(model, evaluation="modified", tol=1e-10, n_threads=n)
+            np.testing.assert_allclose(mpi.values, 1 / (1 - gamma), rtol=0, atol=1e-10)
+            slow = policy_evaluation(
+                model, np.ones(S, dtype=np.int64), method="iterative", tol=1e-10, n_threads=n
+            )
+            np.testing.assert_allclose(slow, 0.5 / (1 - gamma), rtol=0, atol=1e-10)
+    assert K.vi_solve_far.signatures and K.policy_range_far.signatures  # the serial paths prefetched
     if max_threads() > 1:
-        assert K.bellman_sweep_far.signatures
+        assert K.bellman_sweep_far.signatures and K.policy_sweep_far.signatures
     small = TabularMDP(
         sp.csr_matrix((np.ones(2 * 1000), (np.arange(2000), np.arange(2000) // 2 % 1000))), R[:1000], gamma
     )

@@ -400,7 +400,7 @@ def _evaluate_iterative(
     bound = np.inf
     for it in range(1, max_iter + 1):
         if det is not None:
-            dmin, dmax = chunked(prep, K.policy_range, K.policy_sweep, *head, det, v, out)
+            dmin, dmax = chunked(prep, *K.policy_sweeps(prep.scattered), *head, det, v, out)
         else:
             dmin, dmax = chunked(prep, K.stochastic_range, K.stochastic_policy_sweep, *head, probs, v, out)
         v, out = out, v
@@ -591,7 +591,7 @@ def _pi_modified(
                 break
         greedy = sw.greedy
         for _ in range(m):
-            chunked(prep, K.policy_range, K.policy_sweep, *head, greedy, v, tmp)
+            chunked(prep, *K.policy_sweeps(prep.scattered), *head, greedy, v, tmp)
             v, tmp = tmp, v
         sweeps += m
     if overflowed("policy_iteration", v, strict):

@@ -418,28 +418,46 @@ def q_values(
 # ---- fixed-policy sweeps -------------------------------------------------------------------
 
 
-@njit(cache=True)
-def policy_range(
-    indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
-):  # pragma: no cover - jitted
-    """Jacobi sweep of a deterministic policy on [lo, hi): ``v_out = R_pi + W_pi v``; (min, max) of change."""
-    n_actions = rewards.shape[1]
-    dmin = np.inf
-    dmax = -np.inf
-    for s in range(lo, hi):
-        if terminal[s]:
-            v_out[s] = terminal_values[s]
-            continue
-        a = policy[s]
-        row = s * n_actions + a
-        acc = rewards[s, a]
-        for k in range(indptr[row], indptr[row + 1]):
-            acc += weights[k] * v[np.uint32(indices[k])]
-        v_out[s] = acc
-        d = acc - v[s]
-        dmin = min(dmin, d)
-        dmax = max(dmax, d)
-    return dmin, dmax
+def _make_policy_range(ahead: int) -> Any:
+    @njit(cache=True)
+    def policy_range(
+        indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
+    ):  # pragma: no cover - jitted
+        """Jacobi sweep of a deterministic policy on [lo, hi): ``v_out = R_pi + W_pi v``.
+
+        Returns (min, max) of the change. ``ahead > 0`` (a closure constant): first prefetch
+        the values that the row of state ``s + ahead`` reads (its entries are not contiguous
+        with this row's).
+        """
+        n_actions = rewards.shape[1]
+        dmin = np.inf
+        dmax = -np.inf
+        for s in range(lo, hi):
+            if ahead > 0 and s + ahead < hi:
+                t = s + ahead
+                r = t * n_actions + policy[t]
+                for k in range(indptr[r], indptr[r + 1]):
+                    prefetch(v, np.uint32(indices[k]))
+            if terminal[s]:
+                v_out[s] = terminal_values[s]
+                continue
+            a = policy[s]
+            row = s * n_actions + a
+            acc = rewards[s, a]
+            for k in range(indptr[row], indptr[row + 1]):
+                acc += weights[k] * v[np.uint32(indices[k])]
+            v_out[s] = acc
+            d = acc - v[s]
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+        return dmin, dmax
+
+    return policy_range
+
+
+policy_range = _make_policy_range(0)
+#: :func:`policy_range` prefetching 16 states ahead (large scattered models; 1.1-1.3x at 1e6 random)
+policy_range_far = _make_policy_range(16)
 
 
 @njit(cache=True, parallel=True)
@@ -467,6 +485,38 @@ def policy_sweep(
         )
         dmin_out[c] = a
         dmax_out[c] = b
+
+
+@njit(cache=True, parallel=True)
+def policy_sweep_far(
+    indptr,
+    indices,
+    weights,
+    rewards,
+    terminal,
+    terminal_values,
+    policy,
+    v,
+    v_out,
+    n_chunks,
+    dmin_out,
+    dmax_out,
+):  # pragma: no cover - jitted
+    """:func:`policy_sweep` with :func:`policy_range_far` (prefetching) in each chunk."""
+    n_states = rewards.shape[0]
+    for c in prange(n_chunks):
+        lo = n_states * c // n_chunks
+        hi = n_states * (c + 1) // n_chunks
+        a, b = policy_range_far(
+            indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
+        )
+        dmin_out[c] = a
+        dmax_out[c] = b
+
+
+def policy_sweeps(far: bool) -> tuple[Any, Any]:
+    """Return the (serial, parallel) deterministic-policy sweep kernels (``far``: prefetching)."""
+    return (policy_range_far, policy_sweep_far) if far else (policy_range, policy_sweep)
 
 
 @njit(cache=True)
