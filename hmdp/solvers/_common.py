@@ -71,6 +71,7 @@ from hmdp._errors import (
 from hmdp._mdp import TabularMDP
 from hmdp._smdp import SMDP
 from hmdp.solvers import _kernels as K
+from hmdp.solvers._openmp import start_numba_threads
 from hmdp.solvers._prefetch import scattered
 
 logger = logging.getLogger("hmdp.solvers")
@@ -237,7 +238,10 @@ def _prepare(smdp: SMDP) -> Prepared:
 
 def use_parallel(prep: Prepared) -> bool:
     """Whether the parallel wrappers pay off: enough states and more than one numba thread."""
-    return prep.n_states >= PARALLEL_MIN_STATES and numba.get_num_threads() > 1
+    if prep.n_states < PARALLEL_MIN_STATES:
+        return False
+    start_numba_threads()
+    return numba.get_num_threads() > 1
 
 
 def chunked(prep: Prepared, serial: Any, par: Any, *args: Any) -> tuple[float, float]:
@@ -324,6 +328,7 @@ def threads(n_threads: int | None) -> Iterator[None]:
     limit = max_threads()
     if not 1 <= n_threads <= limit:
         raise ModelError(f"n_threads must lie in [1, {limit}] on this machine; got {n_threads}")
+    start_numba_threads()
     old = numba.get_num_threads()
     if old == n_threads:  # set_num_threads takes numba's launch lock: ~10 us, a small leaf's solve
         yield

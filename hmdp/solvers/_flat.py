@@ -46,6 +46,7 @@ from hmdp.solvers._common import (
     threads,
     use_parallel,
 )
+from hmdp.solvers._openmp import start_numba_threads
 from hmdp.solvers._results import PolicyIterationResult, ValueIterationResult
 
 __all__ = ["policy_evaluation", "policy_iteration", "value_iteration"]
@@ -287,6 +288,7 @@ def _vi_gauss_seidel(
         elif nb == 1:
             res = float(K.gs_range(*prep.hard_args, v, v, 0, prep.n_states))
         else:
+            start_numba_threads()  # a parallel launch without use_parallel: keep other OpenMP users' count
             K.gs_sweep(*prep.hard_args, v, v_old, nb, dabs)
             res = float(dabs.max())
         if not sw.undiscounted:
