@@ -22,10 +22,7 @@ from typing import Any
 
 import numba
 import numpy as np
-from llvmlite import ir
 from numba import njit, prange
-from numba.core import cgutils, types
-from numba.extending import intrinsic
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from benchmarks.solvers import GAMMA, action_major, gather_probe, interleaved, random_model
@@ -33,35 +30,12 @@ from hmdp.solvers import _kernels as K
 from hmdp.solvers._common import prepare
 
 
-@intrinsic
-def _prefetch(typingctx: Any, arr: Any, idx: Any) -> Any:
-    """``llvm.prefetch`` (read, high locality) of ``arr[idx]``."""
-    sig = types.void(arr, idx)
+def _variant(fastmath: bool, for_rows: bool) -> Callable[..., Any]:
+    """Return the plain loop with ``fastmath`` (and the numpy error model), or with ``for`` rows."""
 
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(
-            context, builder, aryty, ary, [args[1]], wraparound=False, boundscheck=False
-        )
-        i8p = ir.PointerType(ir.IntType(8))
-        i32 = ir.IntType(32)
-        fn = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), "llvm.prefetch.p0"
-        )
-        builder.call(
-            fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)]
-        )
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-def _variant(fastmath: bool, for_rows: bool, prefetch: int) -> Callable[..., Any]:
     @njit(fastmath=fastmath, error_model="numpy" if fastmath else "python")
     def sweep(indptr, indices, weights, rmask, terminal, tv, v, v_out, lo, hi):  # pragma: no cover
         n_actions = rmask.shape[1]
-        nnz = indices.shape[0]
         dmin = np.inf
         dmax = -np.inf
         row = lo * n_actions
@@ -76,8 +50,6 @@ def _variant(fastmath: bool, for_rows: bool, prefetch: int) -> Callable[..., Any
                 else:
                     end = indptr[row + 1]
                     while k < end:
-                        if prefetch > 0 and k + prefetch < nnz:
-                            _prefetch(v, np.uint32(indices[k + prefetch]))
                         acc += weights[k] * v[np.uint32(indices[k])]
                         k += 1
                 best = max(best, acc)
@@ -124,10 +96,11 @@ def main() -> int:
     variants = {
         "production": serial,
         "no-prefetch": K.sweep_range,
-        "fastmath": _variant(True, False, 0),
-        "for-rows": _variant(False, True, 0),
-        "prefetch8": _variant(False, False, 8),
-        "prefetch128": _variant(False, False, 128),
+        "fastmath": _variant(True, False),
+        "for-rows": _variant(False, True),
+        # the production loop at other prefetch distances (its own factory)
+        "prefetch8": K._make_sweep_range(8),
+        "prefetch128": K._make_sweep_range(128),
     }
     parallel = {"production": par, "no-prefetch": K.bellman_sweep}
     for name, kern in variants.items():

@@ -98,12 +98,13 @@ class _Sweeper:
         self.greedy = np.zeros(prep.n_states, dtype=np.int64)
         self.undiscounted = prep.rho_hi >= UNDISCOUNTED
         self.record = greedy or self.undiscounted
+        self.kernels = K.hard_sweeps(prep.scattered, self.record)  # (serial, parallel), picked once
         self.steps_estimate = 1.0  # gamma = 1: last computed expected further steps of a greedy policy
 
     def sweep(self, v: np.ndarray) -> tuple[np.ndarray, float, float]:
         """``T v`` (a new buffer swapped with ``v``), and min / max of ``T v - v`` off terminals."""
         p = self.prep
-        serial, par = K.hard_sweeps(p.scattered, self.record)
+        serial, par = self.kernels
         if self.record:
             dmin, dmax = chunked(p, serial, par, *p.hard_args, v, self.out, self.greedy)
         else:
@@ -398,11 +399,12 @@ def _evaluate_iterative(
     v[prep.terminal] = prep.terminal_values[prep.terminal]
     out = np.empty(S)
     head = prep.hard_args
+    kernels = K.policy_sweeps(prep.scattered)
     steps = future_steps(prep, probs) if rho_hi >= UNDISCOUNTED else None
     bound = np.inf
     for it in range(1, max_iter + 1):
         if det is not None:
-            dmin, dmax = chunked(prep, *K.policy_sweeps(prep.scattered), *head, det, v, out)
+            dmin, dmax = chunked(prep, *kernels, *head, det, v, out)
         else:
             dmin, dmax = chunked(prep, K.stochastic_range, K.stochastic_policy_sweep, *head, probs, v, out)
         v, out = out, v
@@ -576,6 +578,7 @@ def _pi_modified(
     v = _start_values(prep, None)
     tmp = np.empty(S)
     head = prep.hard_args
+    kernels = K.policy_sweeps(prep.scattered)  # the evaluation sweeps' (serial, parallel), picked once
     conv = False
     bound = np.inf
     sweeps = 0
@@ -593,7 +596,7 @@ def _pi_modified(
                 break
         greedy = sw.greedy
         for _ in range(m):
-            chunked(prep, *K.policy_sweeps(prep.scattered), *head, greedy, v, tmp)
+            chunked(prep, *kernels, *head, greedy, v, tmp)
             v, tmp = tmp, v
         sweeps += m
     if overflowed("policy_iteration", v, strict):

@@ -131,8 +131,9 @@ def bfs_levels(indptr, indices, seeds, n):  # pragma: no cover - jitted
 # negative-index wraparound test from the gather; argmax is branch-free.
 # Each serial kernel comes in two compiled forms from one source: without prefetching, and
 # (``*_far``, for large scattered models: hmdp.solvers._prefetch.scattered) prefetching the
-# value AHEAD entries ahead (hmdp.solvers._prefetch says why). ``ahead`` is a closure constant, so the
-# form without prefetching compiles to the plain loop; both forms cache on disk.
+# value AHEAD entries ahead (hmdp.solvers._prefetch says why), and so does each parallel
+# wrapper (``far``). ``ahead`` and ``far`` are closure constants, so the forms without
+# prefetching compile to the plain loops (numba prunes the other branch); all cache on disk.
 
 
 def _make_sweep_range(ahead: int) -> Any:
@@ -224,86 +225,73 @@ greedy_range = _make_greedy_range(0)
 greedy_range_far = _make_greedy_range(AHEAD)
 
 
-@njit(cache=True, parallel=True)
-def bellman_sweep(
-    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, n_chunks, dmin_out, dmax_out
-):  # pragma: no cover - jitted
-    """:func:`sweep_range` over ``n_chunks`` chunks in parallel; per-chunk min / max in ``d*_out``."""
-    n_states = rmask.shape[0]
-    for c in prange(n_chunks):
-        lo = n_states * c // n_chunks
-        hi = n_states * (c + 1) // n_chunks
-        a, b = sweep_range(indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi)
-        dmin_out[c] = a
-        dmax_out[c] = b
+def _make_bellman_sweep(far: bool) -> Any:
+    @njit(cache=True, parallel=True)
+    def bellman_sweep(
+        indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, n_chunks, dmin_out, dmax_out
+    ):  # pragma: no cover - jitted
+        """:func:`sweep_range` (``far``: :func:`sweep_range_far`) over ``n_chunks`` chunks in parallel.
+
+        Per-chunk min / max in ``d*_out``. ``far`` is a closure constant: the other branch and its
+        kernel are pruned.
+        """
+        n_states = rmask.shape[0]
+        for c in prange(n_chunks):
+            lo = n_states * c // n_chunks
+            hi = n_states * (c + 1) // n_chunks
+            if far:
+                a, b = sweep_range_far(
+                    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi
+                )
+            else:
+                a, b = sweep_range(
+                    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi
+                )
+            dmin_out[c] = a
+            dmax_out[c] = b
+
+    return bellman_sweep
 
 
-@njit(cache=True, parallel=True)
-def bellman_sweep_far(
-    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, n_chunks, dmin_out, dmax_out
-):  # pragma: no cover - jitted
-    """:func:`bellman_sweep` with :func:`sweep_range_far` (prefetching) in each chunk."""
-    n_states = rmask.shape[0]
-    for c in prange(n_chunks):
-        lo = n_states * c // n_chunks
-        hi = n_states * (c + 1) // n_chunks
-        a, b = sweep_range_far(indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, lo, hi)
-        dmin_out[c] = a
-        dmax_out[c] = b
+def _make_greedy_sweep(far: bool) -> Any:
+    @njit(cache=True, parallel=True)
+    def greedy_sweep(
+        indptr,
+        indices,
+        weights,
+        rmask,
+        terminal,
+        terminal_values,
+        v,
+        v_out,
+        policy_out,
+        n_chunks,
+        dmin_out,
+        dmax_out,
+    ):  # pragma: no cover - jitted
+        """:func:`greedy_range` (``far``: :func:`greedy_range_far`) over ``n_chunks`` chunks in parallel."""
+        n_states = rmask.shape[0]
+        for c in prange(n_chunks):
+            lo = n_states * c // n_chunks
+            hi = n_states * (c + 1) // n_chunks
+            if far:
+                a, b = greedy_range_far(
+                    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
+                )
+            else:
+                a, b = greedy_range(
+                    indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
+                )
+            dmin_out[c] = a
+            dmax_out[c] = b
+
+    return greedy_sweep
 
 
-@njit(cache=True, parallel=True)
-def greedy_sweep(
-    indptr,
-    indices,
-    weights,
-    rmask,
-    terminal,
-    terminal_values,
-    v,
-    v_out,
-    policy_out,
-    n_chunks,
-    dmin_out,
-    dmax_out,
-):  # pragma: no cover - jitted
-    """:func:`greedy_range` over ``n_chunks`` chunks in parallel."""
-    n_states = rmask.shape[0]
-    for c in prange(n_chunks):
-        lo = n_states * c // n_chunks
-        hi = n_states * (c + 1) // n_chunks
-        a, b = greedy_range(
-            indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
-        )
-        dmin_out[c] = a
-        dmax_out[c] = b
-
-
-@njit(cache=True, parallel=True)
-def greedy_sweep_far(
-    indptr,
-    indices,
-    weights,
-    rmask,
-    terminal,
-    terminal_values,
-    v,
-    v_out,
-    policy_out,
-    n_chunks,
-    dmin_out,
-    dmax_out,
-):  # pragma: no cover - jitted
-    """:func:`greedy_sweep` with :func:`greedy_range_far` (prefetching) in each chunk."""
-    n_states = rmask.shape[0]
-    for c in prange(n_chunks):
-        lo = n_states * c // n_chunks
-        hi = n_states * (c + 1) // n_chunks
-        a, b = greedy_range_far(
-            indptr, indices, weights, rmask, terminal, terminal_values, v, v_out, policy_out, lo, hi
-        )
-        dmin_out[c] = a
-        dmax_out[c] = b
+bellman_sweep = _make_bellman_sweep(False)
+bellman_sweep_far = _make_bellman_sweep(True)
+greedy_sweep = _make_greedy_sweep(False)
+greedy_sweep_far = _make_greedy_sweep(True)
 
 
 def hard_sweeps(far: bool, greedy: bool) -> tuple[Any, Any]:
@@ -460,58 +448,43 @@ policy_range = _make_policy_range(0)
 policy_range_far = _make_policy_range(16)
 
 
-@njit(cache=True, parallel=True)
-def policy_sweep(
-    indptr,
-    indices,
-    weights,
-    rewards,
-    terminal,
-    terminal_values,
-    policy,
-    v,
-    v_out,
-    n_chunks,
-    dmin_out,
-    dmax_out,
-):  # pragma: no cover - jitted
-    """:func:`policy_range` over ``n_chunks`` chunks in parallel."""
-    n_states = rewards.shape[0]
-    for c in prange(n_chunks):
-        lo = n_states * c // n_chunks
-        hi = n_states * (c + 1) // n_chunks
-        a, b = policy_range(
-            indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
-        )
-        dmin_out[c] = a
-        dmax_out[c] = b
+def _make_policy_sweep(far: bool) -> Any:
+    @njit(cache=True, parallel=True)
+    def policy_sweep(
+        indptr,
+        indices,
+        weights,
+        rewards,
+        terminal,
+        terminal_values,
+        policy,
+        v,
+        v_out,
+        n_chunks,
+        dmin_out,
+        dmax_out,
+    ):  # pragma: no cover - jitted
+        """:func:`policy_range` (``far``: :func:`policy_range_far`) over ``n_chunks`` chunks in parallel."""
+        n_states = rewards.shape[0]
+        for c in prange(n_chunks):
+            lo = n_states * c // n_chunks
+            hi = n_states * (c + 1) // n_chunks
+            if far:
+                a, b = policy_range_far(
+                    indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
+                )
+            else:
+                a, b = policy_range(
+                    indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
+                )
+            dmin_out[c] = a
+            dmax_out[c] = b
+
+    return policy_sweep
 
 
-@njit(cache=True, parallel=True)
-def policy_sweep_far(
-    indptr,
-    indices,
-    weights,
-    rewards,
-    terminal,
-    terminal_values,
-    policy,
-    v,
-    v_out,
-    n_chunks,
-    dmin_out,
-    dmax_out,
-):  # pragma: no cover - jitted
-    """:func:`policy_sweep` with :func:`policy_range_far` (prefetching) in each chunk."""
-    n_states = rewards.shape[0]
-    for c in prange(n_chunks):
-        lo = n_states * c // n_chunks
-        hi = n_states * (c + 1) // n_chunks
-        a, b = policy_range_far(
-            indptr, indices, weights, rewards, terminal, terminal_values, policy, v, v_out, lo, hi
-        )
-        dmin_out[c] = a
-        dmax_out[c] = b
+policy_sweep = _make_policy_sweep(False)
+policy_sweep_far = _make_policy_sweep(True)
 
 
 def policy_sweeps(far: bool) -> tuple[Any, Any]:
