@@ -102,15 +102,13 @@ _KERNELS_LOADED = False
 
 
 def load_kernels() -> None:
-    """Load the soft-VI kernels and numba's threading layer once per process, keeping torch's threads.
+    """Load the soft-VI kernels and start numba's threading layer once per process.
 
-    The first parallel numba launch of a process starts numba's OpenMP threading layer, which
-    resets the OpenMP thread count that torch's CPU operations use to numba's (all cores): after
-    ``torch.set_num_threads(1)``, a training run then went on with two threads (measured: ten
-    times slower on a loaded two-core machine, and rewards 2e-7 apart from a one-thread run, so
-    a process's first run did not repeat). This call makes that launch on a 4 x 4 grid and sets
-    torch's thread count back, before any network runs; it also keeps the kernels' loading out of
-    the first epoch's time.
+    Keeps the kernels' loading (or first compile) out of the first epoch's time, and caps
+    malloc's arenas before the first parallel launch. The launch keeps torch's OpenMP thread
+    count (the soft VI starts numba's layer through hmdp's ``start_numba_threads``: without it,
+    ``torch.set_num_threads(1)`` was lost and a training run went on with two threads, ten
+    times slower on a loaded two-core machine, and rewards 2e-7 apart from a one-thread run).
     """
     global _KERNELS_LOADED
     if _KERNELS_LOADED:
@@ -118,9 +116,7 @@ def load_kernels() -> None:
     _limit_arenas()
     from chirl.roads._softvi import maxent_gradient
 
-    threads = torch.get_num_threads()
     maxent_gradient(np.zeros((1, 4, 4)), [np.array([[1, 1], [0, 1], [-1, 1]], dtype=np.int64)])
-    torch.set_num_threads(threads)
     _KERNELS_LOADED = True
 
 

@@ -61,6 +61,7 @@ import numpy as np
 from numba import njit, prange
 
 from chirl._errors import CHIRLTypeError, ConfigError
+from hmdp.solvers._openmp import start_numba_threads
 
 __all__ = [
     "MOVES",
@@ -609,6 +610,7 @@ def soft_value_iteration(
         residual = res_t.detach().cpu().numpy().astype(np.float64)
         iterations = it
     else:
+        start_numba_threads()  # a parallel launch outside hmdp's solvers: keep torch's thread count
         v = np.zeros_like(r) if v0 is None else v0.copy()
         its = np.zeros(B, dtype=np.int64)
         residual = np.zeros(B)
@@ -662,6 +664,7 @@ def occupancy(
         d, iterations, res_t = _torch_occupancy(lp, st, g, tol_f, n_iter)
         residual = res_t.detach().cpu().numpy().astype(np.float64)
     else:
+        start_numba_threads()
         B = lp.shape[0]
         d = np.empty_like(st)
         its = np.zeros(B, dtype=np.int64)
