@@ -94,11 +94,16 @@ def soft_newton_timings(data: Any) -> Timings:
 
 
 def irl_epochs_timings(data: Any) -> Timings:
-    """benchmarks/irl_epochs.py rows: the median epoch of each strategy."""
+    """benchmarks/irl_epochs.py rows: the median epoch of each strategy, labelled by the timed window.
+
+    The window (untimed warm-up epochs, timed epochs) is part of the label: warm starts help
+    more the longer a run goes, so medians over different windows are not comparable.
+    """
     out: Timings = {}
     for r in data["rows"]:
+        at = f"{r['case']} {r['method']} threads={r['threads']} epochs={r['warmup']}+{r['epochs_timed']}"
         for strategy, ms in r["median_ms"].items():
-            out[f"{r['case']} {r['method']} threads={r['threads']} {strategy}"] = (ms / 1e3, False)
+            out[f"{at} {strategy}"] = (ms / 1e3, False)
     return out
 
 
@@ -145,7 +150,7 @@ BENCHMARKS = (
     Benchmark(
         "irl_epochs",
         RESULTS / "irl_epochs.json",
-        ("irl_epochs.py", "--cases", "taxi10", "--methods", "chirl", "--threads", "1", "--epochs", "10"),
+        ("irl_epochs.py", "--cases", "taxi10", "--methods", "chirl", "--threads", "1", "--epochs", "20"),
         "--out",
         irl_epochs_timings,
     ),
@@ -234,7 +239,13 @@ def check(
                 [b.extract(run_benchmark(b, out, imitation=imitation)) for _ in range(repeats)]
             )
             recorded = b.extract(json.loads(b.recorded.read_text()))
-            yield from compare(b.name, recorded, now, threshold=threshold, min_s=min_s)
+            rows = compare(b.name, recorded, now, threshold=threshold, min_s=min_s)
+            if not rows:  # a check that compares nothing cannot fail: say so instead of passing
+                raise RuntimeError(
+                    f"{b.name}: no timing of the quick run ({', '.join(now) or 'none'}) is in "
+                    f"{b.recorded.relative_to(ROOT)}; re-record it or change the quick configuration"
+                )
+            yield from rows
 
 
 def main(argv: list[str] | None = None) -> int:

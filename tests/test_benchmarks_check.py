@@ -68,3 +68,39 @@ def test_unknown_benchmark_is_refused(capsys: pytest.CaptureFixture[str]) -> Non
 def test_median_over_runs_keeps_labels_and_reference_flag() -> None:
     runs = [{"a": (1.0, False), "r": (5.0, True)}, {"a": (3.0, False)}, {"a": (2.0, False), "r": (7.0, True)}]
     assert check.median_timings(runs) == {"a": (2.0, False), "r": (6.0, True)}
+
+
+def epochs_data(warmup: int, timed: int, vi_ms: float) -> dict[str, object]:
+    """benchmarks/irl_epochs.py's layout, one row."""
+    row = {"case": "taxi10", "method": "chirl", "threads": 1, "warmup": warmup, "epochs_timed": timed}
+    return {"rows": [{**row, "median_ms": {"vi": vi_ms, "auto": 10.0}}]}
+
+
+def test_irl_epochs_medians_over_different_windows_are_not_compared() -> None:
+    recorded = check.irl_epochs_timings(epochs_data(2, 20, 15.0))
+    assert check.compare("irl_epochs", recorded, check.irl_epochs_timings(epochs_data(2, 10, 40.0))) == []
+    rows = check.compare("irl_epochs", recorded, check.irl_epochs_timings(epochs_data(2, 20, 40.0)))
+    assert [(r.label, r.status) for r in rows] == [
+        ("taxi10 chirl threads=1 epochs=2+20 vi", "SLOW"),
+        ("taxi10 chirl threads=1 epochs=2+20 auto", "ok"),
+    ]
+
+
+def test_a_quick_run_with_nothing_recorded_to_compare_is_an_error(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    recorded = tmp_path / "irl_epochs.json"
+    recorded.write_text(json.dumps(epochs_data(2, 20, 15.0)))
+    b = check.Benchmark("irl_epochs", recorded, ("irl_epochs.py",), "--out", check.irl_epochs_timings)
+    monkeypatch.setattr(check, "ROOT", tmp_path)
+    monkeypatch.setattr(check, "run_benchmark", lambda *a, **k: epochs_data(2, 10, 15.0))
+    with pytest.raises(RuntimeError, match="irl_epochs: no timing of the quick run"):
+        list(check.check([b], threshold=1.5, min_s=1e-3, imitation=False))
+
+
+def test_every_quick_configuration_matches_its_recorded_file() -> None:
+    # the labels a quick run would produce exist in the record (irl_epochs: the same window)
+    b = next(b for b in check.BENCHMARKS if b.name == "irl_epochs")
+    epochs = int(b.argv[b.argv.index("--epochs") + 1])
+    recorded = json.loads(b.recorded.read_text())
+    assert any(r["epochs_timed"] == epochs and r["case"] == "taxi10" for r in recorded["rows"])
