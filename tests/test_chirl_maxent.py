@@ -94,7 +94,7 @@ def test_gradient_matches_finite_differences(kind, seed):
     states, actions = random_demos(rng, model)
     stats = demo_statistics(model, states, actions)
     r = rng.normal(size=model.n_states)
-    step = maxent_step(model, r, stats, tol=1e-13)
+    step = maxent_step(model, r, stats, tol=1e-12)
     assert step.converged
     # NLL against an independent dense soft value iteration
     assert step.nll == pytest.approx(dense_nll(model, r, states, actions), rel=1e-9, abs=1e-9)
@@ -105,7 +105,7 @@ def test_gradient_matches_finite_differences(kind, seed):
         e = np.zeros(model.n_states)
         e[i] = eps
         fd[i] = (
-            maxent_step(model, r + e, stats, tol=1e-13).nll - maxent_step(model, r - e, stats, tol=1e-13).nll
+            maxent_step(model, r + e, stats, tol=1e-12).nll - maxent_step(model, r - e, stats, tol=1e-12).nll
         ) / (2 * eps)
     np.testing.assert_allclose(step.gradient, fd, rtol=1e-5, atol=1e-6)
     # terminal states carry gradient too (their reward is their value)
@@ -130,13 +130,13 @@ def test_mu_r_is_nu_times_inverse_and_statistics_exact():
     np.testing.assert_allclose(stats.nu, nu, atol=1e-12)
     assert stats.n_pairs == 15 and stats.n_segments == 3
     r = rng.normal(size=S)
-    step = maxent_step(model, r, stats, tol=1e-13)
+    step = maxent_step(model, r, stats, tol=1e-12)
     P = np.einsum("sa,sat->st", np.where(model.available, step.policy, 0.0), W)
     P[model.terminal] = 0.0
     mu_r = np.linalg.solve((np.eye(S) - P).T, nu)
     np.testing.assert_allclose(step.mu_R, mu_r, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(step.policy[~model.terminal].sum(axis=1), 1.0)
-    assert nll_metric(model, r, (states, actions), tol=1e-13) == pytest.approx(step.nll, rel=1e-9)
+    assert nll_metric(model, r, (states, actions), tol=1e-12) == pytest.approx(step.nll, rel=1e-9)
 
 
 def test_maxent_step_rejects_bad_rewards():

@@ -33,15 +33,15 @@ def test_weighted_gradient_matches_finite_differences(kind, seed):
     stats = demo_statistics(model, states, actions, weights)
     assert stats.weight == pytest.approx(sum(w.sum() for w in weights))
     r = rng.normal(size=model.n_states)
-    step = maxent_step(model, r, stats, tol=1e-13)
+    step = maxent_step(model, r, stats, tol=1e-12)
     assert step.nll == pytest.approx(dense_weighted_nll(model, r, states, actions, weights), rel=1e-9)
     eps = 1e-5
     fd = np.empty(model.n_states)
     for i in range(model.n_states):
         e = np.zeros(model.n_states)
         e[i] = eps
-        hi = maxent_step(model, r + e, stats, tol=1e-13).nll
-        lo = maxent_step(model, r - e, stats, tol=1e-13).nll
+        hi = maxent_step(model, r + e, stats, tol=1e-12).nll
+        lo = maxent_step(model, r - e, stats, tol=1e-12).nll
         fd[i] = (hi - lo) / (2 * eps)
     np.testing.assert_allclose(step.gradient, fd, rtol=1e-5, atol=1e-6)
 

@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hmdp import SMDP, ConvergenceError, FactoredSpace, ModelError, ModelTypeError, TabularMDP
-from hmdp._errors import FileFormatError, ValueOverflowWarning
+from hmdp._errors import ConvergenceWarning, FileFormatError, ValueOverflowWarning
 from hmdp.solvers import policy_evaluation, policy_iteration, soft_value_iteration, value_iteration
 
 FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -222,7 +222,12 @@ def test_no_overflow_no_warning():
     m = ring(3, 2, gamma=0.9, reward=1e300)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert value_iteration(m).converged
+        res = value_iteration(m, tol=1e290)  # values of 1e301: float64 resolves them to about 1e286
+        assert res.converged and res.error_bound <= 1e290
+    # an absolute tol of 1e-8 on such values is below float64's rounding: said, not claimed met
+    with pytest.warns(ConvergenceWarning, match="below what float64 can guarantee"):
+        res = value_iteration(m)
+    assert not res.converged and 1e-8 < res.error_bound < 1e290 and np.isfinite(res.values).all()
 
 
 @pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])

@@ -507,7 +507,7 @@ class JctNavDomain(Domain):
         rsa = r[:, None] + mdp.gamma * arrive.reshape(mdp.n_states, mdp.n_actions)
         return mdp.replace(rewards=rsa, initial=self.initial(context))
 
-    def expert(self, context: Any, *, tol: float = 1e-12) -> Expert:
+    def expert(self, context: Any, *, tol: float = 1e-11) -> Expert:
         """Solve for the optimal policy of a context by value iteration on :meth:`mdp_for` (cached).
 
         Actions whose Q is within ``_TIE`` (1e-10) of the best are ties, and the first of them

@@ -34,6 +34,19 @@ and for a fixed policy (there ``V' - V^pi`` is exactly ``sum_k P^k d``).
 Gauss-Seidel sweeps use the sup-norm contraction bound instead:
 ``||V' - V*||_inf <= rho_hi / (1 - rho_hi) ||V' - V||_inf``.
 
+Rounding. The argument above is exact arithmetic on the computed ``d``; a float64 sweep
+computes ``T V`` only to within ``delta``, so the bounds widen by it: ``d`` lies in
+``[m - delta, M + delta]`` and ``V'`` is within ``delta`` of ``T V``, hence the bound
+grows by about ``delta / (1 - rho_hi)``, the *floor* below which no ``tol`` can be
+certified. A backup is a sum of ``k + 1`` rounded terms (the reward and ``k`` products
+``W(s, a, s') V(s')``, each weight itself a rounded ``gamma * T``), so by the standard
+dot-product bound (Higham 2002, section 3.1) ``delta <= gamma_{k+2} (max |r| + max |V|)``
+plus ``2 u max |V|`` for the difference ``d`` and the final shift, with ``u = 2^-53``,
+``gamma_n = n u / (1 - n u)`` and ``k`` the longest row (:func:`rounding_error`; the soft
+backup adds its log-sum-exp's rounding). The solvers add it once the exact-arithmetic bound
+meets ``tol`` (one pass over ``V``), and stop without convergence, saying so, when the
+floor is half of ``tol`` or more: at gamma = 0.999 with ``|V|`` near 1,000 it is about 1e-9.
+
 Undiscounted rows (``rho_hi = 1``, gamma = 1 with proper termination): no
 contraction modulus exists. The solvers then stop when ``||d||_inf * n' <= tol``,
 where ``n' = max_s sum_{k>=1} P'^k 1_N`` is the greedy (or current) policy's
@@ -42,7 +55,7 @@ certifies the lower side: ``V^{pi'} >= V' - tol``, so the returned policy is wit
 ``tol`` of the returned values and ``values <= V* + tol``. The upper side
 ``values >= V* - tol`` holds when the optimal policy's expected number of steps is
 at most ``n'`` (in particular once the greedy policy is optimal); it is not
-certified in general.
+certified in general. The rounding term enters as ``(||d||_inf + delta) * n' + delta``.
 """
 
 from __future__ import annotations
@@ -352,30 +365,51 @@ def check_vector(x: Any, n: int, name: str) -> np.ndarray:
     return arr
 
 
-def not_converged(what: str, iterations: int, bound: float, tol: float, strict: bool) -> None:
-    """Warn, or raise with ``strict``, that ``what`` stopped at its iteration limit."""
-    msg = (
-        f"{what} stopped after {iterations} iterations without meeting tol={tol:g} "
-        f"(error bound {bound:.3g}); raise max_iter or tol"
-    )
+def not_converged(
+    what: str, iterations: int, bound: float, tol: float, strict: bool, floor: float = 0.0
+) -> None:
+    """Warn, or raise with ``strict``, that ``what`` stopped at its iteration limit.
+
+    ``2 * floor >= tol``: it stopped because float64 rounding keeps the bound above ``tol`` (:func:`settle`).
+    """
+    if 2.0 * floor >= tol > 0:
+        msg = (
+            f"{what} stopped after {iterations} iterations: tol={tol:g} is below what float64 can "
+            f"guarantee on this model, about {floor:.3g} (one sweep's rounding, which grows with "
+            f"max |V| and the longest row, over 1 - gamma); error bound {bound:.3g}, the closest "
+            f"float64 gets; use tol >= {2 * floor:.2g}"
+        )
+    else:
+        msg = (
+            f"{what} stopped after {iterations} iterations without meeting tol={tol:g} "
+            f"(error bound {bound:.3g}); raise max_iter or tol"
+        )
     if strict:
         raise ConvergenceError(msg)
     warnings.warn(msg, ConvergenceWarning, stacklevel=3)
 
 
-def overflowed(what: str, values: np.ndarray, strict: bool, stacklevel: int = 3) -> bool:
+def overflowed(
+    what: str, values: np.ndarray, strict: bool, stacklevel: int = 3, saturated: bool = False
+) -> bool:
     """Report values that left the float64 range; return whether they did.
 
     The one policy of every solver: a solve whose values are not all finite reports
     ``converged=False`` (where its result has the flag) and warns with
     :class:`~hmdp.ValueOverflowWarning`, or raises :class:`~hmdp.ConvergenceError` with
     ``strict``. It never reports convergence on inf or nan. (Rewards are finite by
-    construction, so only their scale over ``1 - gamma`` can overflow.)
+    construction, so only their scale over ``1 - gamma`` can overflow.) ``saturated``: the
+    solve stopped because ``max |V| + max |r|`` overflows (an infinite rounding floor,
+    :func:`settle`): Gauss-Seidel's iterates can settle just under the largest float64, where
+    the sums they stand for left the range; the largest entry is reported.
     """
-    finite = np.isfinite(values)
-    if finite.all():
+    finite = np.abs(values) < _FLOAT_MAX  # the largest float64 itself: a sum that rounded down to it
+    if finite.all() and not saturated:
         return False
-    k = int(np.flatnonzero(~finite.reshape(-1))[0])
+    if finite.all():
+        k = int(np.argmax(np.abs(values).reshape(-1)))
+    else:
+        k = int(np.flatnonzero(~finite.reshape(-1))[0])
     idx = np.unravel_index(k, values.shape)
     where = ", ".join(str(int(i)) for i in idx)
     msg = (
@@ -727,13 +761,204 @@ def future_steps(prep: Prepared, probs: np.ndarray) -> float | None:
     return float(y.max()) if y.size else 0.0
 
 
+_FLOAT_MAX = float(np.finfo(np.float64).max)
+
+
 # ---- the two-sided bound -------------------------------------------------------------------------
-def macqueen(dmin: float, dmax: float, rho_lo: float, rho_hi: float) -> tuple[float, float]:
-    """``(lo, hi)`` with ``lo <= V* - V' <= hi`` on non-terminal states (module docstring)."""
+#: float64's unit roundoff, 2^-53
+UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2
+
+
+def macqueen(
+    dmin: float, dmax: float, rho_lo: float, rho_hi: float, delta: float = 0.0
+) -> tuple[float, float]:
+    """``(lo, hi)`` with ``lo <= V* - V' <= hi`` on non-terminal states (module docstring).
+
+    ``delta``: a bound on the rounding of the sweep that computed ``V'`` and ``d``; the true
+    ``d`` then lies within ``delta`` of ``[dmin, dmax]`` and ``V'`` within ``delta`` of ``T V``.
+    """
     if not np.isfinite(dmin):  # no non-terminal state
         return 0.0, 0.0
     c_hi = rho_hi / (1.0 - rho_hi)
     c_lo = rho_lo / (1.0 - rho_lo)
-    lo = dmin * (c_hi if dmin < 0 else c_lo)
-    hi = dmax * (c_hi if dmax > 0 else c_lo)
+    m, M = dmin - delta, dmax + delta
+    lo = m * (c_hi if m < 0 else c_lo) - delta
+    hi = M * (c_hi if M > 0 else c_lo) + delta
     return lo, hi
+
+
+def _rounding_stats(prep: Prepared) -> tuple[float, float, float]:
+    """``(gamma_{k+2}, max |r| over active pairs, a priori bound on |V*|)`` of a model (cached)."""
+    stats = prep.lazy.get("rounding")
+    if stats is None:
+        rows = np.diff(prep.indptr)
+        n = (int(rows.max()) if rows.size else 0) + 2
+        act = prep.active
+        r_abs = float(np.abs(prep.rewards[act]).max()) if act.any() else 0.0
+        omega = float(prep.total[act].max()) if act.any() else 0.0
+        tv_abs = float(np.abs(prep.terminal_values).max()) if prep.n_states else 0.0
+        v_abs = r_abs / (1.0 - omega) + tv_abs if omega < UNDISCOUNTED else np.inf
+        stats = prep.lazy["rounding"] = (n * UNIT_ROUNDOFF / (1.0 - n * UNIT_ROUNDOFF), r_abs, v_abs)
+    return stats
+
+
+def _delta(prep: Prepared, v_abs: float, temperature: float, r_abs: float | None) -> float:
+    coef, r_model, _ = _rounding_stats(prep)
+    r_abs = r_model if r_abs is None else r_abs
+    delta = coef * (r_abs + v_abs) + 2.0 * UNIT_ROUNDOFF * v_abs
+    if temperature > 0:  # log-sum-exp over the actions: each exp and the sum, then the log
+        delta += temperature * UNIT_ROUNDOFF * (2.0 * prep.n_actions + 4.0) + UNIT_ROUNDOFF * v_abs
+    return float(delta)
+
+
+def rounding_error(
+    prep: Prepared, v: np.ndarray, d_abs: float = 0.0, temperature: float = 0.0, r_abs: float | None = None
+) -> float:
+    """Bound on the float64 rounding of one sweep that returned ``v`` (module docstring).
+
+    Parameters
+    ----------
+    prep : Prepared
+        The model (its longest row and largest reward are computed once).
+    v : float array, shape (S,)
+        The sweep's result ``V'``; the swept ``V`` is within ``d_abs`` of it.
+    d_abs : float
+        ``max |V' - V|`` of the sweep.
+    temperature : float
+        The soft backup's temperature (0: the hard max).
+    r_abs : float, optional
+        ``max |r|`` over the active pairs of the rewards swept, where they are not the model's.
+    """
+    v_abs = max(abs(float(v.max())), abs(float(v.min()))) if v.size else 0.0
+    if not np.isfinite(v_abs):
+        return np.inf
+    return _delta(prep, v_abs + d_abs, temperature, r_abs)
+
+
+def floor_estimate(prep: Prepared, temperature: float = 0.0, r_abs: float | None = None) -> float:
+    """Return the rounding floor at ``|V| = max |r| / (1 - max row weight) + max |tv|``.
+
+    Not a bound (iterates can exceed it from a far start; ``V*`` is often smaller): the point at
+    which the solvers start computing the rounded bound, so that a ``tol`` under the floor stops
+    when the floor is reached instead of after ``max_iter`` sweeps.
+    """
+    _, r_model, v_abs = _rounding_stats(prep)
+    if r_abs is not None and r_model > 0:
+        v_abs *= r_abs / r_model
+    if temperature > 0:
+        v_abs += temperature * np.log(prep.n_actions) / max(1e-300, 1.0 - prep.rho_hi)
+    if not np.isfinite(v_abs) or prep.rho_hi >= UNDISCOUNTED:
+        return 0.0  # no estimate: the rounded bound is computed once the exact one meets tol
+    est = _delta(prep, v_abs, temperature, r_abs) / (1.0 - prep.rho_hi)
+    return est if np.isfinite(est) else 0.0
+
+
+@dataclass(frozen=True)
+class SweepBound:
+    """The stopping rule's bound after one sweep (module docstring)."""
+
+    shift: float  # added to V' off terminal states: the midpoint of [lo, hi]
+    bound: float  # ``(hi - lo) / 2``: guaranteed ``||V' + shift - V*||_inf`` off terminal states
+    raw: float  # ``max(|lo|, |hi|)``: the same for ``V'`` itself
+    floor: float  # the part of ``bound`` that rounding contributes, ``delta / (1 - rho_hi)``
+    exact: float  # ``bound`` in exact arithmetic (``delta = 0``)
+
+
+def sweep_bound(
+    prep: Prepared,
+    dmin: float,
+    dmax: float,
+    v: np.ndarray | None = None,
+    temperature: float = 0.0,
+    r_abs: float | None = None,
+) -> SweepBound:
+    """Return the two-sided bound of a sweep with ``d`` in ``[dmin, dmax]``; rounded with ``v``.
+
+    Without ``v`` the bound is that of exact arithmetic (a cheap per-sweep test); the
+    solvers stop only on the rounded one.
+    """
+    if not np.isfinite(dmin):
+        return SweepBound(0.0, 0.0, 0.0, 0.0, 0.0)
+    lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
+    exact = (hi - lo) / 2
+    if v is None:
+        return SweepBound(0.5 * lo + 0.5 * hi, exact, max(abs(lo), abs(hi)), 0.0, exact)
+    # the returned values keep the exact-arithmetic midpoint (rounding does not move them); the
+    # rounded interval around it gives the bound
+    shift = 0.5 * lo + 0.5 * hi
+    delta = rounding_error(prep, v, max(abs(dmin), abs(dmax)), temperature, r_abs)
+    lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi, delta)
+    bound = max(hi - shift, shift - lo)
+    return SweepBound(shift, bound, max(abs(lo), abs(hi)), delta / (1.0 - prep.rho_hi), exact)
+
+
+class StopRule:
+    """The stopping rule across the sweeps of one solve (module docstring).
+
+    Each sweep's exact-arithmetic bound is cheap; the rounded one takes a pass over ``V``, so it
+    is computed only once the exact bound is under ``target``: first ``max(tol, floor estimate)``
+    (:func:`floor_estimate`), then, after each rounded test that neither meets ``tol`` nor stalls
+    (:func:`settle`), the level the exact part must reach, ``tol - 1.1 floor`` (or the floor,
+    where that is half of ``tol`` or more). A compiled solve that runs its sweeps to ``target`` in one
+    call (:func:`compiled_to_bound`) and a per-sweep loop therefore test the same sweeps and stop
+    at the same one.
+    """
+
+    def __init__(
+        self, prep: Prepared, tol: float, temperature: float = 0.0, r_abs: float | None = None
+    ) -> None:
+        self.prep, self.tol, self.temperature, self.r_abs = prep, tol, temperature, r_abs
+        self.target = max(tol, floor_estimate(prep, temperature, r_abs)) if tol > 0 else tol
+
+    def rounded(self, dmin: float, dmax: float, v: np.ndarray) -> SweepBound:
+        """Return the rounded bound of a sweep that returned ``v``."""
+        return sweep_bound(self.prep, dmin, dmax, v, self.temperature, self.r_abs)
+
+    def decide(self, exact: SweepBound, rounded: Callable[[], SweepBound]) -> tuple[SweepBound, str]:
+        """Return the bound (rounded if tested) and ``"met"``, ``"floor"`` or ``""`` (go on)."""
+        if not (self.tol > 0 and exact.bound <= self.target):
+            return exact, ""
+        b, status = settle(rounded(), self.tol)
+        if not status:  # 10% of the floor to spare: it grows a little with |V| as the sweeps go on
+            self.target = min(self.target, self.tol - 1.1 * b.floor if 2 * b.floor < self.tol else b.floor)
+        return b, status
+
+    def check(self, dmin: float, dmax: float, v: np.ndarray) -> tuple[SweepBound, str]:
+        """Apply the rule after a sweep with ``d`` in ``[dmin, dmax]`` that returned ``v``."""
+        return self.decide(sweep_bound(self.prep, dmin, dmax), lambda: self.rounded(dmin, dmax, v))
+
+
+def compiled_to_bound(
+    run: Callable[[float, int], tuple[Any, Any, Any]], rule: StopRule, v: np.ndarray, max_iter: int
+) -> tuple[int, float, float, SweepBound | None, str]:
+    """Drive a compiled solve (its sweeps and the exact-arithmetic test in one call) by ``rule``.
+
+    ``run(target, n)`` sweeps ``v`` until the exact bound is under ``target`` or ``n`` sweeps are
+    done and returns ``(sweeps, dmin, dmax)``; it is called again, to the rule's lowered target,
+    while the rounded test neither meets ``tol`` nor stalls. Returns ``(sweeps, dmin, dmax, bound,
+    status)``; ``bound`` None where none was computed (``tol = 0``, no non-terminal state).
+    """
+    it = 0
+    while True:
+        n, dmin, dmax = run(rule.target, max_iter - it)
+        it, dmin, dmax = it + int(n), float(dmin), float(dmax)
+        if not rule.tol > 0 or not np.isfinite(dmin):
+            return it, dmin, dmax, None, ""
+        b, status = rule.check(dmin, dmax, v)
+        if status or it >= max_iter:
+            return it, dmin, dmax, b, status
+
+
+def settle(b: SweepBound, tol: float) -> tuple[SweepBound, str]:
+    """Return ``"met"`` if the rounded bound meets ``tol``, ``"floor"`` if rounding keeps it above.
+
+    The rounded bound is at least the floor, and it meets ``tol`` once the exact part is under
+    ``tol - floor``. Where the floor is half of ``tol`` or more, the exact part may stall above
+    that (at the sweeps' own rounding): once it is under the floor, more sweeps would at most
+    halve the bound, so the solve stops there with ``"floor"``.
+    """
+    if b.bound <= tol:
+        return b, "met"
+    # an infinite floor: |V| + max |r| overflows, values at the end of float64's range
+    stalled = not np.isfinite(b.floor) or (2.0 * b.floor >= tol and b.exact <= b.floor)
+    return b, ("floor" if stalled else "")

@@ -16,6 +16,7 @@ problems. *J. Math. Anal. Appl.* 14, 38-43.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -28,6 +29,8 @@ from hmdp.solvers import _kernels
 from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
+    StopRule,
+    SweepBound,
     check_choice,
     check_policy,
     check_proper,
@@ -35,6 +38,7 @@ from hmdp.solvers._common import (
     check_vector,
     chunked,
     chunked_map,
+    compiled_to_bound,
     future_steps,
     macqueen,
     not_converged,
@@ -43,6 +47,9 @@ from hmdp.solvers._common import (
     policy_rho,
     policy_solve,
     prepare,
+    rounding_error,
+    settle,
+    sweep_bound,
     threads,
     use_parallel,
 )
@@ -92,14 +99,16 @@ class _Sweeper:
     by modified policy iteration and by the gamma = 1 certificate; slightly slower).
     """
 
-    def __init__(self, prep: Prepared, greedy: bool = False) -> None:
+    def __init__(self, prep: Prepared, tol: float, greedy: bool = False) -> None:
         self.prep = prep
+        self.tol = tol
         self.out = np.empty(prep.n_states)
         self.greedy = np.zeros(prep.n_states, dtype=np.int64)
         self.undiscounted = prep.rho_hi >= UNDISCOUNTED
         self.record = greedy or self.undiscounted
         self.kernels = K.hard_sweeps(prep.scattered, self.record)  # (serial, parallel), picked once
         self.steps_estimate = 1.0  # gamma = 1: last computed expected further steps of a greedy policy
+        self.rule = StopRule(prep, tol)
 
     def sweep(self, v: np.ndarray) -> tuple[np.ndarray, float, float]:
         """``T v`` (a new buffer swapped with ``v``), and min / max of ``T v - v`` off terminals."""
@@ -112,23 +121,46 @@ class _Sweeper:
         new, self.out = self.out, v
         return new, dmin, dmax
 
-    def bound(self, dmin: float, dmax: float, tol: float, certify: bool) -> tuple[float, float, float]:
-        """``(shift, bound of the shifted values, bound of the unshifted values)``."""
-        p = self.prep
-        if not np.isfinite(dmin):
-            return 0.0, 0.0, 0.0
+    def check(
+        self, v: np.ndarray, dmin: float, dmax: float, certify: bool, shown: bool = False
+    ) -> tuple[SweepBound, str, float]:
+        """Apply the stopping rule after a sweep that returned ``v``: ``(bound, status, shown bound)``.
+
+        ``status``: ``"met"``, ``"floor"`` or ``""`` (:class:`StopRule`); ``shown``: also return
+        the rounded bound where the rule did not compute it (a callback's value), else ``bound``'s.
+        """
+        p, tol = self.prep, self.tol
+        if not np.isfinite(dmin):  # no non-terminal state
+            return _ZERO_BOUND, ("met" if tol > 0 else ""), 0.0
         if not self.undiscounted:
-            lo, hi = macqueen(dmin, dmax, p.rho_lo, p.rho_hi)
-            return (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
+            b, status = self.rule.check(dmin, dmax, v)
+            if shown and b.floor == 0.0 and not status:
+                return b, status, self.rule.rounded(dmin, dmax, v).bound
+            return b, status, b.bound
         res = max(abs(dmin), abs(dmax))
         if certify and res * self.steps_estimate <= tol:
             n = future_steps(p, _onehot(p, self.greedy))
             if n is None:  # the greedy policy is improper: keep iterating
                 self.steps_estimate *= 2.0
-                return 0.0, np.inf, np.inf
+                return _NO_BOUND, "", np.inf
             self.steps_estimate = n
-            return 0.0, res * n, res * n
-        return 0.0, np.inf, np.inf
+            delta = rounding_error(p, v, res)
+            cert = (res + delta) * n + delta
+            b, status = settle(SweepBound(0.0, cert, cert, delta * (n + 1.0), res * n), tol)
+            return b, status, b.bound
+        return _NO_BOUND, "", np.inf
+
+    def final(self, v: np.ndarray, dmin: float, dmax: float) -> SweepBound:
+        """Return the rounded bound of the last sweep (a result that stopped without meeting ``tol``)."""
+        if self.undiscounted:
+            return _NO_BOUND
+        return sweep_bound(self.prep, dmin, dmax, v)
+
+
+#: no bound available (gamma = 1 before the certificate)
+_NO_BOUND = SweepBound(0.0, np.inf, np.inf, 0.0, np.inf)
+#: nothing to bound (no non-terminal state)
+_ZERO_BOUND = SweepBound(0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def value_iteration(
@@ -208,17 +240,18 @@ def value_iteration(
     v = _start_values(prep, values0)
     if method == "gauss-seidel" and values0 is None and prep.rho_hi < UNDISCOUNTED:
         v[~prep.terminal] = prep.lower_bound()
-    with threads(n_threads):
+    # an overflow (the shift past float64's range included) is reported by the result, not numpy
+    with threads(n_threads), np.errstate(over="ignore", invalid="ignore"):
         if method == "jacobi":
-            v, it, res, bound, conv = _vi_jacobi(prep, v, tol, max_iter, callback)
+            v, it, res, bound, conv, floor = _vi_jacobi(prep, v, tol, max_iter, callback)
         else:
-            v, it, res, bound, conv = _vi_gauss_seidel(prep, v, tol, max_iter, callback)
+            v, it, res, bound, conv, floor = _vi_gauss_seidel(prep, v, tol, max_iter, callback)
         q, policy = _q_and_policy(prep, v)
     logger.debug("value_iteration(%s): %d sweeps, residual %.3g, bound %.3g", method, it, res, bound)
-    if overflowed("value_iteration", v, strict):
+    if overflowed("value_iteration", v, strict, saturated=not np.isfinite(floor)):
         conv, bound = False, np.inf
     elif not conv and tol > 0:
-        not_converged("value_iteration", it, bound, tol, strict)
+        not_converged("value_iteration", it, bound, tol, strict, floor)
     return ValueIterationResult(
         values=v,
         q=q,
@@ -233,37 +266,45 @@ def value_iteration(
 
 def _vi_jacobi(
     prep: Prepared, v: np.ndarray, tol: float, max_iter: int, callback: Any = None
-) -> tuple[np.ndarray, int, float, float, bool]:
-    sw = _Sweeper(prep)
+) -> tuple[np.ndarray, int, float, float, bool, float]:
+    """Run Jacobi VI from ``v``: ``(values, sweeps, residual, bound, converged, rounding floor)``."""
+    sw = _Sweeper(prep, tol)
     dmin = dmax = 0.0
     it = 0
+    status = ""
+    b = _NO_BOUND
     if callback is None and not sw.undiscounted and not use_parallel(prep):
-        # small model: every sweep and the stopping test in one compiled call (same arithmetic)
+        # small model: the sweeps and the exact-arithmetic test in one compiled call, driven by
+        # the same stopping rule as the loop below (StopRule)
         c_lo = prep.rho_lo / (1.0 - prep.rho_lo)
         c_hi = prep.rho_hi / (1.0 - prep.rho_hi)
         solve = K.vi_solve_far if prep.scattered else K.vi_solve
-        it, dmin, dmax = solve(*prep.hard_args, v, sw.out, c_lo, c_hi, tol, max_iter)
-        it, dmin, dmax = int(it), float(dmin), float(dmax)
-        if tol > 0:
-            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=False)
-            v[~prep.terminal] += shift
-            return v, it, _res(dmin, dmax), bound, bound <= tol
-        _, _, raw = sw.bound(dmin, dmax, tol, certify=False)
-        return v, it, _res(dmin, dmax), raw, False
-    for it in range(1, max_iter + 1):
-        v, dmin, dmax = sw.sweep(v)
-        if tol > 0 or callback is not None:
-            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=tol > 0)
-            if callback is not None:
-                callback(it, float(bound))
-            if tol > 0 and bound <= tol:
-                v[~prep.terminal] += shift
-                return v, it, _res(dmin, dmax), bound, True
-    shift, bound, raw = sw.bound(dmin, dmax, tol, certify=False)
-    if tol > 0 and np.isfinite(bound):
-        v[~prep.terminal] += shift
-        return v, it, _res(dmin, dmax), bound, False
-    return v, it, _res(dmin, dmax), raw, False
+        out = sw.out
+        it, dmin, dmax, got, status = compiled_to_bound(
+            lambda target, n: solve(*prep.hard_args, v, out, c_lo, c_hi, target, n), sw.rule, v, max_iter
+        )
+        if got is not None:
+            b = got
+        elif tol > 0:  # no non-terminal state
+            b, status = _ZERO_BOUND, "met"
+    else:
+        for it in range(1, max_iter + 1):
+            v, dmin, dmax = sw.sweep(v)
+            if tol > 0 or callback is not None:
+                b, status, shown = sw.check(v, dmin, dmax, certify=tol > 0, shown=callback is not None)
+                if callback is not None:
+                    callback(it, float(shown))
+                if status:
+                    break
+    if status == "met":
+        v[~prep.terminal] += b.shift
+        return v, it, _res(dmin, dmax), b.bound, True, 0.0
+    stalled = b.floor if status == "floor" else 0.0
+    b = sw.final(v, dmin, dmax)
+    if tol > 0 and np.isfinite(b.bound):
+        v[~prep.terminal] += b.shift
+        return v, it, _res(dmin, dmax), b.bound, False, stalled
+    return v, it, _res(dmin, dmax), b.raw, False, stalled
 
 
 def _res(dmin: float, dmax: float) -> float:
@@ -272,15 +313,18 @@ def _res(dmin: float, dmax: float) -> float:
 
 def _vi_gauss_seidel(
     prep: Prepared, v: np.ndarray, tol: float, max_iter: int, callback: Any = None
-) -> tuple[np.ndarray, int, float, float, bool]:
+) -> tuple[np.ndarray, int, float, float, bool, float]:
+    """Run Gauss-Seidel VI from ``v``: ``(values, sweeps, residual, bound, converged, rounding floor)``."""
     nb = 1 if prep.n_states < _GS_BLOCK_THRESHOLD else _GS_BLOCKS
     order = prep.gs_order() if prep.terminal.any() else None
     v_old = np.empty_like(v)
     dabs = np.empty(nb)
     rho = prep.rho_hi
-    sw = _Sweeper(prep)
+    c = rho / (1.0 - rho) if rho < UNDISCOUNTED else np.inf
+    sw = _Sweeper(prep, tol)
     res = np.inf
     bound = np.inf
+    floor = 0.0
     it = 0
     while it < max_iter:
         it += 1
@@ -293,24 +337,39 @@ def _vi_gauss_seidel(
             K.gs_sweep(*prep.hard_args, v, v_old, nb, dabs)
             res = float(dabs.max())
         if not sw.undiscounted:
-            bound = rho / (1.0 - rho) * res
+            # ||V' - V*|| <= (rho ||V' - V|| + delta) / (1 - rho) with delta the sweep's rounding
+            # ||V' - V*|| <= (rho ||V' - V|| + delta) / (1 - rho), delta the sweep's rounding
+            exact = c * res
+            rounded = functools.partial(_gs_rounded, prep, v, res, exact)
+            b, status = sw.rule.decide(SweepBound(0.0, exact, exact, 0.0, exact), rounded)
+            bound, floor = b.bound, b.floor
             if callback is not None:
-                callback(it, float(bound))
-            if tol > 0 and bound <= tol:
-                return v, it, res, bound, True
+                callback(it, float(bound if status or b.floor > 0 else rounded().bound))
+            if status:
+                return v, it, res, bound, status == "met", floor if status == "floor" else 0.0
         elif tol > 0 and res * sw.steps_estimate <= tol and it < max_iter:
             # gamma = 1: certify with one Jacobi sweep (counted) and the greedy policy's steps
             it += 1
             v, dmin, dmax = sw.sweep(v)
             res = _res(dmin, dmax)
-            _, bound, _ = sw.bound(dmin, dmax, tol, certify=True)
+            b, status, _ = sw.check(v, dmin, dmax, certify=True)
+            bound, floor = b.bound, b.floor
             if callback is not None:
                 callback(it, float(bound))
-            if bound <= tol:
-                return v, it, res, bound, True
+            if status:
+                return v, it, res, bound, status == "met", floor if status == "floor" else 0.0
         elif callback is not None:
             callback(it, float(bound))
-    return v, it, res, bound, False
+    if not sw.undiscounted and np.isfinite(res):
+        floor = rounding_error(prep, v, res) / (1.0 - rho)
+        bound = c * res + floor
+    return v, it, res, bound, False, 0.0
+
+
+def _gs_rounded(prep: Prepared, v: np.ndarray, res: float, exact: float) -> SweepBound:
+    """Return the rounded contraction bound of a Gauss-Seidel sweep (``exact = rho / (1 - rho) * res``)."""
+    floor = rounding_error(prep, v, res) / (1.0 - prep.rho_hi)
+    return SweepBound(0.0, exact + floor, exact + floor, floor, exact)
 
 
 # ---- policy evaluation -------------------------------------------------------------------------
@@ -372,9 +431,13 @@ def policy_evaluation(
             overflowed("policy_evaluation", v, strict)
         return v
     with threads(n_threads):
-        v, it, bound, conv = _evaluate_iterative(prep, det, probs, tol, max_iter, lo_rho, hi_rho)
-    if not overflowed("policy_evaluation", v, strict) and not conv and tol > 0:
-        not_converged("policy_evaluation", it, bound, tol, strict)
+        v, it, bound, conv, floor = _evaluate_iterative(prep, det, probs, tol, max_iter, lo_rho, hi_rho)
+    if (
+        not overflowed("policy_evaluation", v, strict, saturated=not np.isfinite(floor))
+        and not conv
+        and tol > 0
+    ):
+        not_converged("policy_evaluation", it, bound, tol, strict, floor)
     return v
 
 
@@ -393,7 +456,8 @@ def _evaluate_iterative(
     max_iter: int,
     rho_lo: float,
     rho_hi: float,
-) -> tuple[np.ndarray, int, float, bool]:
+) -> tuple[np.ndarray, int, float, bool, float]:
+    """Evaluate by sweeps: ``(values, sweeps, bound, converged, rounding floor)``."""
     S = prep.n_states
     v = np.zeros(S)
     v[prep.terminal] = prep.terminal_values[prep.terminal]
@@ -401,7 +465,9 @@ def _evaluate_iterative(
     head = prep.hard_args
     kernels = K.policy_sweeps(prep.scattered)
     steps = future_steps(prep, probs) if rho_hi >= UNDISCOUNTED else None
-    bound = np.inf
+    b = _NO_BOUND
+    dmin = dmax = 0.0
+    rule = StopRule(prep, tol)
     for it in range(1, max_iter + 1):
         if det is not None:
             dmin, dmax = chunked(prep, *kernels, *head, det, v, out)
@@ -409,18 +475,44 @@ def _evaluate_iterative(
             dmin, dmax = chunked(prep, K.stochastic_range, K.stochastic_policy_sweep, *head, probs, v, out)
         v, out = out, v
         if not np.isfinite(dmin):
-            return v, it, 0.0, True
-        if rho_hi < UNDISCOUNTED:
-            lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi)
-            shift, bound = (lo + hi) / 2, (hi - lo) / 2
-        else:  # exact: v_pi - v' = sum_k P^k d, |.| <= ||d|| * steps
-            shift, bound = 0.0, max(abs(dmin), abs(dmax)) * (steps if steps is not None else np.inf)
-        if tol > 0 and bound <= tol:
-            v[~prep.terminal] += shift
-            return v, it, bound, True
-    if tol > 0 and np.isfinite(bound):
-        v[~prep.terminal] += shift
-    return v, max_iter, bound, False
+            return v, it, 0.0, True, 0.0
+        exact = _policy_bound(prep, v, dmin, dmax, rho_lo, rho_hi, steps, rounded=False)
+        rounded = functools.partial(_policy_bound, prep, v, dmin, dmax, rho_lo, rho_hi, steps, rounded=True)
+        b, status = rule.decide(exact, rounded)
+        if tol > 0:
+            if status:
+                if status == "met":
+                    v[~prep.terminal] += b.shift
+                return v, it, b.bound, status == "met", b.floor if status == "floor" else 0.0
+    if max_iter > 0:
+        b = _policy_bound(prep, v, dmin, dmax, rho_lo, rho_hi, steps, rounded=True)
+    if tol > 0 and np.isfinite(b.bound):
+        v[~prep.terminal] += b.shift
+    return v, max_iter, b.bound, False, 0.0
+
+
+def _policy_bound(
+    prep: Prepared,
+    v: np.ndarray,
+    dmin: float,
+    dmax: float,
+    rho_lo: float,
+    rho_hi: float,
+    steps: float | None,
+    rounded: bool,
+) -> SweepBound:
+    """Bound on ``v + shift - v_pi`` after a policy sweep (``v' - v_pi = sum_k P^k d`` exactly)."""
+    res = max(abs(dmin), abs(dmax))
+    delta = rounding_error(prep, v, res) if rounded else 0.0
+    if rho_hi < UNDISCOUNTED:
+        lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi)
+        exact, shift = (hi - lo) / 2, 0.5 * lo + 0.5 * hi  # the exact midpoint, as in sweep_bound
+        lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi, delta)
+        bound = max(hi - shift, shift - lo)
+        return SweepBound(shift, bound, max(abs(lo), abs(hi)), delta / (1.0 - rho_hi), exact)
+    n = steps if steps is not None else np.inf
+    b = (res + delta) * n + delta
+    return SweepBound(0.0, b, b, delta * (n + 1.0), res * n)
 
 
 # ---- policy iteration --------------------------------------------------------------------------
@@ -509,10 +601,12 @@ def _exact_bound(prep: Prepared, v: np.ndarray, q: np.ndarray, policy: np.ndarra
     nonterm = ~term
     if not nonterm.any():
         return 0.0
+    res = float(np.abs(d).max())
+    delta = rounding_error(prep, v, res)  # of the greedy backup q.max(axis=1)
     if prep.rho_hi >= UNDISCOUNTED:
         n = future_steps(prep, _onehot(prep, policy))
-        return float(np.abs(d).max()) * (n if n is not None else np.inf)
-    lo, hi = macqueen(float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo, prep.rho_hi)
+        return (res + delta) * (n if n is not None else np.inf) + delta
+    lo, hi = macqueen(float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo, prep.rho_hi, delta)
     return max(abs(lo), abs(hi))
 
 
@@ -574,7 +668,7 @@ def _pi_modified(
     prep: Prepared, tol: float, max_iter: int, m: int, strict: bool, callback: Any = None
 ) -> PolicyIterationResult:
     S = prep.n_states
-    sw = _Sweeper(prep, greedy=True)
+    sw = _Sweeper(prep, tol, greedy=True)
     v = _start_values(prep, None)
     tmp = np.empty(S)
     head = prep.hard_args
@@ -583,16 +677,21 @@ def _pi_modified(
     bound = np.inf
     sweeps = 0
     it = 0
+    status = ""
+    floor = 0.0
     for it in range(1, max_iter + 1):
         v, dmin, dmax = sw.sweep(v)
         if tol > 0 or callback is not None:
-            shift, bound, _ = sw.bound(dmin, dmax, tol, certify=tol > 0)
+            b, status, shown = sw.check(v, dmin, dmax, certify=tol > 0, shown=callback is not None)
+            bound, floor = b.bound, (b.floor if status == "floor" else 0.0)
             if callback is not None:
-                callback(it, float(bound))
-            if tol > 0 and bound <= tol:
+                callback(it, float(shown))
+            if status == "met":
                 with np.errstate(over="ignore"):  # an overflow is reported by the result, not numpy
-                    v[~prep.terminal] += shift
+                    v[~prep.terminal] += b.shift
                 conv = True
+                break
+            if status:
                 break
         greedy = sw.greedy
         for _ in range(m):
@@ -602,9 +701,15 @@ def _pi_modified(
     if overflowed("policy_iteration", v, strict):
         conv, bound = False, np.inf
     elif not conv:
-        _, bound, _ = sw.bound(dmin, dmax, tol, certify=False)
-        if tol > 0:
-            not_converged("policy_iteration", it, bound, tol, strict)
+        b = sw.final(v, dmin, dmax)
+        bound = b.bound if tol > 0 and np.isfinite(b.bound) else b.raw
+        if tol > 0 and np.isfinite(b.bound):
+            with np.errstate(over="ignore"):
+                v[~prep.terminal] += b.shift  # as value iteration returns its values: shifted
+        if overflowed("policy_iteration", v, strict, saturated=not np.isfinite(floor)):
+            conv, bound = False, np.inf
+        elif tol > 0:
+            not_converged("policy_iteration", it, bound, tol, strict, floor)
     q, policy = _q_and_policy(prep, v)
     return PolicyIterationResult(
         values=v,

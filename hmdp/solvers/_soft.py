@@ -31,24 +31,34 @@ from hmdp.solvers._cache import SolverCache, check_cache
 from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
+    StopRule,
+    SweepBound,
     cheap_lu,
     check_choice,
     check_tol,
     check_vector,
     chunked,
     chunked_map,
+    compiled_to_bound,
     future_steps,
-    macqueen,
     not_converged,
     overflowed,
     policy_factor,
     prepare,
+    rounding_error,
+    settle,
     threads,
     use_parallel,
 )
 from hmdp.solvers._results import SoftValueIterationResult
 
 __all__ = ["soft_value_iteration"]
+
+
+def _active_abs_max(prep: Prepared, rmask: np.ndarray) -> float:
+    """``max |r|`` over the active pairs of the rewards a solve sweeps (the rounding term's)."""
+    act = prep.active
+    return float(np.abs(rmask[act]).max()) if act.any() else 0.0
 
 
 def _rewards(prep: Prepared, rewards: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -279,26 +289,30 @@ def soft_value_iteration(
     q = np.empty((S, A))
     pi = np.empty((S, A))
     undiscounted = prep.rho_hi >= UNDISCOUNTED
+    rule = StopRule(prep, tol, temp, _active_abs_max(prep, args[3]))
     steps_est = 1.0
     conv = False
+    status = ""
+    stalled = 0.0
     bound = raw = np.inf
     shift = 0.0
     dmin = dmax = 0.0
     it = 0
     with threads(n_threads):
         if callback is None and not undiscounted and not use_parallel(prep):
-            # small model: all sweeps and the stopping test in one compiled call
+            # small model: all sweeps and the exact-arithmetic stopping test in one compiled call
+            # (then the rounded one, and more sweeps if it misses: _common.compiled_to_bound)
             c_lo = prep.rho_lo / (1.0 - prep.rho_lo)
             c_hi = prep.rho_hi / (1.0 - prep.rho_hi)
-            it, dmin, dmax = K.soft_solve(*args, v, out, temp, c_lo, c_hi, tol, max_iter)
-            it, dmin, dmax = int(it), float(dmin), float(dmax)
+            it, dmin, dmax, got, status = compiled_to_bound(
+                lambda target, n: K.soft_solve(*args, v, out, temp, c_lo, c_hi, target, n), rule, v, max_iter
+            )
             if not np.isfinite(dmin):
                 bound = raw = 0.0
                 conv = tol > 0
-            elif tol > 0:
-                lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
-                shift, bound, raw = (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
-                conv = bound <= tol
+            elif got is not None:
+                shift, bound, raw = got.shift, got.bound, got.raw
+                conv, stalled = status == "met", (got.floor if status == "floor" else 0.0)
         else:
             for it in range(1, max_iter + 1):
                 dmin, dmax = chunked(prep, K.soft_range, K.soft_sweep, *args, v, out, temp)
@@ -311,8 +325,11 @@ def soft_value_iteration(
                     break
                 if not undiscounted:
                     if tol > 0 or callback is not None:
-                        lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
-                        shift, bound, raw = (lo + hi) / 2, (hi - lo) / 2, max(abs(lo), abs(hi))
+                        b, status = rule.check(dmin, dmax, v)
+                        shift, bound, raw = b.shift, b.bound, b.raw
+                        stalled = b.floor if status == "floor" else 0.0
+                        if callback is not None and not status and b.floor == 0.0:
+                            bound = rule.rounded(dmin, dmax, v).bound  # the value shown
                 elif tol > 0:
                     res = max(abs(dmin), abs(dmax))
                     if res * steps_est <= tol:
@@ -322,15 +339,23 @@ def soft_value_iteration(
                         )
                         n_steps = future_steps(prep, pi)
                         steps_est = n_steps if n_steps is not None else 2 * steps_est
-                        bound = raw = res * n_steps if n_steps is not None else np.inf
+                        if n_steps is None:
+                            bound = raw = np.inf
+                        else:
+                            delta = rounding_error(prep, v, res, temp, rule.r_abs)
+                            bound = raw = (res + delta) * n_steps + delta
+                            _, status = settle(SweepBound(0.0, bound, bound, delta * (n_steps + 1), res), tol)
+                            stalled = delta * (n_steps + 1) if status == "floor" else 0.0
                 if callback is not None:
                     callback(it, float(bound))
                 if tol > 0 and bound <= tol:
                     conv = True
                     break
-        if not undiscounted and tol == 0 and np.isfinite(dmin):
-            lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
-            raw = max(abs(lo), abs(hi))
+                if status == "floor":
+                    break
+        if not undiscounted and not conv and np.isfinite(dmin) and it > 0:
+            b = rule.rounded(dmin, dmax, v)  # the last sweep's
+            shift, bound, raw = b.shift, b.bound, b.raw
         if tol > 0 and shift != 0.0:
             v[~prep.terminal] += shift
         else:
@@ -338,10 +363,10 @@ def soft_value_iteration(
         vv = np.empty(S)
         chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
     res = max(abs(dmin), abs(dmax)) if np.isfinite(dmin) else 0.0
-    if overflowed("soft_value_iteration", v, strict):
+    if overflowed("soft_value_iteration", v, strict, saturated=not np.isfinite(stalled)):
         conv, bound = False, np.inf
     elif not conv and tol > 0:
-        not_converged("soft_value_iteration", it, bound, tol, strict)
+        not_converged("soft_value_iteration", it, bound, tol, strict, stalled)
     return SoftValueIterationResult(
         values=v,
         q=q,
@@ -409,6 +434,8 @@ def _policy_iteration(
     shift = res = 0.0
     prev_res = np.inf
     steps_est = 1.0
+    rule = StopRule(prep, tol, temp, _active_abs_max(prep, args[3]))
+    stalled = 0.0
     it = 0
     for it in range(1, max_iter + 1):
         chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, tv_, pi)
@@ -420,19 +447,31 @@ def _policy_iteration(
             break
         dmin, dmax = float(d.min()), float(d.max())
         res = max(abs(dmin), abs(dmax))
+        status = ""
         if not undiscounted:
-            lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
-            shift, bound = (lo + hi) / 2, (hi - lo) / 2
+            b, status = rule.check(dmin, dmax, tv_)
+            shift, bound = b.shift, b.bound
+            if not status and tol > 0 and b.floor > 0 and 2 * b.floor >= tol and res >= prev_res:
+                status = "floor"  # a Newton step that does not shrink T v - v is at float64's floor
         elif tol > 0 and res * steps_est <= tol:
             n_steps = future_steps(prep, pi)  # certificate with the current soft policy (_common)
             steps_est = n_steps if n_steps is not None else 2 * steps_est
-            bound = res * n_steps if n_steps is not None else np.inf
+            if n_steps is None:
+                bound = np.inf
+            else:
+                delta = rounding_error(prep, tv_, res, temp, rule.r_abs)
+                bound = (res + delta) * n_steps + delta
+                _, status = settle(SweepBound(0.0, bound, bound, delta * (n_steps + 1), res), tol)
         if callback is not None:
             callback(it, float(bound))
         if tol > 0 and bound <= tol:
             conv = True
             v = tv_.copy()
             v[nonterm] += shift
+            break
+        if status == "floor":
+            stalled = b.floor if not undiscounted else bound
+            v = tv_.copy()
             break
         if factor is None or not res <= CHORD_RATE * prev_res:
             factor = policy_factor(prep, pi, what=what)  # an exact Newton step
@@ -444,15 +483,15 @@ def _policy_iteration(
             factor = None
     vv = np.empty(S)
     chunked_map(prep, K.soft_step_range, K.soft_step, *args, v, temp, q, vv, pi)
-    if overflowed("soft_value_iteration", v, strict):
+    if overflowed("soft_value_iteration", v, strict, saturated=not np.isfinite(stalled)):
         conv, bound = False, np.inf
     elif not conv:  # the bound of the returned (last solved) values, unshifted
         d = (vv - v)[nonterm]
         res = float(np.abs(d).max(initial=0.0))
         if not undiscounted and d.size:
-            bound = max(map(abs, macqueen(float(d.min()), float(d.max()), prep.rho_lo, prep.rho_hi)))
+            bound = rule.rounded(float(d.min()), float(d.max()), vv).raw
         if tol > 0:
-            not_converged("soft_value_iteration", it, bound, tol, strict)
+            not_converged("soft_value_iteration", it, bound, tol, strict, stalled)
     return SoftValueIterationResult(
         values=v,
         q=q,
