@@ -28,10 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from chirl._errors import CHIRLTypeError, ConfigError
+from chirl._errors import CHIRLTypeError, ConfigError, DemonstrationError
 from hmdp import SMDP, TabularMDP
 
 _SMALL = 50_000  # state-action pairs below which soft VI runs on one thread
+_INT64 = np.dtype(np.int64)
 
 __all__ = ["DemoStatistics", "MaxEntStep", "demo_statistics", "maxent_step", "state_reward_model"]
 
@@ -81,6 +82,81 @@ def _as_smdp(model: SMDP | TabularMDP) -> SMDP:
     raise CHIRLTypeError(f"model must be an hmdp.SMDP or TabularMDP; got {type(model).__name__}")
 
 
+def _index_array(x: Any, what: str, k: int) -> np.ndarray:
+    """Return segment ``k``'s ``what`` (states or actions) as a 1-D int64 array, or a CHIRLError."""
+    if type(x) is np.ndarray and x.dtype is _INT64 and x.ndim == 1:  # the common case: no copy
+        return x
+    arr = np.asarray(x)
+    if arr.ndim != 1:
+        raise DemonstrationError(f"segment {k}: {what} must be a 1-D index array; got shape {arr.shape}")
+    if arr.size and arr.dtype.kind not in "iu":
+        raise CHIRLTypeError(f"segment {k}: {what} must be integer indices; got dtype {arr.dtype}")
+    return arr.astype(np.int64, copy=False)
+
+
+def _pairs(
+    states: Sequence[np.ndarray], actions: Sequence[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the acted states and actions of all segments, concatenated, and each segment's offset.
+
+    Shapes (n,), (n,) and (K,): ``offsets[k]`` is the position of segment ``k``'s first pair.
+    """
+    if not len(states):
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty
+    st = [_index_array(x, "states", k) for k, x in enumerate(states)]
+    ac = [_index_array(x, "actions", k) for k, x in enumerate(actions)]
+    ns = np.fromiter(map(len, st), dtype=np.int64, count=len(st))
+    na = np.fromiter(map(len, ac), dtype=np.int64, count=len(ac))
+    extra = ns - na  # 1: the segment's end state is given, 0: it is not
+    bad = (extra != 0) & (extra != 1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise DemonstrationError(
+            f"segment {k}: {int(ns[k])} states for {int(na[k])} actions (expected {int(na[k])} or "
+            f"{int(na[k]) + 1})"
+        )
+    s = np.concatenate(st)
+    if extra.any():  # drop the end states, which have no action
+        keep = np.ones(s.shape[0], dtype=bool)
+        keep[(np.cumsum(ns) - 1)[extra == 1]] = False
+        s = s[keep]
+    offsets = np.zeros(na.shape[0], dtype=np.int64)
+    np.cumsum(na[:-1], out=offsets[1:])
+    return s, np.concatenate(ac), offsets
+
+
+def _check_pairs(m: SMDP, s: np.ndarray, a: np.ndarray, offsets: np.ndarray) -> None:
+    """Refuse pairs the leaf model cannot produce (vectorised); the message names segment and step."""
+    S, A = m.n_states, m.n_actions
+
+    def where(j: int) -> str:
+        k = int(np.searchsorted(offsets, j, side="right")) - 1
+        return f"segment {k}, step {j - int(offsets[k])}"
+
+    bad = (s < 0) | (s >= S)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise DemonstrationError(f"{where(j)}: state {int(s[j])} is outside the leaf model ({S} states)")
+    bad = (a < 0) | (a >= A)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise DemonstrationError(
+            f"{where(j)}: action {int(a[j])} at state {int(s[j])} is out of range [0, {A})"
+        )
+    bad = m.terminal[s]
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise DemonstrationError(
+            f"{where(j)}: state {int(s[j])} is terminal in the leaf model; no action can be "
+            f"demonstrated there (got action {int(a[j])})"
+        )
+    bad = ~m.available[s, a]
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise DemonstrationError(f"{where(j)}: action {int(a[j])} is not available at state {int(s[j])}")
+
+
 def demo_statistics(
     model: SMDP | TabularMDP,
     states: Sequence[np.ndarray],
@@ -109,6 +185,16 @@ def demo_statistics(
     Returns
     -------
     DemoStatistics
+
+    Raises
+    ------
+    DemonstrationError
+        A pair that the leaf model cannot produce: a state outside ``[0, S)``, an action outside
+        ``[0, A)``, a pair at a terminal state (no action is taken there: its value is its reward)
+        or an unavailable action; or a segment whose states and actions do not line up. The
+        message names the segment and the step.
+    CHIRLTypeError
+        A segment's states or actions are not integer arrays.
     """
     m = _as_smdp(model)
     S, A = m.n_states, m.n_actions
@@ -116,13 +202,8 @@ def demo_statistics(
         raise ConfigError(f"{len(states)} state sequences for {len(actions)} action sequences")
     if weights is not None and len(weights) != len(actions):
         raise ConfigError(f"{len(weights)} weight sequences for {len(actions)} action sequences")
-    if states:
-        s = np.concatenate(
-            [np.asarray(x, dtype=np.int64)[: len(a)] for x, a in zip(states, actions, strict=True)]
-        )
-        a = np.concatenate([np.asarray(x, dtype=np.int64) for x in actions])
-    else:
-        s = a = np.zeros(0, dtype=np.int64)
+    s, a, offsets = _pairs(states, actions)
+    _check_pairs(m, s, a, offsets)
     w: np.ndarray | None = None
     if weights is not None and any(x is not None for x in weights):
         parts = []
@@ -209,7 +290,7 @@ def maxent_step(
         raise ConfigError(f"rewards must have shape ({m.n_states},); got {r.shape}")
     if not np.all(np.isfinite(r)):
         s = int(np.flatnonzero(~np.isfinite(r))[0])
-        raise ConfigError(f"reward of leaf state {s} is {r[s]!r}")
+        raise ConfigError(f"reward of leaf state {s} is {float(r[s])!r}")
     if "n_threads" not in solver_options and m.n_states * m.n_actions < _SMALL:
         solver_options = {**solver_options, "n_threads": 1}  # thread start-up dominates small sweeps
     if values0 is not None:

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from chirl._errors import ConfigError, ContextError
+from chirl._errors import CHIRLTypeError, ConfigError, ContextError
 from chirl._hierarchy import Context
 from chirl._maxent import state_reward_model
 from chirl._problems import LeafProblem, _exit_keys, leaf_rewards_to_abstract
@@ -47,6 +47,22 @@ __all__ = [
 
 #: relative tolerance within which two Q values are a tie (value iteration runs to 1e-10)
 TIE_TOLERANCE = 1e-8
+
+
+def _check_count(n: object, what: str) -> int:
+    """Return ``n`` as an int >= 1, or a ConfigError naming ``what``."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < 1:
+        raise ConfigError(f"{what} must be an int >= 1; got {n!r}")
+    return int(n)
+
+
+def _check_tol(tol: object) -> float:
+    """Return ``tol`` as a finite float > 0, or a CHIRLError."""
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.integer, np.floating)):
+        raise CHIRLTypeError(f"tol must be a number > 0; got {tol!r}")
+    if not (np.isfinite(tol) and tol > 0):
+        raise ConfigError(f"tol must be finite and > 0; got {tol!r}")
+    return float(tol)
 
 
 def optimal_policy(model: SMDP, reward: np.ndarray, *, tol: float = 1e-10) -> np.ndarray:
@@ -72,6 +88,9 @@ def optimal_policy(model: SMDP, reward: np.ndarray, *, tol: float = 1e-10) -> np
     r = np.asarray(reward, dtype=np.float64)
     if r.shape != (model.n_states,):
         raise ConfigError(f"reward must have shape ({model.n_states},); got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        s = int(np.flatnonzero(~np.isfinite(r))[0])
+        raise ConfigError(f"reward is {float(r[s])!r} at state {s}")
     m = state_reward_model(model, r)
     nt = 1 if m.n_states * m.n_actions < 50_000 else None  # thread start-up dominates small solves
     return _split_ties(m, np.asarray(value_iteration(m, tol=tol, n_threads=nt).q, dtype=np.float64))
@@ -204,33 +223,76 @@ def plan(
     ----------
     graph : hmdp.taskgraph.TaskGraph
     problems : leaf problems from :func:`chirl.taskgraph_problems` (they carry paths and projections)
+        One per call path below the root (the root too when it is a context).
     rewards : mapping context (or label) -> float array (S_kappa,)
-        Learned leaf rewards on each problem's leaf states (:meth:`chirl.CHIRL.rewards`).
+        Learned leaf rewards on each problem's leaf states (:meth:`chirl.CHIRL.rewards`), one for
+        every problem: no context falls back to the model's true reward.
     tol : float
         Tolerance of the solves.
     cache : hmdp.solvers.HierarchyCache, optional
         Passed to ``solve_hierarchy``: a caller that plans on the same graph again and again
         (every epoch's evaluation) keeps one beside the graph, so later plans skip the
         graph's analysis and reuse the models' structure. The numbers are the same without it.
+
+    Returns
+    -------
+    PlanResult
+
+    Raises
+    ------
+    ConfigError
+        A context of ``problems`` (or a call path of ``graph`` below the root) has no learned
+        reward (the message lists them), a reward has the wrong shape or a NaN or infinite entry
+        (named with its context and state), or the problems are not task-graph leaf problems.
+    ContextError
+        A key of ``rewards`` names no leaf problem, or two keys name the same context.
     """
     from hmdp.solvers import solve_hierarchy, value_iteration
 
+    tol = _check_tol(tol)
+    if not isinstance(rewards, Mapping):
+        raise CHIRLTypeError(
+            f"rewards must be a mapping context (or label) -> array; got {type(rewards).__name__}"
+        )
     probs = list(problems.values()) if isinstance(problems, Mapping) else list(problems)
     by_label = {p.context.label: p for p in probs}
     path_rewards: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
+    given: set[str] = set()
     for key, r in rewards.items():
         label = key.label if isinstance(key, Context) else str(key)
         p = by_label.get(label)
         if p is None:
             raise ContextError(f"no leaf problem for context {label!r}")
+        if label in given:
+            raise ContextError(f"rewards: context {label!r} is given twice (as a Context and as a label)")
+        given.add(label)
         if p.path is None or p.solution is None:
             raise ConfigError(
                 f"context {label!r}: plan() needs task-graph leaf problems (taskgraph_problems)"
             )
-        arr = np.ascontiguousarray(r, dtype=np.float64)
+        try:
+            arr = np.ascontiguousarray(r, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CHIRLTypeError(f"context {label!r}: reward must be a float array; got {r!r}") from None
         if arr.shape != (p.n_states,):
             raise ConfigError(f"context {label!r}: reward must have shape ({p.n_states},); got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            s = int(np.flatnonzero(~np.isfinite(arr))[0])
+            raise ConfigError(f"context {label!r}: reward is {float(arr[s])!r} at leaf state {s}")
         path_rewards[p.path] = leaf_rewards_to_abstract(p.solution, arr)
+    missing = [label for label in by_label if label not in given]
+    if missing:
+        raise ConfigError(
+            f"plan: no learned reward for context(s) {', '.join(repr(x) for x in missing)} "
+            f"({len(given)} of {len(by_label)} given); plan() never falls back to the true reward"
+        )
+    uncovered = [p for p in graph.paths() if len(p) > 1 and p not in path_rewards]
+    if uncovered:
+        raise ConfigError(
+            "plan: no leaf problem (and so no learned reward) for call path(s) "
+            f"{', '.join('/'.join(p) for p in uncovered)} of the task graph; pass the problems of "
+            "every context (taskgraph_problems)"
+        )
     S_flat = graph.mdp.n_states
     abstraction = any(int(p.solution.projection.size) != S_flat for p in probs if p.solution is not None)
     hs = solve_hierarchy(
@@ -296,16 +358,46 @@ def evaluate_policy(
     An episode succeeds when the root returns (its task is done or the MDP terminates) within
     ``max_steps`` primitive steps (Taxi: 200, as gymnasium). ``start`` fixes the start state
     (default: sampled from ``mdp.initial``); ``rng`` seeds starts and transitions.
+
+    Parameters
+    ----------
+    graph : hmdp.taskgraph.TaskGraph
+    policy : HierarchicalPolicy
+        E.g. :attr:`PlanResult.policy`.
+    episodes : int
+        Episodes to run, >= 1.
+    max_steps : int
+        Primitive step cap of an episode, >= 1.
+    rng : int or Generator, optional
+        Seeds starts and transitions.
+    start : int, optional
+        A flat state index in ``[0, S)``.
+
+    Returns
+    -------
+    ExecutionReport
+
+    Raises
+    ------
+    ConfigError
+        ``episodes`` or ``max_steps`` is not an int >= 1, or ``start`` is not a state index.
     """
     from hmdp import ExecutionError
     from hmdp.execution import evaluate, execute
 
+    episodes = _check_count(episodes, "episodes")
+    max_steps = _check_count(max_steps, "max_steps")
+    n_states = int(graph.mdp.n_states)
+    if start is not None and (
+        isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= int(start) < n_states
+    ):
+        raise ConfigError(f"start must be a state index in [0, {n_states}); got {start!r}")
     mdp = graph.mdp
     gen = np.random.default_rng(rng)
     ok = 0
     rets, disc, lens = [], [], []
-    for _ in range(int(episodes)):
-        s0 = int(gen.choice(mdp.n_states, p=mdp.initial)) if start is None else start
+    for _ in range(episodes):
+        s0 = int(gen.choice(mdp.n_states, p=mdp.initial)) if start is None else int(start)
         seed = int(gen.integers(2**31 - 1))
         try:
             ep: Any = execute(graph, policy, s0, rng=seed, max_steps=max_steps)
@@ -319,10 +411,10 @@ def evaluate_policy(
         lens.append(len(ep))
     ev = evaluate(graph, policy)
     return ExecutionReport(
-        success_rate=ok / max(int(episodes), 1),
+        success_rate=ok / episodes,
         mean_return=float(np.mean(rets)) if rets else float("nan"),
         mean_discounted_return=float(np.mean(disc)) if disc else float("nan"),
         mean_length=float(np.mean(lens)) if lens else float("nan"),
         exact_value=float(ev.value),
-        episodes=int(episodes),
+        episodes=episodes,
     )

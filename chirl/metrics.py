@@ -2,7 +2,8 @@
 
 EVD (seed paper, section 4.2; Levine et al. 2011):
 ``EVD = sum_s nu0(s) [V*(s) - V^{pi_R}(s)]`` under the true reward ``R*``, where ``pi_R``
-is optimal for the learned reward and values are exact (policy evaluation, no Monte
+is optimal for the learned reward (ties split evenly, as :func:`chirl.plan` and :mod:`chirl.tasks`
+plan it) and values are exact (policy evaluation, no Monte
 Carlo). It is reported raw (task reward units), normalised by ``|R*|_1`` (the paper's
 ``c |R*|_1 = 1``: ``sum_s |R*(s)|`` for a state reward, ``sum_{s,a} |R*(s, a)|`` over the available
 pairs of non-terminal states for a state-action reward), and as a fraction of the EVD of the
@@ -23,10 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from chirl._errors import ConfigError
+from chirl._errors import CHIRLTypeError, ConfigError
 from chirl._maxent import DemoStatistics, _as_smdp, demo_statistics, state_reward_model
+from chirl._planning import _check_tol, optimal_policy
 from chirl._problems import LeafProblem
-from hmdp import SMDP, TabularMDP
+from hmdp import SMDP, ModelError, TabularMDP
 
 __all__ = ["EVD", "evd", "hierarchical_evd", "leaf_evd", "mhd", "nll", "random_policy"]
 
@@ -51,15 +53,53 @@ def random_policy(model: SMDP | TabularMDP) -> np.ndarray:
     return avail / avail.sum(axis=1, keepdims=True)
 
 
-def _true_model(model: SMDP | TabularMDP, true_reward: np.ndarray) -> tuple[SMDP, bool]:
+def _float_array(x: Any, name: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """Return ``x`` as a float64 array of ``shape`` (not checked finite), or a CHIRLError naming ``name``."""
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CHIRLTypeError(f"{where}{name} must be a float array of shape {shape}; got {x!r}") from None
+    if arr.shape != shape:
+        raise ConfigError(f"{where}{name} must have shape {shape}; got {arr.shape}")
+    return arr
+
+
+def _check_finite(arr: np.ndarray, name: str, where: str, mask: np.ndarray | None = None) -> None:
+    """Refuse NaN or infinite entries of ``arr`` (where ``mask``), naming the first one's state."""
+    bad = ~np.isfinite(arr) if mask is None else mask & ~np.isfinite(arr)
+    if bad.any():
+        idx = np.unravel_index(int(np.flatnonzero(bad)[0]), arr.shape)
+        at = f"state {int(idx[0])}" + (f", action {int(idx[1])}" if arr.ndim == 2 else "")
+        raise ConfigError(f"{where}{name} is {float(arr[idx])!r} at {at}")
+
+
+def _start_distribution(initial: Any, m: SMDP, where: str) -> np.ndarray:
+    """Return ``initial`` checked as a distribution over the model's states, (S,)."""
+    nu0 = _float_array(initial, "initial", (m.n_states,), where)
+    _check_finite(nu0, "initial", where)
+    if (nu0 < 0).any():
+        s = int(np.flatnonzero(nu0 < 0)[0])
+        raise ConfigError(f"{where}initial must be a distribution; got weight {float(nu0[s])!r} at state {s}")
+    total = float(nu0.sum())
+    if abs(total - 1.0) > 1e-8:
+        raise ConfigError(f"{where}initial must be a distribution (sum 1); its weights sum to {total!r}")
+    return nu0
+
+
+def _true_model(model: SMDP | TabularMDP, true_reward: np.ndarray, where: str = "") -> tuple[SMDP, bool]:
     m = _as_smdp(model)
-    r = np.asarray(true_reward, dtype=np.float64)
+    try:
+        r = np.asarray(true_reward, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CHIRLTypeError(f"{where}true_reward must be a float array; got {true_reward!r}") from None
     if r.shape == (m.n_states,):
+        _check_finite(r, "true_reward", where)
         return state_reward_model(m, r), True
     if r.shape == (m.n_states, m.n_actions):
+        _check_finite(r, "true_reward", where, mask=np.asarray(m.available, dtype=bool))
         return m.replace(rewards=np.ascontiguousarray(np.where(m.available, r, 0.0))), False
     raise ConfigError(
-        f"true_reward must have shape ({m.n_states},) or ({m.n_states}, {m.n_actions}); got {r.shape}"
+        f"{where}true_reward must have shape ({m.n_states},) or ({m.n_states}, {m.n_actions}); got {r.shape}"
     )
 
 
@@ -81,33 +121,68 @@ def evd(
         The model the policy acts on (a flat task or a leaf model).
     true_reward : float array, shape (S,) or (S, A), optional
         The true reward: a state reward received in ``s`` (terminal value ``R*(s)``), or a
-        state-action reward. Default: the model's own rewards ``(S, A)``.
+        state-action reward (read at the available pairs). Default: the model's own rewards ``(S, A)``.
     policy : array, shape (S,) int or (S, A) probabilities, optional
         The evaluated policy.
     learned_reward : float array, shape (S,), optional
-        A learned state reward; its greedy optimal policy is evaluated.
+        A learned state reward; its optimal policy is evaluated, ties split evenly
+        (:func:`chirl._planning.optimal_policy`, as :func:`chirl.plan` and :mod:`chirl.tasks`
+        plan a learned reward: a constant reward gives the uniform policy).
     values : float array, shape (S,), optional
         ``V^pi`` computed elsewhere (a hierarchical policy executed by call and return, evaluated
         exactly by :mod:`hmdp.execution`), under the same true reward.
     initial : float array, shape (S,), optional
-        ``nu0``; default ``mdp.initial`` for a TabularMDP, else uniform over non-terminal states.
+        ``nu0``, a distribution over states (weights >= 0 summing to 1); default ``mdp.initial``
+        for a TabularMDP, else uniform over non-terminal states.
     tol : float
-        Value-iteration tolerance for ``V*``.
+        Value-iteration tolerance for ``V*`` (and for the learned reward's optimal policy).
 
     Returns
     -------
     EVD
+
+    Raises
+    ------
+    ConfigError
+        Not exactly one of ``policy``, ``learned_reward``, ``values``; an array of the wrong shape;
+        a NaN or infinite reward (named, with its state); an invalid policy; ``initial`` not a
+        distribution.
     """
+    return _evd(
+        model,
+        true_reward,
+        policy=policy,
+        learned_reward=learned_reward,
+        values=values,
+        initial=initial,
+        tol=tol,
+        where="",
+    )
+
+
+def _evd(
+    model: SMDP | TabularMDP,
+    true_reward: np.ndarray | None,
+    *,
+    policy: np.ndarray | None,
+    learned_reward: np.ndarray | None,
+    values: np.ndarray | None,
+    initial: np.ndarray | None,
+    tol: float,
+    where: str,
+) -> EVD:
+    """:func:`evd`; ``where`` prefixes every error message (``"context 'x': "``)."""
     from hmdp.solvers import policy_evaluation, value_iteration
 
     if sum(x is not None for x in (policy, learned_reward, values)) != 1:
-        raise ConfigError("give exactly one of policy=, learned_reward=, values=")
+        raise ConfigError(f"{where}give exactly one of policy=, learned_reward=, values=")
+    tol = _check_tol(tol)
     m = _as_smdp(model)
     if true_reward is None:
         true_m, is_state = m, False
         state_r = None
     else:
-        true_m, is_state = _true_model(m, true_reward)
+        true_m, is_state = _true_model(m, true_reward, where)
         state_r = np.asarray(true_reward, dtype=np.float64) if is_state else None
     if initial is None:
         if isinstance(model, TabularMDP):
@@ -116,25 +191,25 @@ def evd(
             nu0 = (~m.terminal).astype(np.float64)
             nu0 = nu0 / nu0.sum()
     else:
-        nu0 = np.asarray(initial, dtype=np.float64)
-        if nu0.shape != (m.n_states,):
-            raise ConfigError(f"initial must have shape ({m.n_states},); got {nu0.shape}")
+        nu0 = _start_distribution(initial, m, where)
     nt = 1 if m.n_states * m.n_actions < 50_000 else None  # thread start-up dominates small sweeps
     v_star = np.asarray(value_iteration(true_m, tol=tol, n_threads=nt).values)
     if values is not None:
-        v_pi = np.asarray(values, dtype=np.float64)
-        if v_pi.shape != (m.n_states,):
-            raise ConfigError(f"values must have shape ({m.n_states},); got {v_pi.shape}")
+        v_pi = _float_array(values, "values", (m.n_states,), where)
         if not np.all(np.isfinite(v_pi[nu0 > 0])):
             s = int(np.flatnonzero((nu0 > 0) & ~np.isfinite(v_pi))[0])
-            raise ConfigError(f"values is {v_pi[s]!r} at start state {s}")
+            raise ConfigError(f"{where}values is {float(v_pi[s])!r} at start state {s}")
         v_pi = np.where(nu0 > 0, v_pi, 0.0)
     else:
         if learned_reward is not None:
-            learned_m = state_reward_model(m, learned_reward)
-            policy = np.asarray(value_iteration(learned_m, tol=tol, n_threads=nt).policy)
+            learned = _float_array(learned_reward, "learned_reward", (m.n_states,), where)
+            _check_finite(learned, "learned_reward", where)
+            policy = optimal_policy(m, learned, tol=tol)
         assert policy is not None  # exactly one of the three was given (checked above)
-        v_pi = np.asarray(policy_evaluation(true_m, policy, n_threads=nt))
+        try:
+            v_pi = np.asarray(policy_evaluation(true_m, policy, n_threads=nt))
+        except ModelError as exc:  # the model and rewards are checked: the policy is at fault
+            raise ConfigError(f"{where}policy: {exc}") from None
     v_rand = np.asarray(policy_evaluation(true_m, random_policy(m), n_threads=nt))
     opt = float(nu0 @ v_star)
     raw = opt - float(nu0 @ v_pi)
@@ -154,15 +229,42 @@ def evd(
 
 
 def leaf_evd(problem: LeafProblem, learned_reward: np.ndarray, *, tol: float = 1e-10) -> EVD:
-    """EVD of a context on its own leaf model, under ``problem.true_reward`` from its start distribution."""
+    """EVD of a context on its own leaf model, under ``problem.true_reward`` from its start distribution.
+
+    Parameters
+    ----------
+    problem : LeafProblem
+        The context's leaf problem; needs a ``true_reward``.
+    learned_reward : float array, shape (S,)
+        The learned state reward on the leaf states; its optimal policy (ties split evenly) is
+        evaluated, as by ``evd(learned_reward=)``.
+    tol : float
+        Value-iteration tolerance.
+
+    Returns
+    -------
+    EVD
+        From ``problem.start_distribution()``.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`evd`, the message naming the context.
+    """
+    if not isinstance(problem, LeafProblem):
+        raise CHIRLTypeError(f"problem must be a chirl.LeafProblem; got {type(problem).__name__}")
+    where = f"context {problem.context.label!r}: "
     if problem.true_reward is None:
-        raise ConfigError(f"context {problem.context.label!r} has no true reward")
-    return evd(
+        raise ConfigError(f"{where}no true reward")
+    return _evd(
         problem.model,
         problem.true_reward,
+        policy=None,
         learned_reward=learned_reward,
+        values=None,
         initial=problem.start_distribution(),
         tol=tol,
+        where=where,
     )
 
 
@@ -195,16 +297,37 @@ def nll(
     rewards : float array, shape (S,)
         The (learned) state reward.
     demonstrations : DemoStatistics or (states, actions)
-        Pair counts, or leaf-state and leaf-action index sequences per segment.
+        Pair counts, or leaf-state and leaf-action index sequences per segment (checked by
+        :func:`chirl._maxent.demo_statistics`: every pair must be one the model can produce, at
+        a non-terminal state).
+    tol : float
+        Soft value-iteration tolerance.
+
+    Returns
+    -------
+    float
     """
     from hmdp.solvers import soft_value_iteration
 
-    stats = (
-        demonstrations
-        if isinstance(demonstrations, DemoStatistics)
-        else demo_statistics(model, demonstrations[0], demonstrations[1])
-    )
-    soft = soft_value_iteration(_as_smdp(model), rewards=np.asarray(rewards, dtype=np.float64), tol=tol)
+    m = _as_smdp(model)
+    tol = _check_tol(tol)
+    r = _float_array(rewards, "rewards", (m.n_states,), "")
+    _check_finite(r, "rewards", "")
+    if isinstance(demonstrations, DemoStatistics):
+        stats = demonstrations
+        if stats.counts.shape != (m.n_states, m.n_actions):
+            raise ConfigError(
+                f"demonstrations: statistics of shape {stats.counts.shape} for a model of "
+                f"{(m.n_states, m.n_actions)} state-action pairs"
+            )
+    elif isinstance(demonstrations, (tuple, list)) and len(demonstrations) == 2:
+        stats = demo_statistics(m, demonstrations[0], demonstrations[1])
+    else:
+        raise CHIRLTypeError(
+            "demonstrations must be DemoStatistics or a (states, actions) pair of sequences; got "
+            f"{type(demonstrations).__name__}"
+        )
+    soft = soft_value_iteration(m, rewards=r, tol=tol)
     q = np.asarray(soft.q)
     v = np.asarray(soft.values)
     mask = stats.counts > 0
