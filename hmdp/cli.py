@@ -365,20 +365,33 @@ class _SweepProgress:
 
 
 # ---- solve ----------------------------------------------------------------------------------------
+def _check_solver_args(a: argparse.Namespace, hierarchical: bool) -> None:
+    """Refuse options that the chosen solve would ignore or that mean nothing, before any build."""
+    from hmdp._errors import HMDPError
+
+    if hierarchical and a.method not in (None, _HIERARCHY_METHOD):
+        # solve_hierarchy sweeps every subtask Gauss-Seidel; say so rather than report a method not run
+        raise HMDPError(
+            f"--method {a.method} applies to flat value iteration only; solve_hierarchy sweeps "
+            f"{_HIERARCHY_METHOD} (drop --method, or add --flat)"
+        )
+    if not hierarchical and a.no_abstraction:
+        raise HMDPError(
+            "--no-abstraction applies to hierarchical solves only (drop it, or solve with --hierarchical)"
+        )
+    if a.max_iter < 1:
+        raise HMDPError(f"--max-iter must be at least 1; got {a.max_iter}")
+    if a.samples < 0:
+        raise HMDPError(f"--samples must be 0 or more (0 shows none); got {a.samples}")
+
+
 def _solve(a: argparse.Namespace) -> int:
     import numpy as np
 
     from hmdp.solvers import value_iteration
 
     hierarchical = (a.domain in _HIERARCHICAL_DEFAULT) if a.hierarchical is None else a.hierarchical
-    if hierarchical and a.method not in (None, _HIERARCHY_METHOD):
-        # solve_hierarchy sweeps every subtask Gauss-Seidel; say so rather than report a method not run
-        from hmdp._errors import HMDPError
-
-        raise HMDPError(
-            f"--method {a.method} applies to flat value iteration only; solve_hierarchy sweeps "
-            f"{_HIERARCHY_METHOD} (drop --method, or add --flat)"
-        )
+    _check_solver_args(a, hierarchical)
     show = not a.no_progress
     _check_size(a)
     t0 = time.perf_counter()

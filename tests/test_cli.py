@@ -285,6 +285,23 @@ def test_method_is_refused_for_hierarchical_solves(capsys):
     assert run_json(capsys, "goalnav", "--samples", "0")["method"] == "jacobi"  # flat default unchanged
 
 
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["taxi", "--samples", "-1"], "--samples must be 0 or more (0 shows none); got -1"),
+        (["taxi", "--flat", "--no-abstraction"], "--no-abstraction applies to hierarchical solves only"),
+        (["goalnav", "--no-abstraction"], "--no-abstraction applies to hierarchical solves only"),
+        (["taxi", "--max-iter", "0"], "--max-iter must be at least 1; got 0"),
+        (["goalnav", "--max-iter", "-3"], "--max-iter must be at least 1; got -3"),
+    ],
+)
+def test_options_the_solve_would_ignore_are_refused_before_the_build(capsys, argv, message):
+    assert main(["solve", *argv, "--no-progress"]) == 1
+    captured = capsys.readouterr()
+    assert f"hmdp: error: {message}" in captured.err and "building" not in captured.err
+    assert captured.out == ""
+
+
 def test_closed_stdout_ends_without_a_traceback():
     """`hmdp ... | head`: the reader is gone before we write."""
     p = subprocess.Popen(

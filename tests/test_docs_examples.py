@@ -42,6 +42,8 @@ def test_readme_example_runs(capsys) -> None:
     assert abs(flat.values[d.mdp.space.index(s)] - hs.value(s)) < 1e-6  # type: ignore[attr-defined]
     r = ns["r"]
     assert r["success_rate"] >= 0.99 and r["evd_fraction"] <= 0.05  # type: ignore[index]
+    # the page's comment states the EVD fraction (2.4e-05): the seeded run gives it to 2 digits
+    assert r["evd_fraction"] == pytest.approx(2.4e-05, rel=0.05)  # type: ignore[index]
 
 
 @pytest.mark.slow

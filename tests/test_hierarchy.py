@@ -12,7 +12,7 @@ import scipy.sparse.linalg as spla
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from hmdp import ExecutionError, FactoredSpace, ModelError, TabularMDP, TaskGraphError
+from hmdp import ExecutionError, FactoredSpace, ModelError, ModelTypeError, TabularMDP, TaskGraphError
 from hmdp.domains import goalnav, taxi
 from hmdp.domains.taxi_graph import build as build_taxi
 from hmdp.solvers import solve_hierarchy, value_iteration
@@ -564,3 +564,18 @@ def test_graphs_and_solutions_pickle():
         np.testing.assert_allclose(solve_hierarchy(g).values, hs.values, atol=1e-12)
         s = int(np.flatnonzero(d.mdp.initial > 0)[0])
         assert again.policy.act((g.root.name,), s) == hs.policy.act((g.root.name,), s)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"max_iter": 0}, ModelError, "max_iter must be >= 1; got 0"),
+        ({"tol": -1e-9}, ModelError, "tol must be finite and >= 0"),
+        ({"tol": float("nan")}, ModelError, "tol must be finite and >= 0"),
+        ({"max_iter": 2.5}, ModelTypeError, "max_iter must be an int"),
+    ],
+)
+def test_solve_hierarchy_checks_tol_and_max_iter_as_the_flat_solvers_do(kwargs, error, message):
+    d = taxi.make(size=5, terminals=4)
+    with pytest.raises(error, match=message):
+        solve_hierarchy(d.graph, **kwargs)

@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, find, given, settings
 from hypothesis import strategies as st
 
 from hmdp import SMDP, ConvergenceError, ConvergenceWarning, ModelError, ModelTypeError, TabularMDP
+from hmdp._errors import ValueOverflowWarning
 from hmdp.solvers import (
     PolicyIterationResult,
     SoftValueIterationResult,
@@ -683,3 +684,15 @@ def test_exact_solves_dense_and_sparse_paths_agree(monkeypatch):
     np.testing.assert_allclose(occupancy(model, soft.policy, start), dense_mu, rtol=0, atol=1e-10)
     np.testing.assert_allclose(policy_evaluation(model, soft.policy), dense_v, rtol=0, atol=1e-10)
     np.testing.assert_allclose(dense_mu, ref.occupancy(model, soft.policy, start), rtol=0, atol=1e-10)
+
+
+def test_overflowing_exact_evaluation_keeps_terminal_values_fixed():
+    # state 1 terminal; the others' values overflow: the solve's inf / nan must not reach state 1
+    P = np.zeros((2, 3, 3))
+    P[0, 0, 0] = P[1, 0, 1] = 1.0
+    P[:, 1, 1] = 1.0
+    P[0, 2, 2] = P[1, 2, 1] = 1.0
+    m = TabularMDP.from_arrays(P, np.full((3, 2), 1.7e308), 0.99, terminal=np.array([False, True, False]))
+    with pytest.warns(ValueOverflowWarning):
+        v = policy_evaluation(m, np.zeros(3, dtype=np.int64))
+    assert v[1] == 0.0 and not np.isfinite(v[[0, 2]]).any()

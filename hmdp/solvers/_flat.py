@@ -445,7 +445,10 @@ def _evaluate_exact(prep: Prepared, probs: np.ndarray) -> np.ndarray:
     r = np.einsum("sa,sa->s", np.where(prep.active, prep.rewards, 0.0), probs)
     r[prep.terminal] = prep.terminal_values[prep.terminal]
     what = "policy evaluation: the linear system (I - P_pi) v = r_pi"
-    return policy_solve(prep, probs, r, transpose=False, what=what)
+    v = policy_solve(prep, probs, r, transpose=False, what=what)
+    # terminal rows are v = tv; a solve whose values overflow spreads nan to them, so reset them
+    v[prep.terminal] = prep.terminal_values[prep.terminal]
+    return v
 
 
 def _evaluate_iterative(

@@ -16,7 +16,7 @@ import numpy as np
 
 from hmdp._errors import AbstractionError, ModelError, ModelTypeError, TaskGraphError
 from hmdp.abstraction._check import Analyzer, describe_violations
-from hmdp.solvers._common import overflowed
+from hmdp.solvers._common import check_tol, overflowed
 from hmdp.solvers._hierarchy._cache import HierarchyCache, check_cache
 from hmdp.solvers._hierarchy._levels import _count_jobs, _solve_all
 from hmdp.solvers._hierarchy._outside import _outside_mask, _OutsidePass, _to_full
@@ -96,6 +96,7 @@ def solve_hierarchy(
         raise ModelTypeError(f"graph must be a TaskGraph; got {type(graph).__name__}")
     if outside not in ("lazy", "solve"):
         raise ModelError(f"outside must be 'lazy' or 'solve'; got {outside!r}")
+    tol, max_iter = check_tol(tol, max_iter)  # as the flat solvers: before any work
     given = check_cache(cache)
     mem = HierarchyCache() if given is None else given
     mem._bind(graph)
