@@ -39,7 +39,7 @@ import scipy.sparse as sp
 
 from hmdp._csr import reachable_from
 from hmdp._errors import FileFormatError, HMDPError, ModelError, ModelTypeError
-from hmdp._smdp import SMDP, as_checked_csr, check_csr_structure, readonly
+from hmdp._smdp import SMDP, as_checked_csr, check_csr_structure, readonly, real_array
 from hmdp._space import FactoredSpace, State, check_step_model, progress
 
 __all__ = ["TabularMDP"]
@@ -110,7 +110,7 @@ class TabularMDP:
         space: FactoredSpace | None = None,
         actions: Sequence[str] | None = None,
     ) -> None:
-        R = np.array(rewards, dtype=np.float64)
+        R = real_array(rewards, "rewards", copy=True)
         if R.ndim != 2:
             raise ModelError(f"rewards must have shape (S, A); got shape {R.shape}")
         S, A = R.shape
@@ -341,9 +341,7 @@ class TabularMDP:
             )
         fields.update(changes)
         if "rewards" in changes:
-            fields["rewards"] = _expand_rewards(
-                np.asarray(changes["rewards"], dtype=np.float64), self.n_actions
-            )
+            fields["rewards"] = _expand_rewards(real_array(changes["rewards"], "rewards"), self.n_actions)
         return TabularMDP(**fields)
 
     def copy(self) -> TabularMDP:
@@ -415,7 +413,7 @@ class TabularMDP:
             d = np.zeros(S)
             d[self.state_index(initial)] = 1.0
             return d
-        d = np.array(initial, dtype=np.float64)
+        d = real_array(initial, "initial", copy=True)
         if d.shape != (S,):
             raise ModelError(f"initial must have shape (S,) = ({S},); got {d.shape}")
         if not np.all(np.isfinite(d)) or (d < 0).any():
@@ -471,9 +469,11 @@ class TabularMDP:
             As for :class:`TabularMDP`. Rows of terminal states are ignored, whatever they hold.
         """
         if isinstance(P, np.ndarray) or (not isinstance(P, (list, tuple)) and hasattr(P, "shape")):
-            Pd = np.asarray(P, dtype=np.float64)
+            Pd = real_array(P, "P")
             if Pd.ndim != 3 or Pd.shape[1] != Pd.shape[2]:
                 raise ModelError(f"dense P must have shape (A, S, S); got {Pd.shape}")
+            if Pd.shape[0] == 0:
+                raise ModelError(f"P is empty: need at least one action; got dense P of shape {Pd.shape}")
             mats = [sp.csr_matrix(Pd[a]) for a in range(Pd.shape[0])]
         elif isinstance(P, (list, tuple)):
             if not P:
@@ -492,7 +492,7 @@ class TabularMDP:
         stacked = sp.vstack(mats, format="csr")  # rows a*S + s
         order = (np.arange(S)[:, None] + S * np.arange(A)[None, :]).reshape(-1)
         T = stacked[order]
-        Rarr = np.asarray(R, dtype=np.float64)
+        Rarr = real_array(R, "R")
         if Rarr.ndim == 3:
             if Rarr.shape != (A, S, S):
                 raise ModelError(f"R of ndim 3 must have shape (A, S, S) = ({A}, {S}, {S}); got {Rarr.shape}")
@@ -542,19 +542,35 @@ class TabularMDP:
             only when every entry is a whole number; bools and fractions are refused
             (:class:`~hmdp.ModelTypeError` naming the argument), never truncated.
         probability : float array, shape (n,)
+            Each entry finite and >= 0, checked before repeated entries are summed (a
+            negative entry is refused even where a duplicate would cancel it).
         reward : float array, shape (n,)
             Reward of each transition; the model keeps its expectation ``sum p * r`` per pair.
         gamma, terminal, initial, available
             As for :class:`TabularMDP`.
+
+        Raises
+        ------
+        ModelTypeError
+            Indices that are not whole numbers; probabilities or rewards that are not real
+            numbers (complex, strings, other objects).
+        ModelError
+            Columns that are not 1-D of one length ``n``, indices out of range, a negative or
+            non-finite probability or a non-finite reward (naming its state, action and next
+            state), or whatever the constructor refuses.
         """
         S, A = space.size, len(actions)
         s = _index_array(state, "from_table: state")
         a = _index_array(action, "from_table: action")
         s2 = _index_array(next_state, "from_table: next_state")
-        p = np.asarray(probability, dtype=np.float64).ravel()
-        r = np.asarray(reward, dtype=np.float64).ravel()
+        p = real_array(probability, "from_table: probability")
+        r = real_array(reward, "from_table: reward")
+        columns = (("state", s), ("action", a), ("next_state", s2), ("probability", p), ("reward", r))
+        for name, arr in columns:
+            if arr.ndim != 1:
+                raise ModelError(f"from_table: {name} must be 1-D, shape (n,); got shape {arr.shape}")
         n = s.size
-        for name, arr in (("action", a), ("next_state", s2), ("probability", p), ("reward", r)):
+        for name, arr in columns[1:]:
             if arr.size != n:
                 raise ModelError(f"from_table: {name} has {arr.size} entries, state has {n}")
         for name, arr, hi in (("state", s, S), ("action", a, A), ("next_state", s2, S)):
@@ -568,6 +584,15 @@ class TabularMDP:
             raise ModelError(
                 f"from_table: reward of state {int(s[k])} {space.state(int(s[k]))!r}, action "
                 f"{actions[int(a[k])]!r} is {float(r[k])!r}"
+            )
+        # each entry, before csr_matrix sums repeated (s, a, s'): 1.5 and -0.5 must not pass as 1
+        bad_p = ~np.isfinite(p) | (p < 0)
+        if bad_p.any():
+            k = int(np.flatnonzero(bad_p)[0])
+            raise ModelError(
+                f"from_table: probability of state {int(s[k])} {space.state(int(s[k]))!r}, action "
+                f"{actions[int(a[k])]!r} to next state {int(s2[k])} {space.state(int(s2[k]))!r} is "
+                f"{float(p[k])!r} (entry {k}); each entry must be finite and >= 0"
             )
         rows = s * A + a
         T = sp.csr_matrix((p, (rows, s2)), shape=(S * A, S))
@@ -602,7 +627,9 @@ class TabularMDP:
         space : FactoredSpace
         actions : sequence of str
         step : callable ``(state, action_name) -> iterable of (probability, next_state, reward)``
-            ``next_state`` may be a :class:`State`, a tuple of values or an index.
+            ``next_state`` may be a :class:`State`, a tuple of values or an index. Outcomes with
+            the same next state are summed; each probability must be a real number, finite and
+            >= 0 on its own (checked before the sum), each reward a finite real number.
         gamma : float
         terminal : callable ``state -> bool`` or bool array (S,), optional
             Absorbing states (value 0; ``step`` is not called there).
@@ -633,7 +660,15 @@ class TabularMDP:
                 if not avail[i, j]:
                     continue
                 row = i * A + j
-                for item in step(st, name):
+                outcomes = step(st, name)
+                try:
+                    items = iter(outcomes)
+                except TypeError:
+                    raise ModelTypeError(
+                        f"step({st!r}, {name!r}) must return an iterable of (probability, next_state, "
+                        f"reward); got {outcomes!r}"
+                    ) from None
+                for item in items:
                     try:
                         p, nxt, r = item
                     except (TypeError, ValueError):
@@ -647,20 +682,37 @@ class TabularMDP:
                         raise ModelError(
                             f"step({st!r}, {name!r}): next state index {k} out of range [0, {S})"
                         )
-                    rf = float(r)
+                    if type(p) is float and type(r) is float:  # the common case, unchecked
+                        pf, rf = p, r
+                    else:
+                        pf_, rf_ = _real(p), _real(r)
+                        if pf_ is None or rf_ is None:
+                            what, bad = ("probability", p) if pf_ is None else ("reward", r)
+                            raise ModelTypeError(
+                                f"step({st!r}, {name!r}): {what} must be a real number; got {bad!r} "
+                                f"({type(bad).__name__})"
+                            )
+                        pf, rf = pf_, rf_
                     if not np.isfinite(rf):
                         raise ModelError(f"state {i} {st!r}, action {name!r}: reward is {rf!r}")
                     rows.append(row)
                     cols.append(int(k))
-                    probs.append(float(p))
-                    rsum[row] += float(p) * rf
-        T = sp.csr_matrix(
-            (
-                np.asarray(probs, dtype=np.float64),
-                (np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)),
-            ),
-            shape=(S * A, S),
-        )
+                    probs.append(pf)
+                    rsum[row] += pf * rf
+        p_arr = np.asarray(probs, dtype=np.float64)
+        rows_arr = np.asarray(rows, dtype=np.int64)
+        cols_arr = np.asarray(cols, dtype=np.int64)
+        # each outcome, before csr_matrix sums repeated (s, a, s'): 1.5 and -0.5 must not pass as 1
+        bad_p = ~np.isfinite(p_arr) | (p_arr < 0)
+        if bad_p.any():
+            e = int(np.flatnonzero(bad_p)[0])
+            i, j = divmod(int(rows_arr[e]), A)
+            raise ModelError(
+                f"step({space.state(i)!r}, {actions[j]!r}): probability of next state {int(cols_arr[e])} "
+                f"{space.state(int(cols_arr[e]))!r} is {float(p_arr[e])!r}; each outcome's probability "
+                f"must be finite and >= 0"
+            )
+        T = sp.csr_matrix((p_arr, (rows_arr, cols_arr)), shape=(S * A, S))
         return cls(
             T,
             rsum.reshape(S, A),
@@ -721,6 +773,14 @@ class TabularMDP:
         src = np.asarray(rows, dtype=np.int64) // A
         cols_arr = np.asarray(cols, dtype=np.int64)
         probs_arr = np.asarray(probs)
+        bad_p = ~np.isfinite(probs_arr) | (probs_arr < 0)  # each entry, before duplicates are summed
+        if bad_p.any():
+            e = int(np.flatnonzero(bad_p)[0])
+            s, a = divmod(rows[e], A)
+            raise ModelError(
+                f"env.P[{s}][{a}]: probability of next state {cols[e]} is {float(probs_arr[e])!r}; "
+                f"each entry must be finite and >= 0"
+            )
         flags = np.asarray([d for s in range(S) for a in range(A) for (_, _, _, d) in P[s][a]], dtype=bool)
         init = getattr(u, "initial_state_distrib", None)
         initial = None if init is None else np.asarray(init, dtype=np.float64) / np.sum(init)
@@ -958,7 +1018,7 @@ def _as_csr(m: Any, what: str) -> sp.csr_matrix:
     if sp.issparse(m):
         out = as_checked_csr(m, what)  # index ranges first: scipy reads unchecked indices blindly
     elif isinstance(m, np.ndarray) or isinstance(m, (list, tuple)):
-        arr = np.asarray(m, dtype=np.float64)
+        arr = real_array(m, what)
         if arr.ndim != 2:
             raise ModelError(f"{what} must be 2-D; got shape {arr.shape}")
         out = sp.csr_matrix(arr)
@@ -968,7 +1028,7 @@ def _as_csr(m: Any, what: str) -> sp.csr_matrix:
 
 
 def _index_array(x: Any, what: str) -> np.ndarray:
-    """Return ``x`` as int64 indices (1-D); refuse bools and floats that are not whole numbers."""
+    """Return ``x`` as int64 indices (its shape kept); refuse bools and floats that are not whole numbers."""
     arr = np.asarray(x)
     if arr.dtype.kind == "b":
         raise ModelTypeError(f"{what} must hold integer indices; got booleans")
@@ -983,7 +1043,7 @@ def _index_array(x: Any, what: str) -> np.ndarray:
         raise ModelTypeError(f"{what} must hold integer indices; got dtype {arr.dtype}")
     if arr.dtype.kind == "u" and arr.size and int(arr.max()) >= 2**63:
         raise ModelError(f"{what}: index {int(arr.max())} out of range")
-    return arr.astype(np.int64).ravel()
+    return arr.astype(np.int64)
 
 
 def _bool_mask(mask: Any, shape: tuple[int, ...], what: str, default: bool = False) -> np.ndarray:
@@ -996,6 +1056,18 @@ def _bool_mask(mask: Any, shape: tuple[int, ...], what: str, default: bool = Fal
         if arr.dtype.kind not in "iu" or not np.isin(arr, (0, 1)).all():
             raise ModelTypeError(f"{what} must be a boolean mask; got dtype {arr.dtype}")
     return arr.astype(bool).copy()
+
+
+def _real(x: Any) -> float | None:
+    """``x`` as a float, or None where it is not a real number (a string, a complex, None, ...)."""
+    if type(x) is int:
+        return float(x)
+    if isinstance(x, (str, bytes)) or np.iscomplexobj(x):  # float() parses strings, drops imaginary parts
+        return None
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return None
 
 
 def _as_bool(value: Any, where: str) -> bool:

@@ -24,6 +24,7 @@ specialization (numba types a read-only array apart from a writable one).
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -71,9 +72,16 @@ class SMDP:
     Raises
     ------
     ModelTypeError
-        An array of the wrong kind (float successor indices, a non-boolean mask).
+        An array of the wrong kind (float successor indices, a non-boolean mask, complex or
+        string values).
     ModelError
         A bad value; the message names the state and action.
+
+    Notes
+    -----
+    Rows may all weigh 1 with no terminal state (``gamma = 1``, nothing ends): the
+    finite-horizon solvers (``soft_value_iteration(..., horizon=H)``) take such a model as
+    it is. Infinite-horizon solves on it cannot converge, and say so.
     """
 
     indptr: np.ndarray  # [S*A + 1] int64: CSR row pointers, row s*A + a
@@ -214,14 +222,21 @@ class SMDP:
         terminal : bool array, shape (S,), optional
         terminal_values : float array, shape (S,), optional
         available : bool array, shape (S, A), optional
+
+        Raises
+        ------
+        ModelTypeError
+            Weights, rewards or terminal values that are not real numbers (complex, strings).
+        ModelError
+            Bad shapes or values (each stored weight is checked before duplicates are summed).
         """
-        R = np.array(rewards, dtype=np.float64)
+        R = real_array(rewards, "rewards", copy=True)
         if R.ndim != 2:
             raise ModelError(f"rewards must have shape (S, A); got {R.shape}")
         S, A = R.shape
         W = _checked_csr(weights, (S * A, S))
         term = np.zeros(S, dtype=bool) if terminal is None else _mask(terminal, (S,), "terminal")
-        tv = np.zeros(S) if terminal_values is None else np.array(terminal_values, dtype=np.float64)
+        tv = np.zeros(S) if terminal_values is None else real_array(terminal_values, "terminal_values")
         avail = np.ones((S, A), dtype=bool) if available is None else _mask(available, (S, A), "available")
         if tv.shape != (S,):
             raise ModelError(f"terminal_values must have shape ({S},); got {tv.shape}")
@@ -266,6 +281,45 @@ def _mask(x: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
         if arr.dtype.kind not in "iu" or not np.isin(arr, (0, 1)).all():
             raise ModelTypeError(f"SMDP {what} must be a boolean mask; got dtype {arr.dtype}")
     return arr.astype(bool)
+
+
+def _is_real(x: object) -> bool:
+    return isinstance(x, (numbers.Real, np.bool_))
+
+
+def real_array(x: Any, what: str, *, copy: bool = False) -> np.ndarray:
+    """Return ``x`` as a float64 array, refusing values that are not real numbers.
+
+    Booleans and integers convert, as everywhere in hmdp. Complex values (numpy would drop
+    their imaginary part with only a ``ComplexWarning``), strings (numpy would parse them),
+    and object arrays holding anything but real numbers raise :class:`ModelTypeError` naming
+    ``what``. The check reads the dtype only; an object array is inspected entry by entry.
+
+    Parameters
+    ----------
+    x : array_like
+        Any shape.
+    what : str
+        The argument's name, for the message.
+    copy : bool, optional
+        Always return a fresh array (otherwise ``x`` itself when it is already float64).
+
+    Returns
+    -------
+    float64 array, the shape of ``x``
+    """
+    arr = np.asarray(x)
+    kind = arr.dtype.kind
+    if kind not in "biuf":
+        if kind != "O":
+            raise ModelTypeError(f"{what} must hold real numbers; got dtype {arr.dtype}")
+        for k, v in enumerate(arr.reshape(-1)):  # object arrays only: no numeric dtype to read
+            if not _is_real(v):
+                at = k if arr.ndim <= 1 else tuple(int(i) for i in np.unravel_index(k, arr.shape))
+                raise ModelTypeError(
+                    f"{what} must hold real numbers; entry {at} is {v!r} ({type(v).__name__})"
+                )
+    return np.array(arr, dtype=np.float64, copy=copy or None)
 
 
 def check_csr_structure(
@@ -332,6 +386,13 @@ def as_checked_csr(m: Any, what: str) -> sp.csr_matrix:
             if idx.size and (int(idx.min()) < 0 or int(idx.max()) >= hi):
                 k = int(np.flatnonzero((idx < 0) | (idx >= hi))[0])
                 raise ModelError(f"{what}: entry {k} has {name} index {int(idx[k])}, out of range [0, {hi})")
+        if data.size and not (np.isfinite(data).all() and data.min() >= 0):
+            # scipy's COO -> CSR sums duplicate coordinates, which can cancel a negative entry:
+            # keep every entry (rows sorted, duplicates apart) so the callers' checks see it
+            order = np.argsort(row, kind="stable")
+            indptr = np.zeros(R + 1, dtype=np.int64)
+            np.cumsum(np.bincount(row, minlength=R), out=indptr[1:])
+            return sp.csr_matrix((data[order].astype(np.float64), col[order], indptr), shape=(R, C))
     elif fmt == "bsr":
         bR, bC = m.blocksize
         if data.ndim != 3 or data.shape[1:] != (bR, bC):
@@ -349,7 +410,7 @@ def _checked_csr(weights: Any, shape: tuple[int, int]) -> sp.csr_matrix:
         if weights.shape != shape:
             raise ModelError(f"weights must have shape (S*A, S) = {shape}; got {weights.shape}")
         return as_checked_csr(weights, "weights")
-    arr = np.asarray(weights, dtype=np.float64)
+    arr = real_array(weights, "weights")
     if arr.shape != shape:
         raise ModelError(f"weights must have shape (S*A, S) = {shape}; got {arr.shape}")
     return sp.csr_matrix(arr)
@@ -369,7 +430,7 @@ def _kernel_form(
     """Validate the internal form and return it in kernel dtypes (copies with ``copy``)."""
     from hmdp.solvers import _kernels  # lazy: hmdp.solvers imports this module
 
-    R = np.array(rewards, dtype=np.float64, order="C", copy=copy or None)
+    R = np.array(real_array(rewards, "SMDP rewards"), order="C", copy=copy or None)
     if R.ndim != 2:
         raise ModelError(f"SMDP rewards must have shape (S, A); got {R.shape}")
     S, A = R.shape  # S = 0 is a valid (empty) value; the solvers refuse it

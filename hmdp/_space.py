@@ -490,13 +490,42 @@ class State:
         return f"State({inner})"
 
 
+#: Names no variable may take: the attributes of :class:`State` itself (its properties,
+#: methods, slots and the special names of ``dir(State)``), which Python finds before
+#: ``State.__getattr__`` reads a variable, so ``state.index`` could never mean a variable
+#: ``index``. Derived from the class, so a new State attribute is reserved at once.
+RESERVED_NAMES: frozenset[str] = frozenset(dir(State)) | frozenset(State.__slots__)
+
+
+def _check_variable_name(name: str) -> None:
+    """Refuse a variable name that a :class:`State` attribute would shadow (:data:`RESERVED_NAMES`)."""
+    if name not in RESERVED_NAMES:
+        return
+    public = ", ".join(sorted(n for n in RESERVED_NAMES if not n.startswith("_")))
+    private = ", ".join(sorted(n for n in RESERVED_NAMES if n.startswith("_") and not n.startswith("__")))
+    raise SpaceError(
+        f"variable name {name!r} is reserved: State has an attribute {name!r} of its own, so "
+        f"state.{name} would not read the variable; reserved names: {public}, {private} and the "
+        f"special (dunder) names of dir(State); rename the variable"
+    )
+
+
 class FactoredSpace:
     """A finite state space factored into named variables.
 
     Parameters
     ----------
     variables : sequence of (name, domain)
-        ``domain`` is a size ``n`` (values ``0 .. n-1``) or a sequence of values.
+        ``domain`` is a size ``n`` (values ``0 .. n-1``) or a sequence of values. A name
+        must be a Python identifier and not one of :class:`State`'s own attributes
+        (``index``, ``space``, ``replace``, ``as_dict``, its private and special names):
+        states expose each variable as an attribute.
+
+    Raises
+    ------
+    SpaceError
+        No variables, duplicate names, a reserved name (the message lists them), or a bad
+        domain.
 
     Examples
     --------
@@ -527,6 +556,8 @@ class FactoredSpace:
         if not parsed:
             raise SpaceError("a FactoredSpace needs at least one variable")
         names = [v.name for v in parsed]
+        for name in names:
+            _check_variable_name(name)
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
             raise SpaceError(f"duplicate variable names: {', '.join(dupes)}")
