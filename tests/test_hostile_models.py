@@ -249,6 +249,7 @@ SPACE3 = FactoredSpace([("x", 3)])
 
 
 def table(**changes):
+    """A valid three-state table (one action), with some columns replaced."""
     args = dict(
         state=np.array([0, 1, 2]),
         action=np.array([0, 0, 0]),

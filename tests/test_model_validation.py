@@ -22,23 +22,9 @@ from hmdp import SMDP, ConvergenceWarning, FactoredSpace, ModelError, ModelTypeE
 from hmdp._space import RESERVED_NAMES, State, Variable
 from hmdp.solvers import soft_value_iteration, value_iteration
 from tests.strategies import mdps, seeds
+from tests.test_hostile_models import SPACE3, table  # a valid three-state table, columns replaceable
 
 FAST = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-SPACE3 = FactoredSpace([("x", 3)])
-
-
-def table(**changes):
-    """A valid three-state table (one action), with some columns replaced."""
-    args = dict(
-        state=np.array([0, 1, 2]),
-        action=np.array([0, 0, 0]),
-        next_state=np.array([1, 2, 0]),
-        probability=np.ones(3),
-        reward=np.ones(3),
-        gamma=0.9,
-    )
-    args.update(changes)
-    return TabularMDP.from_table(SPACE3, ["go"], **args)
 
 
 def mdp_table(m: TabularMDP) -> dict[str, np.ndarray]:
