@@ -33,6 +33,7 @@ reads those back, or reads flat trajectories with a context label per step (as
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pickle
@@ -146,6 +147,11 @@ class Demonstrations:
     with a context label per step), :meth:`from_stacks` / :meth:`from_episodes` (flat
     trajectories with the executor's call stacks), or :meth:`load`.
 
+    Building with leaf problems checks every step against its leaf model (indices, terminal
+    states, available actions) and, from call stacks, that each call returns to a caller that goes
+    on only where its subtask has terminated; :meth:`validate`, which :class:`~chirl.CHIRL` runs,
+    also checks that every step is possible under the leaf model's dynamics.
+
     Parameters
     ----------
     hierarchy : ContextHierarchy
@@ -210,8 +216,33 @@ class Demonstrations:
         return any(s.weights is not None for s in self.segments)
 
     def subset(self, trajectories: Iterable[int]) -> Demonstrations:
-        """Select the segments of some source trajectories (renumbered from 0 in the given order)."""
-        order = {int(t): i for i, t in enumerate(trajectories)}
+        """Select the segments of some source trajectories (renumbered from 0 in the given order).
+
+        Parameters
+        ----------
+        trajectories : iterable of int
+            Distinct indices in ``[0, n_trajectories)``.
+
+        Raises
+        ------
+        CHIRLTypeError
+            When an index is not an int.
+        DemonstrationError
+            When an index is out of range or repeats.
+        """
+        order: dict[int, int] = {}
+        for i, t in enumerate(trajectories):
+            if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
+                raise CHIRLTypeError(f"subset: trajectory indices must be ints; got {t!r} at position {i}")
+            if not 0 <= int(t) < self.n_trajectories:
+                raise DemonstrationError(
+                    f"subset: trajectory {int(t)} (position {i}) is out of range [0, {self.n_trajectories})"
+                )
+            if int(t) in order:
+                raise DemonstrationError(
+                    f"subset: trajectory {int(t)} is given twice (positions {order[int(t)]}, {i})"
+                )
+            order[int(t)] = i
         segs = [
             Segment(s.context, s.states, s.actions, order[s.trajectory], s.steps, s.weights)
             for s in self.segments
@@ -227,26 +258,56 @@ class Demonstrations:
         ------
         DemonstrationError
             When a segment does not fit the leaf model (state or action out of range, a pair at a
-            terminal state or with an unavailable action).
+            terminal state or with an unavailable action, a step of probability 0 under the model).
         """
         ctx = self.hierarchy.context(problem.context)
         segs = [s for s in self.segments if s.context == ctx]
-        for s in segs:
-            _check_segment(s, problem)
+        _check_segments(segs, problem)
         weights = [s.weights for s in segs] if any(s.weights is not None for s in segs) else None
         return demo_statistics(problem.model, [s.states for s in segs], [s.actions for s in segs], weights)
 
     def validate(self, problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem]) -> None:
-        """Check every segment against its context's leaf problem."""
+        """Check every segment against its context's leaf problem, its dynamics included.
+
+        Beyond what construction and :meth:`statistics` check (indices in range, no pair at a
+        terminal state, available actions), every step must be possible under the leaf model:
+        ``W(s_t, a_t, s_{t+1}) > 0``, i.e. a primitive action's next state has probability > 0 and a
+        macro action ends at an exit its child reaches. Two kinds of pair are exempt from this one
+        check: the last pair of a segment that ends at a non-terminal leaf state, when it calls a
+        child subtask (an episode truncated inside that call: the child never returned), and the
+        pairs of weighted segments, which are expected counts
+        (:meth:`chirl.ContextPosterior.demonstrations`) whose next states are placeholders the
+        statistics do not read. :class:`~chirl.CHIRL` runs this check on its demonstrations.
+
+        Raises
+        ------
+        DemonstrationError
+            When a context has no leaf problem, or a segment does not fit its leaf model: a state or
+            action out of range, a pair at a terminal state or with an unavailable action, or a step
+            of probability 0 under the model (``W(s_t, a_t, s_{t+1}) = 0``). The message names the
+            trajectory and step.
+        """
         table = problems_by_context(self.hierarchy, problems)
         for s in self.segments:
-            p = table.get(s.context)
-            if p is None:
+            if s.context not in table:
                 raise DemonstrationError(
                     f"trajectory {s.trajectory}, step {int(s.steps[0])}: no leaf problem for context "
                     f"{s.context.label!r}"
                 )
-            _check_segment(s, p)
+        for ctx, segs in self.by_context().items():
+            if segs:
+                _check_segments(segs, table[ctx], dynamics=True, macro=self._macro_actions(table[ctx]))
+
+    def _macro_actions(self, problem: LeafProblem) -> np.ndarray:
+        """Return which actions of a leaf call a child subtask (A,): those with a context below its own."""
+        out = np.zeros(problem.n_actions, dtype=bool)
+        for a, name in enumerate(problem.actions):
+            try:
+                self.hierarchy.context(f"{problem.context.label}/{name}")
+            except ContextError:
+                continue
+            out[a] = True
+        return out
 
     def __repr__(self) -> str:
         weight = f", total weight {self.total_weight():.6g}" if self.weighted else ""
@@ -300,7 +361,17 @@ class Demonstrations:
             seg = _make_segment(ctx, st, ac, steps, i, prob, map_states=False)
             w = None if weights is None else weights[i]
             if w is not None:
-                arr = np.asarray(w, dtype=np.float64) if np.ndim(w) else np.full(len(ac), w, dtype=np.float64)
+                try:
+                    arr = (
+                        np.asarray(w, dtype=np.float64)
+                        if np.ndim(w)
+                        else np.full(len(ac), w, dtype=np.float64)
+                    )
+                except (TypeError, ValueError):
+                    raise DemonstrationError(
+                        f"trajectory {i}, step 0: weights of the segment of context {ctx.label!r} must be "
+                        f"numbers (one per pair, shape ({len(ac)},), or one for all); got {w!r}"
+                    ) from None
                 seg = Segment(seg.context, seg.states, seg.actions, seg.trajectory, seg.steps, arr)
             out.append(seg)
         return cls(hierarchy, out, n_trajectories=len(out))
@@ -324,7 +395,18 @@ class Demonstrations:
             Flat states (indices or hmdp States), actions (names, or indices into the context's
             leaf actions), a context label per action.
         problems : leaf problems
-            One per labelled context; their ``state_map`` places flat states in the leaf models.
+            One per labelled context; their ``state_map`` places flat states in the leaf models. Not
+            task-graph leaves (:func:`~chirl.taskgraph_problems`, those with a ``path``): a label per
+            primitive step does not record the decisions of the subtasks above a step (which child
+            each called, from where to where), so the callers' leaves would get none of their macro
+            pairs. Use :meth:`from_stacks` (a call stack per step), :meth:`from_episodes` or
+            :meth:`from_segments` there.
+
+        Raises
+        ------
+        DemonstrationError
+            When a label is not a context, a context has no leaf problem or is a task-graph leaf, or a
+            trajectory does not fit its leaf models; the message names the trajectory and step.
         """
         table = problems_by_context(hierarchy, problems)
         out: list[Segment] = []
@@ -339,6 +421,8 @@ class Demonstrations:
                 if t == T or ctxs[t] != ctxs[t0]:
                     ctx = ctxs[t0]
                     prob = _problem(table, ctx, i, t0)
+                    if prob.path is not None:
+                        raise _taskgraph_leaf_error(prob, i, t0)
                     steps = np.arange(t0, t + 1, dtype=np.int64)
                     out.append(_make_segment(ctx, states[t0 : t + 1], actions[t0:t], steps, i, prob))
                     t0 = t
@@ -368,6 +452,14 @@ class Demonstrations:
             One per context; leaf action names are primitive names and child subtask names.
         include_root : bool, optional
             Whether the root frame is a context (default: when the root's name is a context variable).
+
+        Raises
+        ------
+        DemonstrationError
+            When a stack is empty or not a context, a step does not fit its leaf model (also a step
+            of probability 0 under it, such as a child call returning where the child's leaf has no
+            exit), or a call returns to a caller that goes on at a state where its subtask has not
+            terminated. The message names the trajectory and step.
         """
         table = problems_by_context(hierarchy, problems)
         out: list[Segment] = []
@@ -384,7 +476,7 @@ class Demonstrations:
             if root_in is None:
                 root_in = stk[0][0] in hierarchy.variables
             skip = 0 if root_in else 1
-            frames: list[tuple[tuple[str, ...], list[tuple[int, Any]], int]] = []
+            frames: list[_Frame] = []
             t = 0
             while t < T:  # depth-0 runs (one per root call)
                 u = t
@@ -392,7 +484,7 @@ class Demonstrations:
                     u += 1
                 _frames(stk, actions, t, u, 0, frames)
                 t = u
-            for path, pairs, end in frames:
+            for path, pairs, end, caller_end in frames:
                 below = path[skip:]
                 if not below:
                     continue  # the dummy root: its decisions are not learnt
@@ -407,9 +499,10 @@ class Demonstrations:
                 idx = [p[0] for p in pairs] + [end]
                 seg_states = [states[k] for k in idx]
                 seg_actions = [p[1] for p in pairs]
-                out.append(
-                    _make_segment(ctx, seg_states, seg_actions, np.asarray(idx, dtype=np.int64), i, prob)
-                )
+                seg = _make_segment(ctx, seg_states, seg_actions, np.asarray(idx, dtype=np.int64), i, prob)
+                if end < T and caller_end != end:  # returned, and its caller went on
+                    _check_return(seg, prob, states[end])
+                out.append(seg)
         out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
         return cls(hierarchy, out, n_trajectories=n)
 
@@ -426,6 +519,11 @@ class Demonstrations:
 
         Uses each episode's call records (``calls``: one per frame, with its decisions) when it
         has them, else its ``states``, ``actions`` and ``stacks``.
+
+        Raises
+        ------
+        DemonstrationError
+            As :meth:`from_stacks`.
         """
         eps = list(episodes)
         if not all(hasattr(ep, "calls") for ep in eps):
@@ -460,7 +558,13 @@ class Demonstrations:
                 dec = call.decisions
                 states = [d.state for d in dec] + [dec[-1].end_state]
                 steps = np.array([d.step for d in dec] + [dec[-1].end_step], dtype=np.int64)
-                out.append(_make_segment(ctx, states, [d.child for d in dec], steps, i, prob))
+                seg = _make_segment(ctx, states, [d.child for d in dec], steps, i, prob)
+                end = int(dec[-1].end_step)
+                parent = getattr(call, "parent", None)
+                caller_end = None if parent is None else _call_end(ep.calls[parent])
+                if end < len(ep.actions) and caller_end != end:  # returned, and its caller went on
+                    _check_return(seg, prob, dec[-1].end_state)
+                out.append(seg)
         out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
         return cls(hierarchy, out, n_trajectories=len(eps))
 
@@ -581,35 +685,73 @@ class Demonstrations:
         return cls(hierarchy, segs)
 
     # ---- persistence ----------------------------------------------------------------------
+    def _segment_arrays(self) -> dict[str, np.ndarray]:
+        """Return the segments as the file's flat arrays, with ``weights`` (1 where unweighted)."""
+        segs = self.segments
+        empty = np.zeros(0, np.int64)
+        return dict(
+            seg_context=np.array([self.hierarchy.index(s.context) for s in segs], dtype=np.int64),
+            seg_trajectory=np.array([s.trajectory for s in segs], dtype=np.int64),
+            seg_length=np.array([len(s) for s in segs], dtype=np.int64),
+            states=np.concatenate([s.states for s in segs]).astype(np.int64) if segs else empty,
+            steps=np.concatenate([s.steps for s in segs]).astype(np.int64) if segs else empty,
+            actions=np.concatenate([s.actions for s in segs]).astype(np.int64) if segs else empty,
+            weights=np.concatenate(
+                [np.ones(len(s)) if s.weights is None else s.weights for s in segs]
+            ).astype(np.float64)
+            if segs
+            else np.zeros(0),
+        )
+
+    def digest(self) -> str:
+        """SHA-256 (hex) of the demonstrations: hierarchy, trajectory count and every segment.
+
+        Two sets have the same digest when they hold the same segments in the same order (contexts,
+        source trajectories, leaf states, actions, steps and pair weights, an unweighted pair counting
+        1), e.g. a set and its :meth:`save` / :meth:`load` round trip. :meth:`chirl.CHIRL.save` records
+        it, so that :meth:`chirl.CHIRL.resume` can refuse other demonstrations.
+        """
+        h = hashlib.sha256(_FORMAT.encode())
+        h.update(self.hierarchy.to_json().encode())
+        h.update(f";{int(self.n_trajectories)};".encode())
+        for name, arr in self._segment_arrays().items():
+            c = np.ascontiguousarray(arr)
+            h.update(f"{name}{c.dtype.str}{c.shape};".encode())
+            h.update(c.data)
+        return h.hexdigest()
+
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write to an ``.npz`` file (no pickle): hierarchy as JSON, segments as flat arrays.
 
         Weighted demonstrations add a ``weights`` array (one entry per pair, 1 for the pairs of
         unweighted segments); unweighted ones write no such array, as before weights existed.
+
+        Parameters
+        ----------
+        path : path
+            File to write; numpy appends ``.npz`` when the name lacks it (as :func:`hmdp.io.save_policy`
+            does), and :meth:`load` accepts the same name.
         """
         labels = [c.label for c in self.hierarchy.contexts]
-        segs = self.segments
         arrays: dict[str, np.ndarray] = dict(
             format=np.array(_FORMAT),
             hierarchy=np.array(self.hierarchy.to_json()),
             labels=np.array(labels, dtype=str),
             n_trajectories=np.array(self.n_trajectories, dtype=np.int64),
-            seg_context=np.array([self.hierarchy.index(s.context) for s in segs], dtype=np.int64),
-            seg_trajectory=np.array([s.trajectory for s in segs], dtype=np.int64),
-            seg_length=np.array([len(s) for s in segs], dtype=np.int64),
-            states=np.concatenate([s.states for s in segs]) if segs else np.zeros(0, np.int64),
-            steps=np.concatenate([s.steps for s in segs]) if segs else np.zeros(0, np.int64),
-            actions=np.concatenate([s.actions for s in segs]) if segs else np.zeros(0, np.int64),
+            **self._segment_arrays(),
         )
-        if self.weighted:
-            arrays["weights"] = np.concatenate(
-                [np.ones(len(s)) if s.weights is None else s.weights for s in segs]
-            ).astype(np.float64)
+        if not self.weighted:
+            del arrays["weights"]
         np.savez_compressed(path, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as arrays
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Demonstrations:
         """Read a file written by :meth:`save`.
+
+        Parameters
+        ----------
+        path : path
+            The file, or the name given to :meth:`save` (``x`` for the ``x.npz`` it wrote).
 
         Raises
         ------
@@ -621,7 +763,10 @@ class Demonstrations:
             ``actions``. The message names the file and the problem. A missing file raises
             ``FileNotFoundError``.
         """
-        where = repr(os.fspath(path))
+        path = os.fspath(path)
+        if not os.path.exists(path) and not path.endswith(".npz") and os.path.isfile(path + ".npz"):
+            path += ".npz"  # the file save(path) wrote: numpy appended the suffix
+        where = repr(path)
         try:
             with np.load(path, allow_pickle=False) as z:
                 if "format" not in z.files or z["format"].shape != () or str(z["format"]) != _FORMAT:
@@ -878,18 +1023,26 @@ def _problem(table: Mapping[Context, LeafProblem] | None, ctx: Context, i: int, 
     return p
 
 
+#: one call frame read from call stacks: (path, its (step, child or action) pairs, end step, caller's end)
+_Frame = tuple[tuple[str, ...], list[tuple[int, Any]], int, int | None]
+
+
 def _frames(
     stk: list[tuple[str, ...]],
     actions: list[Any],
     lo: int,
     hi: int,
     depth: int,
-    out: list[tuple[tuple[str, ...], list[tuple[int, Any]], int]],
+    out: list[_Frame],
+    parent_end: int | None = None,
 ) -> None:
-    """Collect the frame of ``stk[lo][:depth+1]`` over steps [lo, hi) and, recursively, its children."""
+    """Collect the frame of ``stk[lo][:depth+1]`` over steps [lo, hi) and, recursively, its children.
+
+    Each frame records its end step ``hi`` and its caller's (None at depth 0).
+    """
     pairs: list[tuple[int, Any]] = []
     out_pos = len(out)
-    out.append((stk[lo][: depth + 1], pairs, hi))
+    out.append((stk[lo][: depth + 1], pairs, hi, parent_end))
     t = lo
     while t < hi:
         s = stk[t]
@@ -902,9 +1055,27 @@ def _frames(
         while u < hi and len(stk[u]) > depth + 1 and stk[u][depth + 1] == child:
             u += 1
         pairs.append((t, child))
-        _frames(stk, actions, t, u, depth + 1, out)
+        _frames(stk, actions, t, u, depth + 1, out, hi)
         t = u
-    out[out_pos] = (stk[lo][: depth + 1], pairs, hi)
+    out[out_pos] = (stk[lo][: depth + 1], pairs, hi, parent_end)
+
+
+def _check_return(seg: Segment, prob: LeafProblem, state: Any) -> None:
+    """Refuse a call segment that returned to its caller at a state where its subtask has not terminated.
+
+    A call returns (MAXQ) where its own subtask terminates or where a caller's does; the callers then
+    return at the same step. So a call whose caller goes on must end at a terminal state (an exit) of
+    its leaf model. ``state`` is the flat state it returned at (for the message).
+    """
+    end = int(seg.states[-1])
+    if not prob.model.terminal[end]:
+        who = f"subtask {prob.subtask!r}" if prob.subtask else f"context {seg.context.label!r}"
+        raise DemonstrationError(
+            f"trajectory {seg.trajectory}, step {int(seg.steps[-1])}: the call of {who} (context "
+            f"{seg.context.label!r}, called at step {int(seg.steps[0])}) returns to its caller at state "
+            f"{_describe(state)} (leaf state {end}), where it has not terminated: not a terminal state of "
+            "its leaf model; a call returns only where its subtask, or a caller's, terminates"
+        )
 
 
 def _make_segment(
@@ -966,43 +1137,139 @@ def _make_segment(
     return seg
 
 
+def _taskgraph_leaf_error(prob: LeafProblem, i: int, t: int) -> DemonstrationError:
+    """Return the error of :meth:`Demonstrations.from_arrays` for a task-graph leaf (its docstring)."""
+    path = "/".join(prob.path or ())
+    return DemonstrationError(
+        f"trajectory {i}, step {t}: context {prob.context.label!r} is a task-graph leaf (subtask "
+        f"{prob.subtask!r}, call path {path}): per-step context labels do not record the decisions of "
+        "the subtasks above it (their macro pairs); give call stacks (Demonstrations.from_stacks, "
+        "from_episodes) or leaf-level segments (Demonstrations.from_segments)"
+    )
+
+
+def _call_end(call: Any) -> int | None:
+    """Return the step at which an executor call record returned (None when it made no decision)."""
+    end = getattr(call, "end", None)
+    if end is not None:
+        return int(end)
+    dec = getattr(call, "decisions", ())
+    return int(dec[-1].end_step) if dec else None
+
+
 def _describe(x: Any) -> str:
     return repr(x) if not isinstance(x, (int, np.integer)) else str(int(x))
 
 
 def _check_segment(seg: Segment, prob: LeafProblem) -> None:
+    """Check one segment against its leaf problem (:func:`_check_segments`, without the dynamics)."""
+    _check_segments([seg], prob)
+
+
+def _check_segments(
+    segs: Sequence[Segment], prob: LeafProblem, *, dynamics: bool = False, macro: np.ndarray | None = None
+) -> None:
+    """Refuse segments that do not fit their (one) leaf problem, vectorised over all their pairs.
+
+    In this order, over every segment: a leaf state outside the model, a leaf action out of range,
+    a pair at a terminal state, an action not available at its state, and with ``dynamics`` a step
+    the model cannot make (``W(s_t, a_t, s_{t+1}) = 0``: probability 0 for a primitive action, an
+    exit the child never reaches for a macro one; not for weighted segments, which are expected
+    pair counts whose next states are no observation, nor for the last pair of a segment cut short
+    when it is a macro action (``macro``, shape (A,) bool), see :meth:`Demonstrations.validate`). The
+    message names the trajectory and primitive step of the first offending pair.
+    """
+    if not segs:
+        return
     m = prob.model
     S, A = m.n_states, m.n_actions
-    i = seg.trajectory
-    bad = np.flatnonzero((seg.states < 0) | (seg.states >= S))
+    if len(segs) == 1:
+        states, actions = segs[0].states, segs[0].actions
+    else:
+        states = np.concatenate([s.states for s in segs])
+        actions = np.concatenate([s.actions for s in segs])
+    lengths = np.fromiter((len(s) for s in segs), dtype=np.int64, count=len(segs))
+    ac_off = np.concatenate([[0], np.cumsum(lengths)])  # first pair of each segment
+    st_off = ac_off + np.arange(len(segs) + 1)  # first state of each segment (one state more each)
+
+    def at_state(q: int) -> tuple[Segment, int]:
+        j = int(np.searchsorted(st_off, q, side="right")) - 1
+        return segs[j], q - int(st_off[j])
+
+    def at_pair(p: int) -> tuple[Segment, int]:
+        j = int(np.searchsorted(ac_off, p, side="right")) - 1
+        return segs[j], p - int(ac_off[j])
+
+    bad = np.flatnonzero((states < 0) | (states >= S))
     if bad.size:
-        k = int(bad[0])
+        seg, k = at_state(int(bad[0]))
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(seg.states[k])} is outside "
-            "the leaf MDP "
-            f"of context {seg.context.label!r} ({S} states)"
+            f"trajectory {seg.trajectory}, step {int(seg.steps[k])}: leaf state {int(seg.states[k])} is "
+            f"outside the leaf MDP of context {seg.context.label!r} ({S} states)"
         )
-    bad = np.flatnonzero((seg.actions < 0) | (seg.actions >= A))
+    bad = np.flatnonzero((actions < 0) | (actions >= A))
     if bad.size:
-        k = int(bad[0])
+        seg, k = at_pair(int(bad[0]))
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: leaf action {int(seg.actions[k])} out of "
-            f"range [0, {A}) "
-            f"in context {seg.context.label!r}"
+            f"trajectory {seg.trajectory}, step {int(seg.steps[k])}: leaf action {int(seg.actions[k])} "
+            f"out of range [0, {A}) in context {seg.context.label!r}"
         )
-    s = seg.states[:-1]
-    term = np.flatnonzero(m.terminal[s])
-    if term.size:
-        k = int(term[0])
+    pre = np.arange(actions.shape[0], dtype=np.int64) + np.repeat(np.arange(len(segs)), lengths)
+    s, nxt = states[pre], states[pre + 1]
+    bad = np.flatnonzero(m.terminal[s])
+    if bad.size:
+        seg, k = at_pair(int(bad[0]))
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: leaf state {int(s[k])} is terminal in the "
-            "leaf MDP of "
-            f"context {seg.context.label!r}; no action can be demonstrated there"
+            f"trajectory {seg.trajectory}, step {int(seg.steps[k])}: leaf state {int(seg.states[k])} is "
+            f"terminal in the leaf MDP of context {seg.context.label!r}; no action can be demonstrated there"
         )
-    unavail = np.flatnonzero(~m.available[s, seg.actions])
-    if unavail.size:
-        k = int(unavail[0])
+    bad = np.flatnonzero(~m.available[s, actions])
+    if bad.size:
+        seg, k = at_pair(int(bad[0]))
         raise DemonstrationError(
-            f"trajectory {i}, step {int(seg.steps[k])}: action {prob.actions[int(seg.actions[k])]!r} is not "
-            f"available at leaf state {int(s[k])} in context {seg.context.label!r}"
+            f"trajectory {seg.trajectory}, step {int(seg.steps[k])}: action "
+            f"{prob.actions[int(seg.actions[k])]!r} is not available at leaf state {int(seg.states[k])} in "
+            f"context {seg.context.label!r}"
         )
+    if not dynamics:
+        return
+    impossible = ~_reachable(m, s * A + actions, nxt)
+    if macro is not None and macro.any():  # a call cut by the end of its trajectory: no return seen
+        last = ac_off[1:] - 1
+        cut = macro[actions[last]] & ~m.terminal[states[st_off[1:] - 1]]
+        impossible[last[cut]] = False
+    if any(seg.weights is not None for seg in segs):  # expected counts: their next states are not data
+        counted = np.repeat(
+            np.fromiter((seg.weights is None for seg in segs), dtype=bool, count=len(segs)), lengths
+        )
+        impossible &= counted
+    bad = np.flatnonzero(impossible)
+    if bad.size:
+        seg, k = at_pair(int(bad[0]))
+        a, here, there = int(seg.actions[k]), int(seg.states[k]), int(seg.states[k + 1])
+        lo, hi = int(m.indptr[here * A + a]), int(m.indptr[here * A + a + 1])
+        succ = np.unique(m.indices[lo:hi][m.weights[lo:hi] > 0])
+        shown = ", ".join(str(int(x)) for x in succ[:8]) + (", ..." if succ.size > 8 else "")
+        raise DemonstrationError(
+            f"trajectory {seg.trajectory}, step {int(seg.steps[k])}: action {prob.actions[a]!r} at leaf "
+            f"state {here} cannot lead to leaf state {there} in context {seg.context.label!r} (probability "
+            f"0 under its leaf model, which reaches leaf states {shown or 'none'} from there)"
+        )
+
+
+def _reachable(m: Any, rows: np.ndarray, nxt: np.ndarray) -> np.ndarray:
+    """Whether ``W(row, nxt) > 0`` for each state-action row (``s * A + a``) and next state, (n,) bool.
+
+    Vectorised over the CSR rows of the model (indices within a row need not be sorted): every stored
+    weight of each row is compared with its pair's next state.
+    """
+    start = m.indptr[rows]
+    count = m.indptr[rows + 1] - start
+    n = rows.shape[0]
+    pair = np.repeat(np.arange(n, dtype=np.int64), count)
+    first = np.cumsum(count) - count
+    pos = np.arange(pair.shape[0], dtype=np.int64) - first[pair] + start[pair]
+    hit = (m.indices[pos] == nxt[pair]) & (m.weights[pos] > 0)
+    ok = np.zeros(n, dtype=bool)
+    ok[pair[hit]] = True
+    return ok

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import inspect
 import io
 import json
 import logging
@@ -29,6 +30,7 @@ import numbers
 import os
 import pickle
 import time
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,14 +40,14 @@ import numpy as np
 import torch
 
 from chirl._demos import Demonstrations
-from chirl._errors import CheckpointError, CHIRLTypeError, ConfigError, DemonstrationError
+from chirl._errors import CheckpointError, CHIRLError, CHIRLTypeError, ConfigError, DemonstrationError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._maxent import DemoStatistics, MaxEntStep, maxent_step
 from chirl._problems import LeafProblem, problems_by_context
 from chirl._reward import DISTINCT_PAYS, ModularReward, RewardModel
 from hmdp.solvers import SolverCache
 
-__all__ = ["CHIRL", "EpochRecord", "TrainingResult"]
+__all__ = ["CHIRL", "EpochRecord", "SEED_MAX", "TrainingResult", "check_seed"]
 
 logger = logging.getLogger(__name__)
 
@@ -91,6 +93,180 @@ class TrainingResult:
 
 
 Evaluator = Callable[["CHIRL"], float | Mapping[str, float]]
+
+#: the largest seed: numpy's ``SeedSequence`` takes any int >= 0, ``torch.manual_seed`` ints below 2**64
+SEED_MAX = 2**64 - 1
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """Return ``seed`` as an int in ``[0, SEED_MAX]``, the seeds numpy and torch both take.
+
+    A seed reaches ``numpy.random.default_rng`` (the learner's context sampling, the tasks' expert
+    trajectories and evaluation episodes) and ``torch.manual_seed`` (the reward network's
+    initialisation): numpy refuses negative seeds, torch seeds of 2**64 and above.
+
+    Parameters
+    ----------
+    seed : int
+        A Python or numpy integer (not a bool).
+    name : str
+        The argument's name in the messages.
+
+    Raises
+    ------
+    CHIRLTypeError
+        When ``seed`` is not an integer (a float, a string, a bool).
+    ConfigError
+        When it is outside ``[0, 2**64 - 1]``.
+    """
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral):
+        raise CHIRLTypeError(f"{name} must be an int in [0, 2**64 - 1]; got {seed!r} ({type(seed).__name__})")
+    if not 0 <= int(seed) <= SEED_MAX:
+        raise ConfigError(
+            f"{name} must be an int in [0, 2**64 - 1] (the seeds numpy and torch both take); got {int(seed)}"
+        )
+    return int(seed)
+
+
+def _mapping(options: Mapping[str, Any] | None, what: str) -> dict[str, Any]:
+    """``options`` as a dict of keyword arguments (CHIRLTypeError for another kind)."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping) or not all(isinstance(k, str) for k in options):
+        raise CHIRLTypeError(f"{what} must be a mapping of keyword arguments (str keys); got {options!r}")
+    return dict(options)
+
+
+def _keywords(fn: Callable[..., Any]) -> set[str] | None:
+    """Names ``fn`` takes as keyword arguments (None when it takes any: ``**kwargs``)."""
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # no signature to read: let the call decide
+        return None
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return {p.name for p in params if p.kind in kinds}
+
+
+def check_options(
+    options: Mapping[str, Any] | None, fn: Callable[..., Any], what: str, reserved: Mapping[str, str]
+) -> dict[str, Any]:
+    """Return ``options`` as a dict after checking its keys against ``fn``'s keyword arguments.
+
+    Parameters
+    ----------
+    options : mapping, optional
+        Keyword arguments meant for ``fn``.
+    fn : callable
+        Their target (a class or function); its signature is read with :mod:`inspect`.
+    what : str
+        The argument's name in the messages (``"model_options"``).
+    reserved : mapping name -> reason
+        Keywords of ``fn`` the caller sets itself.
+
+    Raises
+    ------
+    CHIRLTypeError
+        When ``options`` is not a mapping with string keys.
+    ConfigError
+        When a key is reserved or not a keyword argument of ``fn``; the message lists the known ones.
+    """
+    opts = _mapping(options, what)
+    target = getattr(fn, "__qualname__", repr(fn))
+    known = _keywords(fn)
+    for key in opts:
+        if key in reserved:
+            raise ConfigError(f"{what}: {key!r} cannot be given here: {reserved[key]}")
+        if known is not None and key not in known:
+            names = ", ".join(sorted(known - set(reserved) - {"self"}))
+            raise ConfigError(f"{what}: {key!r} is not an argument of {target}; arguments: {names}")
+    return opts
+
+
+#: arguments of the reward model's constructor that the learner passes itself
+MODEL_RESERVED: dict[str, str] = {
+    "hierarchy": "the learner passes its hierarchy",
+    "in_features": "the learner passes the leaves' feature dimension",
+    "seed": "use the learner's seed=",
+    "device": "use the learner's device=",
+}
+
+
+def build_model(
+    model_class: Callable[..., RewardModel],
+    hierarchy: ContextHierarchy,
+    in_features: int,
+    *,
+    seed: int,
+    device: str | torch.device | None,
+    model_options: Mapping[str, Any] | None,
+) -> RewardModel:
+    """Build a learner's reward model, ``model_options`` checked against the class's constructor.
+
+    Raises
+    ------
+    ConfigError
+        When a key of ``model_options`` is not an argument of ``model_class`` (or is one the learner
+        sets), or the constructor refuses a value; the message names the class.
+    """
+    opts = check_options(model_options, model_class, "model_options", MODEL_RESERVED)
+    name = getattr(model_class, "__name__", repr(model_class))
+    try:
+        return model_class(hierarchy, in_features, seed=seed, device=device, **opts)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        if isinstance(exc, (CHIRLError, getattr(torch, "OutOfMemoryError", CHIRLError))):
+            raise  # already ours, or out of memory: no bad option
+        raise ConfigError(
+            f"cannot build the reward model {name} from model_options {opts!r} (device {device!r}): "
+            f"{type(exc).__name__}: {exc}"
+        ) from exc
+
+
+#: arguments of hmdp.solvers.soft_value_iteration that the learner sets itself
+_SOLVER_RESERVED: dict[str, str] = {
+    "model": "the learner solves each context's leaf model",
+    "rewards": "the learner passes the learned rewards",
+    "values0": "warm starts are the learner's warm_start=",
+    "cache": "the solver's memory between epochs is the learner's (warm_start=)",
+    "horizon": "the MaxEnt step is infinite-horizon (its occupancy solves (I - P_pi)^-1)",
+}
+
+
+def _check_solver_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``solver_options`` checked at construction: keys of soft value iteration, cheap values checked."""
+    from hmdp.solvers import max_threads, soft_value_iteration
+
+    opts = check_options(options, soft_value_iteration, "solver_options", _SOLVER_RESERVED)
+
+    def real(v: Any) -> bool:
+        return isinstance(v, (numbers.Real, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+    def integer(v: Any) -> bool:
+        return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_))
+
+    for key, val in opts.items():
+        if key == "tol":
+            ok, want = real(val) and math.isfinite(float(val)) and float(val) >= 0, "a finite number >= 0"
+        elif key == "max_iter":
+            ok, want = integer(val) and int(val) >= 1, "an int >= 1"
+        elif key == "temperature":
+            ok, want = real(val) and math.isfinite(float(val)) and float(val) > 0, "a finite number > 0"
+        elif key == "method":
+            choices = ("value-iteration", "policy-iteration", "auto")
+            ok, want = val in choices, "one of " + ", ".join(map(repr, choices))
+        elif key == "strict":
+            ok, want = isinstance(val, (bool, np.bool_)), "True or False"
+        elif key == "n_threads":
+            top = max_threads()
+            ok, want = val is None or (integer(val) and 1 <= int(val) <= top), f"None or an int in [1, {top}]"
+        elif key == "callback":
+            ok, want = val is None or callable(val), "None or a callable (iteration, bound)"
+        else:  # an option this check does not know: soft_value_iteration checks it
+            continue
+        if not ok:
+            raise ConfigError(f"solver_options: {key!r} must be {want}; got {val!r}")
+    return opts
 
 
 def _adam(params: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
@@ -175,6 +351,8 @@ class CHIRL:
             raise CHIRLTypeError(
                 f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}"
             )
+        seed = check_seed(seed)
+        solver_options = _check_solver_options(solver_options)
         self.hierarchy = hierarchy if hierarchy is not None else demonstrations.hierarchy
         self.problems = problems_by_context(self.hierarchy, problems)
         if not self.problems:
@@ -198,10 +376,10 @@ class CHIRL:
             l2=float(l2),
             contexts_per_epoch=contexts_per_epoch,
             scale=scale,
-            seed=int(seed),
-            solver_options=dict(solver_options or {}),
+            seed=seed,
+            solver_options=solver_options,
             eval_every=int(eval_every),
-            model_options=dict(model_options or {}),
+            model_options=_mapping(model_options, "model_options"),
             warm_start=bool(warm_start),
         )
         dims = {p.features.shape[1] for p in self.problems.values()}
@@ -209,12 +387,13 @@ class CHIRL:
             raise ConfigError(f"leaf problems have different feature dimensions {sorted(dims)}")
         self.in_features = dims.pop()
         if reward_model is None:
-            reward_model = ModularReward(
+            reward_model = build_model(
+                ModularReward,
                 self.hierarchy,
                 self.in_features,
-                seed=int(seed),
+                seed=seed,
                 device=device,
-                **self.config["model_options"],
+                model_options=self.config["model_options"],
             )
             self._default_model = True
         else:
@@ -225,7 +404,7 @@ class CHIRL:
             raise CHIRLTypeError(f"reward_model must be a torch nn.Module; got {type(reward_model).__name__}")
         self.model = reward_model
         self.optimizer = _adam(self.model.parameters(), float(lr))
-        self._rng = np.random.default_rng(int(seed))
+        self._rng = np.random.default_rng(seed)
         self._evaluate = evaluate
         # demonstration statistics per context (validated against the leaf models)
         demo_ctx = set(demonstrations.contexts)
@@ -234,6 +413,7 @@ class CHIRL:
             raise DemonstrationError(
                 f"demonstrations of context(s) {', '.join(sorted(missing))} have no leaf problem"
             )
+        demonstrations.validate(self.problems)  # every step possible under its leaf model
         factor = 1.0 / max(demonstrations.n_trajectories, 1) if scale == "mean" else 1.0
         self.stats: dict[Context, DemoStatistics] = {}
         for ctx, prob in self.problems.items():
@@ -446,11 +626,15 @@ class CHIRL:
             When ``epochs`` or ``checkpoint_every`` is negative (a :class:`ValueError`).
         CHIRLTypeError
             When either is not an integer (a :class:`TypeError`).
+        CheckpointError
+            When ``checkpoint`` names an existing file (not a directory), before any epoch runs.
         """
         from tqdm.auto import tqdm
 
         epochs = _count("epochs", epochs)
         checkpoint_every = _count("checkpoint_every", checkpoint_every)
+        if checkpoint is not None:
+            _checkpoint_dir(checkpoint, type(self).__name__)  # a bad path fails before any epoch
         todo = max(epochs - self.epoch, 0)
         bar = tqdm(total=todo, desc="CHIRL", unit="epoch", disable=not progress, leave=False)
         try:
@@ -522,7 +706,8 @@ class CHIRL:
         Raises
         ------
         DemonstrationError
-            When given demonstrations hold a context without a leaf problem here.
+            When given demonstrations hold a context without a leaf problem here, or do not fit
+            their leaf models (:meth:`~chirl.Demonstrations.validate`).
         """
         opts = {"tol": 1e-8, **self.config["solver_options"]}
         if demonstrations is None:
@@ -537,6 +722,7 @@ class CHIRL:
                 raise DemonstrationError(
                     f"demonstrations of context(s) {', '.join(missing)} have no leaf problem"
                 )
+            demonstrations.validate(self.problems)
             every = {c: demonstrations.statistics(p) for c, p in self.problems.items()}
             stats = {c: st for c, st in every.items() if st.n_pairs > 0}
         rs = self.rewards(list(stats))
@@ -555,9 +741,16 @@ class CHIRL:
         first and ``meta.json`` last: a save killed part way leaves either the previous checkpoint
         or a pair that :meth:`resume` refuses (:class:`~chirl.CheckpointError`), never a pair that
         loads with the weights of one epoch and the metadata of another.
+
+        ``meta.json`` also records the learner's class, its reward model's class and the
+        :meth:`~chirl.Demonstrations.digest` of its demonstrations, which :meth:`resume` checks.
+
+        Raises
+        ------
+        CheckpointError
+            When ``path`` is an existing file or the directory cannot be created.
         """
-        d = Path(path)
-        d.mkdir(parents=True, exist_ok=True)
+        d = _checkpoint_dir(path, type(self).__name__)
         warm = {c.label: torch.from_numpy(np.ascontiguousarray(v)) for c, v in self._warm.items()}
         solver = {
             c.label: {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in cache.state_dict().items()}
@@ -577,6 +770,9 @@ class CHIRL:
         data = buf.getvalue()
         meta = {
             "format": _META,
+            "learner": _class_name(type(self)),
+            "model": _class_name(type(self.model)),
+            "demonstrations": self.demonstrations.digest(),
             "epoch": self.epoch,
             "state": {"file": _STATE, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)},
             "config": self.config,
@@ -608,24 +804,45 @@ class CHIRL:
         """Rebuild a learner from a checkpoint written by :meth:`save` (tensors loaded with ``weights_only``).
 
         The problems and demonstrations must be the ones the checkpoint was trained on; a custom
-        reward model must be passed again (freshly built: its state is loaded).
+        reward model must be passed again (freshly built: its state is loaded). Call ``resume`` on
+        the class that wrote the checkpoint (``HIRL.resume`` for a :class:`~chirl.baselines.HIRL`
+        checkpoint).
 
         Raises
         ------
         CheckpointError
             When a file is missing or unreadable, or ``state.pt`` and ``meta.json`` disagree (epoch,
             SHA-256 of ``state.pt``, length of the history): a save was interrupted, or files of two
-            checkpoints were mixed. The message names the directory and what disagrees.
+            checkpoints were mixed. Also when the checkpoint was written by another learner class or
+            with another reward model class, when the demonstrations are not the ones it was trained
+            on (their :meth:`~chirl.Demonstrations.digest`), or when its reward model state does not
+            fit the model. The message names the directory and what disagrees.
+
+        Warns
+        -----
+        UserWarning
+            For a checkpoint written before the digest of its demonstrations was recorded: they
+            cannot be checked.
         """
+        if not isinstance(demonstrations, Demonstrations):
+            raise CHIRLTypeError(
+                f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}"
+            )
         d = Path(path)
         meta, state = _read_checkpoint(d)
+        check_checkpoint_class(cls, d, meta)
+        _check_demonstrations(d, meta, demonstrations)
         hierarchy = checkpoint_hierarchy(d, meta)
         if hierarchy != demonstrations.hierarchy:
             raise CheckpointError(
                 f"checkpoint {os.fspath(d)!r}: its hierarchy differs from the demonstrations' hierarchy"
             )
         if reward_model is None and not meta["default_model"]:
-            raise ConfigError(f"checkpoint {os.fspath(d)!r} has a custom reward model: pass reward_model=")
+            model = meta.get("model")
+            raise ConfigError(
+                f"checkpoint {os.fspath(d)!r} has a custom reward model: pass reward_model="
+                + (f" (a freshly built {model})" if isinstance(model, str) else "")
+            )
         cfg = meta["config"]
         learner = cls(
             problems,
@@ -645,8 +862,7 @@ class CHIRL:
             device=device,
             warm_start=cfg.get("warm_start", True),
         )
-        learner.model.load_state_dict(state["model"])  # copies onto the model's device
-        learner.optimizer.load_state_dict(state["optimizer"])  # casts onto the parameters' devices
+        _load_states(d, meta, state, learner)
         learner._warm = {
             hierarchy.context(k): v.numpy().astype(np.float64) for k, v in state.get("warm", {}).items()
         }
@@ -660,6 +876,99 @@ class CHIRL:
             for r in meta["history"]
         ]
         return learner
+
+
+def _class_name(cls: type) -> str:
+    """``module.QualName`` of a class, as checkpoints record it."""
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def check_checkpoint_class(cls: type, d: Path, meta: Mapping[str, Any]) -> None:
+    """Refuse (CheckpointError) a checkpoint whose ``meta.json`` names another learner class than ``cls``.
+
+    Checkpoints written before the class was recorded pass (their model state is checked on loading).
+    """
+    rec = meta.get("learner")
+    if rec is None:
+        return
+    if not isinstance(rec, str):
+        raise CheckpointError(
+            f"checkpoint {os.fspath(d)!r}: {_META_FILE} learner must be a class name; got {rec!r}"
+        )
+    if rec != _class_name(cls):
+        short = rec.rsplit(".", 1)[-1]
+        raise CheckpointError(
+            f"checkpoint {os.fspath(d)!r} was written by {rec}, not {_class_name(cls)}: resume it with "
+            f"{short}.resume, not {cls.__name__}.resume"
+        )
+
+
+def _check_demonstrations(d: Path, meta: Mapping[str, Any], demonstrations: Demonstrations) -> None:
+    """Refuse demonstrations whose digest differs from the one the checkpoint recorded (warn if none)."""
+    where = f"checkpoint {os.fspath(d)!r}"
+    want = meta.get("demonstrations")
+    if want is None:
+        warnings.warn(
+            f"{where} records no digest of its demonstrations (written by an earlier chirl): resuming "
+            "without checking that these are the demonstrations it was trained on",
+            UserWarning,
+            stacklevel=3,
+        )
+        return
+    got = demonstrations.digest()
+    if want != got:
+        raise CheckpointError(
+            f"{where} was trained on other demonstrations (digest {str(want)[:16]}..., these "
+            f"{got[:16]}...: {demonstrations!r}); pass the demonstrations it was trained on (a run's "
+            "--out directory keeps them: Demonstrations.load(DIR / 'demonstrations.npz'))"
+        )
+
+
+def _load_states(d: Path, meta: Mapping[str, Any], state: Mapping[str, Any], learner: CHIRL) -> None:
+    """Load the reward model's and optimizer's states of a checkpoint into ``learner`` (CheckpointError)."""
+    where = f"checkpoint {os.fspath(d)!r}"
+    rec, got = meta.get("model"), _class_name(type(learner.model))
+    if rec is not None and rec != got:
+        raise CheckpointError(
+            f"{where} holds the state of a {rec} reward model; got a {got} (pass a freshly built "
+            f"{str(rec).rsplit('.', 1)[-1]} as reward_model=)"
+        )
+    hint = (
+        ""
+        if "learner" in meta
+        else " (this checkpoint does not record its learner class: was it written by another learner, "
+        "e.g. HIRL or MaxEntIRL? resume it with that class's resume)"
+    )
+    try:
+        learner.model.load_state_dict(state["model"])  # copies onto the model's device
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"{where}: its reward model state does not fit the {type(learner.model).__name__} of "
+            f"{type(learner).__name__}: {first}{hint}"
+        ) from exc
+    try:
+        learner.optimizer.load_state_dict(state["optimizer"])  # casts onto the parameters' devices
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(
+            f"{where}: its optimizer state does not fit the reward model: {exc}{hint}"
+        ) from exc
+
+
+def _checkpoint_dir(path: str | os.PathLike[str], learner: str) -> Path:
+    """Return a checkpoint directory, created if missing; CheckpointError when ``path`` cannot be one."""
+    d = Path(path)
+    if d.exists() and not d.is_dir():
+        raise CheckpointError(
+            f"checkpoint {os.fspath(d)!r} is an existing file, not a directory: checkpoint to a new "
+            f"directory or an earlier checkpoint's directory (it is overwritten), and resume from one "
+            f"with {learner}.resume(directory, problems, demonstrations)"
+        )
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {os.fspath(d)!r}: cannot create the directory: {exc}") from exc
+    return d
 
 
 def checkpoint_hierarchy(d: Path, meta: Mapping[str, Any]) -> ContextHierarchy:

@@ -155,31 +155,68 @@ def flat_problems(
         True state reward and EVD start distribution per context.
     contexts : sequence of contexts, optional
         Default: every context of the hierarchy.
+
+    Raises
+    ------
+    ConfigError
+        When an entry of ``terminal``, ``true_rewards`` or ``initial`` does not have shape (S,), or
+        holds a value that is not finite (not 0/1 for ``terminal``); the message names the argument
+        and the context.
+    CHIRLTypeError
+        When such an entry has the wrong dtype, or the argument is not a mapping.
+    ContextError
+        When a key is not a context of ``hierarchy``.
     """
     base = mdp.to_smdp()
     feats = np.ascontiguousarray(features, dtype=np.float64)
     ident = np.arange(mdp.n_states, dtype=np.int64)
     out = []
 
-    def lookup(table: Mapping[Context | str, np.ndarray] | None, ctx: Context) -> np.ndarray | None:
+    S = mdp.n_states
+
+    def lookup(
+        table: Mapping[Context | str, np.ndarray] | None, ctx: Context, name: str, kinds: str
+    ) -> np.ndarray | None:
+        """``table``'s entry for ``ctx``, checked: shape (S,), dtype kind in ``kinds``, finite."""
         if table is None:
             return None
+        if not isinstance(table, Mapping):
+            raise CHIRLTypeError(
+                f"{name} must be a mapping context -> array ({S},); got {type(table).__name__}"
+            )
         for key, val in table.items():
             if hierarchy.context(key) == ctx:
-                return np.asarray(val)
+                arr = np.asarray(val)
+                where = f"flat_problems: {name}[{ctx.label!r}]"
+                if arr.shape != (S,):
+                    raise ConfigError(
+                        f"{where} must have shape ({S},) (one entry per state); got {arr.shape}"
+                    )
+                if arr.dtype.kind not in kinds:
+                    want = "a bool" if name == "terminal" else "a float"
+                    raise CHIRLTypeError(f"{where} must be {want} array; got dtype {arr.dtype}")
+                if name == "terminal" and arr.dtype.kind != "b" and not np.isin(arr, (0, 1)).all():
+                    s = int(np.flatnonzero(~np.isin(arr, (0, 1)))[0])
+                    raise ConfigError(
+                        f"{where} must be True/False (or 0/1) per state; got {arr[s].item()!r} at state {s}"
+                    )
+                if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+                    s = int(np.flatnonzero(~np.isfinite(arr))[0])
+                    raise ConfigError(f"{where} is {arr[s].item()!r} at state {s}; entries must be finite")
+                return arr
         return None
 
     for c in contexts if contexts is not None else hierarchy.contexts:
         ctx = hierarchy.context(c)
-        term = lookup(terminal, ctx)
+        term = lookup(terminal, ctx, "terminal", "biu")
         model = base
         if term is not None:
-            mask = base.terminal | np.asarray(term, dtype=bool)
+            mask = base.terminal | term.astype(bool)
             model = SMDP.from_arrays(
                 base.weight_matrix(), base.rewards, terminal=mask, available=base.available
             )
-        tr = lookup(true_rewards, ctx)
-        ini = lookup(initial, ctx)
+        tr = lookup(true_rewards, ctx, "true_rewards", "fiu")
+        ini = lookup(initial, ctx, "initial", "fiu")
         out.append(
             LeafProblem(
                 context=ctx,

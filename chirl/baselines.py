@@ -46,7 +46,15 @@ from torch import nn
 from chirl._demos import Demonstrations
 from chirl._errors import CHIRLTypeError, ConfigError
 from chirl._hierarchy import Context, ContextHierarchy
-from chirl._learner import CHIRL, Evaluator, _read_checkpoint, checkpoint_hierarchy
+from chirl._learner import (
+    CHIRL,
+    Evaluator,
+    _read_checkpoint,
+    build_model,
+    check_checkpoint_class,
+    check_seed,
+    checkpoint_hierarchy,
+)
 from chirl._problems import LeafProblem
 from chirl._reward import (
     BatchedMLP,
@@ -257,6 +265,20 @@ def _in_features(problems: Iterable[LeafProblem] | Mapping[Context, LeafProblem]
     return dims.pop()
 
 
+def _options(model_options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``model_options`` as a dict (CHIRLTypeError for another kind), checked later by the model's build."""
+    if model_options is None:
+        return {}
+    if not isinstance(model_options, Mapping):
+        raise CHIRLTypeError(
+            f"model_options must be a mapping of keyword arguments; got {type(model_options).__name__}"
+        )
+    for key in ("seed", "device"):
+        if key in model_options:
+            raise ConfigError(f"model_options: {key!r} cannot be given here: use the learner's {key}=")
+    return dict(model_options)
+
+
 class _Baseline(CHIRL):
     """A :class:`~chirl.CHIRL` learner whose reward model is built by :meth:`build_model`."""
 
@@ -275,11 +297,16 @@ class _Baseline(CHIRL):
         evaluate: Evaluator | None = None,
         **options: Any,
     ) -> None:
+        if not isinstance(demonstrations, Demonstrations):
+            raise CHIRLTypeError(
+                f"demonstrations must be Demonstrations; got {type(demonstrations).__name__}"
+            )
+        seed = check_seed(seed)
         probs = list(problems.values()) if isinstance(problems, Mapping) else list(problems)
         hier = hierarchy if hierarchy is not None else demonstrations.hierarchy
         if reward_model is None:
             reward_model = self.build_model(
-                hier, _in_features(probs), seed=int(seed), device=device, **dict(model_options or {})
+                hier, _in_features(probs), seed=seed, device=device, **_options(model_options)
             )
         super().__init__(
             probs,
@@ -295,8 +322,25 @@ class _Baseline(CHIRL):
 
     @classmethod
     def build_model(cls, hierarchy: ContextHierarchy, in_features: int, **options: Any) -> RewardModel:
-        """Build this learner's reward model (``options``: the model class's keyword arguments)."""
-        return cls.model_class(hierarchy, in_features, **options)  # type: ignore[call-arg]  # subclasses' signature
+        """Build this learner's reward model.
+
+        Parameters
+        ----------
+        hierarchy : ContextHierarchy
+        in_features : int
+        **options
+            ``seed`` and ``device``, and keyword arguments of :attr:`model_class` (checked against its
+            constructor).
+
+        Raises
+        ------
+        ConfigError
+            When an option is not an argument of the model class, or it refuses a value.
+        """
+        seed, device = options.pop("seed", None), options.pop("device", None)
+        return build_model(
+            cls.model_class, hierarchy, in_features, seed=seed, device=device, model_options=options
+        )
 
     @classmethod
     def resume(
@@ -309,17 +353,24 @@ class _Baseline(CHIRL):
         evaluate: Evaluator | None = None,
         device: str | torch.device | None = None,
     ) -> CHIRL:
-        """Rebuild the learner from a checkpoint of :meth:`save` (a fresh model of the saved shape)."""
+        """Rebuild the learner from a checkpoint of :meth:`save` (a fresh model of the saved shape).
+
+        Raises
+        ------
+        CheckpointError
+            As :meth:`chirl.CHIRL.resume`; in particular for a checkpoint another learner class wrote.
+        """
         if reward_model is None:
             d = Path(path)
             meta, _ = _read_checkpoint(d)  # checked: a bad or mixed checkpoint is a CheckpointError
+            check_checkpoint_class(cls, d, meta)  # before building a model from another class's options
             cfg = meta["config"]
             reward_model = cls.build_model(
                 checkpoint_hierarchy(d, meta),
                 int(meta["in_features"]),
-                seed=int(cfg["seed"]),
+                seed=check_seed(cfg["seed"]),
                 device=device,
-                **dict(cfg.get("model_options") or {}),
+                **_options(cfg.get("model_options")),
             )
         return super().resume(path, problems, demonstrations, reward_model, evaluate=evaluate, device=device)
 

@@ -17,12 +17,13 @@
 ``train`` builds the task (:mod:`chirl.tasks`), draws ``N`` expert trajectories with seed
 ``S``, turns them into context-labelled demonstrations on the leaf problems of the method
 (:data:`chirl.training.METHODS`: the learners and the null rows ``random``, ``constant-flat``,
-``constant-hierarchical``), trains for ``E`` epochs with the paper's hyper-parameters
-for the domain (overridable), plans the learned rewards into a policy and measures it on the
-task (:meth:`chirl.tasks.IRLTask.evaluate`). It prints a short report, or with
-``--json`` one JSON object on stdout with at least ``evd``, ``evd_random``, ``success_rate``,
-``seconds_per_epoch`` and ``epochs``. ``--out DIR`` writes ``history.csv``, ``history.json``,
-``result.json``, the demonstrations (``demonstrations.npz``) and a checkpoint
+``constant-hierarchical``), trains for ``E >= 1`` epochs (as ``chirl bench`` and ``chirl tune``;
+the null rows train none) with the paper's hyper-parameters for the domain (overridable; ``--lr``
+must be > 0, ``--l1`` and ``--l2`` >= 0, for every method), plans the learned rewards into a
+policy and measures it on the task (:meth:`chirl.tasks.IRLTask.evaluate`). It prints a short
+report, or with ``--json`` one JSON object on stdout with at least ``evd``, ``evd_random``,
+``success_rate``, ``seconds_per_epoch`` and ``epochs``. ``--out DIR`` writes ``history.csv``,
+``history.json``, ``result.json``, the demonstrations (``demonstrations.npz``) and a checkpoint
 (``checkpoint/``, :meth:`chirl.CHIRL.save`).
 
 ``--unlabelled`` hides the context labels from the learner and learns by EM
@@ -59,7 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train one learner on a domain and score it on the flat task")
     t.add_argument("domain", choices=sorted(DOMAIN_OPTIONS), help="the benchmark domain")
     t.add_argument("--trajectories", type=int, default=64, help="expert trajectories (default 64)")
-    t.add_argument("--epochs", type=int, default=500, help="training epochs (default 500, the paper's)")
+    t.add_argument(
+        "--epochs",
+        type=int,
+        default=500,
+        help="training epochs, >= 1 as for bench (default 500, the paper's)",
+    )
     t.add_argument("--method", choices=list(METHODS), default="chirl", help="learner (default chirl)")
     t.add_argument("--seed", type=int, default=0, help="seed of data, network and evaluation (default 0)")
     t.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -182,6 +188,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except CHIRLError as exc:
             print(f"chirl {a.command}: error: {exc}", file=sys.stderr)
             return 2
+    if a.epochs < 1:  # as chirl bench and chirl tune: a run that trains nothing is a null row
+        print(
+            f"chirl train: error: --epochs must be >= 1; got {a.epochs} (the methods that train "
+            "nothing are the null rows: --method random, constant-flat, constant-hierarchical)",
+            file=sys.stderr,
+        )
+        return 2
     opts = {
         "size": a.size,
         "slip": a.slip,

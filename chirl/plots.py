@@ -481,6 +481,39 @@ def figure_scaling(
 
 
 # ---- files ---------------------------------------------------------------------------------------
+def _check_formats(formats: str | Sequence[str]) -> list[str]:
+    """Return the figure formats, lower-cased and without repeats, checked against matplotlib's.
+
+    Parameters
+    ----------
+    formats : str or sequence of str
+        Format names (file extensions: ``png``, ``svg``, ``pdf``, ...); a string is one format.
+
+    Raises
+    ------
+    PlotError
+        When there is none, one is not a string, or matplotlib cannot write one; the message lists
+        the formats it can write.
+    """
+    items = [formats] if isinstance(formats, str) else list(formats)
+    if not items:
+        raise PlotError("give at least one figure format (e.g. png,svg)")
+    bad_kind = [f for f in items if not isinstance(f, str)]
+    if bad_kind:
+        raise PlotError(f"figure formats must be names (str); got {bad_kind[0]!r}")
+    names = list(dict.fromkeys(f.strip().lower() for f in items))
+    if "" in names:
+        raise PlotError(f"empty figure format in {items!r}; give names such as png,svg")
+    supported = _mpl().Figure().canvas.get_supported_filetypes()
+    unknown = [f for f in names if f not in supported]
+    if unknown:
+        raise PlotError(
+            f"unknown figure format(s) {', '.join(map(repr, unknown))}; matplotlib writes: "
+            f"{', '.join(sorted(supported))}"
+        )
+    return names
+
+
 def _save(fig: Figure, stem: Path, formats: Sequence[str]) -> list[Path]:
     out = []
     for fmt in formats:
@@ -515,7 +548,7 @@ def plot_results(
     metric : str
         EVD column shown (``evd``, ``evd_normalized``, ``evd_fraction``).
     formats : sequence of str
-        File formats (matplotlib names).
+        File formats (matplotlib names), at least one; checked before anything is written.
     figures : sequence of str, optional
         Only these of ``figure4``, ``figure5a``, ``figure5b`` (default: every one the rows support).
 
@@ -523,7 +556,14 @@ def plot_results(
     -------
     list of Path
         The files written.
+
+    Raises
+    ------
+    PlotError
+        Before anything is written: no format, a format matplotlib cannot write (the names of
+        ``Figure().canvas.get_supported_filetypes()``), an unknown figure or metric, or no rows.
     """
+    formats = _check_formats(formats)
     want = set(FIGURES if figures is None else figures)
     unknown = sorted(want - set(FIGURES))
     if unknown:
@@ -641,7 +681,7 @@ def add_plot_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_plot(a: argparse.Namespace) -> int:
     """Run ``chirl plot`` from parsed arguments; prints the files written."""
-    formats = [f.strip() for f in a.formats.split(",") if f.strip()]
+    formats = [f.strip() for f in a.formats.split(",") if f.strip()]  # none: plot_results refuses
     figures = None if a.figures is None else [f.strip() for f in a.figures.split(",") if f.strip()]
     written = plot_results(a.dirs, a.out, metric=a.metric, formats=formats, figures=figures)
     for p in written:

@@ -43,7 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from chirl._errors import ConfigError
+from chirl._errors import CHIRLTypeError, ConfigError
+from chirl._learner import check_seed
 from chirl.baselines import METHODS as LEARNERS
 from chirl.baselines import make_learner
 from chirl.tasks import CONSTANTS, OPTIONS, TaskCache
@@ -136,9 +137,11 @@ def train(
     epochs : int
         Training epochs.
     seed : int
-        Seeds the expert trajectories, the network initialisation and the evaluation episodes.
+        Seeds the expert trajectories, the network initialisation and the evaluation episodes; an
+        int in ``[0, 2**64 - 1]`` (:func:`chirl._learner.check_seed`).
     lr, l1, l2 : float, optional
-        Default: the paper's values for the domain (appendix table).
+        Default: the paper's values for the domain (appendix table). ``lr`` must be > 0, ``l1`` and
+        ``l2`` >= 0, for every method (a null row, which trains nothing, checks them too).
     episodes : int
         Episodes executed for the success rate.
     heldout : int
@@ -194,6 +197,8 @@ def train(
     ):
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise ConfigError(f"{name} must be an int >= {lo}; got {val!r}")
+    seed = check_seed(seed)
+    _check_rates(lr, l1, l2)  # whatever the method: a null row refuses what a learner would
     if domain not in DOMAIN_OPTIONS:
         raise ConfigError(f"unknown domain {domain!r}; domains: {', '.join(DOMAIN_OPTIONS)}")
     t_build = time.perf_counter()
@@ -275,6 +280,18 @@ def train(
     if out is not None:
         _write_outputs(Path(out), learner, demos, result)
     return _clean(result)
+
+
+def _check_rates(lr: Any, l1: Any, l2: Any) -> None:
+    """Refuse a learning rate that is not a finite number > 0, or regulariser weights not finite and >= 0."""
+    for name, val, positive in (("lr", lr, True), ("l1", l1, False), ("l2", l2, False)):
+        if val is None:
+            continue
+        if isinstance(val, bool) or not isinstance(val, (int, float, np.integer, np.floating)):
+            raise CHIRLTypeError(f"{name} must be a number; got {val!r} ({type(val).__name__})")
+        if not math.isfinite(float(val)) or float(val) < 0 or (positive and float(val) == 0):
+            want = "a finite number > 0" if positive else "a finite number >= 0"
+            raise ConfigError(f"{name} must be {want}; got {val!r}")
 
 
 def _em_options(

@@ -147,23 +147,21 @@ def test_bench_tuned_sets_each_methods_values(tmp_path: Path) -> None:
     with pytest.raises(BenchError, match="tuned on 'goalnav', not 'taxi'"):
         load_tuned(tmp_path / "t", "taxi")
     out = tmp_path / "sweep"
-    argv = ["goalnav", "--methods", "chirl,maxent", "--trajectories", "2", "--repeats", "1", "--epochs", "1"]
-    rc = bench_main(
-        [
-            *argv,
-            "--out",
-            str(out),
-            "--tuned",
-            str(tmp_path / "t"),
-            "--cell",
-            TUNE_CELL.replace("tune_cell", "bench_cell"),
-            "--no-progress",
-        ]
-    )
-    assert rc == 0
+
+    def bench(methods: str) -> int:
+        argv = ["goalnav", "--methods", methods, "--trajectories", "2", "--repeats", "1", "--epochs", "1"]
+        cell = TUNE_CELL.replace("tune_cell", "bench_cell")
+        return bench_main(
+            [*argv, "--out", str(out), "--tuned", str(tmp_path / "t"), "--cell", cell, "--no-progress"]
+        )
+
+    # a learner the search did not tune is refused, not trained on defaults beside tuned ones
+    assert bench("chirl,maxent") == 2
+    assert not (out / "results.csv").exists()
+    assert bench("chirl,random") == 0  # rows that learn nothing take no hyper-parameters
     with open(out / "results.csv", newline="") as f:
         opts = {r["method"]: json.loads(r["options"]) for r in csv.DictReader(f)}
-    assert opts == {"chirl": {"lr": 0.01}, "maxent": {}}
+    assert opts == {"chirl": {"lr": 0.01}, "random": {}}
     with pytest.raises(BenchError, match="not among the methods"):
         plan_cells("goalnav", ["chirl"], [1], 1, 1, method_options={"hirl": {"lr": 1.0}})
 

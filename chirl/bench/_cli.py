@@ -162,7 +162,7 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="DIR",
         help="train each method with the values chirl tune chose for it (a tune --out directory "
-        "or its chosen.json); repeatable",
+        "or its chosen.json; every method but the null rows must be there); repeatable",
     )
     p.add_argument(
         "--cell",
@@ -186,6 +186,8 @@ def run_bench(a: argparse.Namespace) -> int:
     tuned: dict[str, dict[str, float]] = {}
     for src in a.tuned:
         tuned.update(load_tuned(src, a.domain))
+    if a.tuned:
+        _check_tuned(methods, tuned, a.tuned, a.domain)
     cells = plan_cells(
         a.domain,
         methods,
@@ -211,6 +213,27 @@ def run_bench(a: argparse.Namespace) -> int:
         command=sys.argv,
     )
     return print_report(report, as_json=a.json)
+
+
+def _check_tuned(
+    methods: Sequence[str], tuned: dict[str, dict[str, float]], sources: Sequence[str], domain: str
+) -> None:
+    """Refuse ``--tuned`` when a method that learns has no chosen values there (it would train on defaults).
+
+    The null rows (``random``, ``constant-*``) take no hyper-parameters and need none.
+    """
+    from chirl.training import NULL_METHODS
+
+    missing = [m for m in methods if m not in NULL_METHODS and m not in tuned]
+    if missing:
+        files = ", ".join(repr(s) for s in sources)
+        have = ", ".join(sorted(tuned)) or "no method"
+        raise BenchError(
+            f"--tuned {files} has no chosen values for {', '.join(missing)} (it holds {have}): tune "
+            f"{'them' if len(missing) > 1 else 'it'} first (chirl tune {domain} --method {','.join(missing)} "
+            "...), "
+            "or bench without --tuned"
+        )
 
 
 def print_report(report: SweepReport, *, as_json: bool) -> int:
