@@ -61,7 +61,7 @@ def gymnasium_rows(episodes: int) -> None:
     for rainy in (False, True):
         d = taxi.make(size=5, terminals=4, slip=0.2 if rainy else 0.0)
         hs = solve_hierarchy(d.graph)
-        flat = value_iteration(d.mdp, tol=1e-12).values
+        flat = value_iteration(d.mdp, tol=1e-11).values
         env = gymnasium.make("Taxi-v4", is_rainy=rainy)
         diff = []
         for seed in range(episodes):

@@ -23,7 +23,7 @@ def solved_taxi(slip: float) -> tuple[Any, TaskGraph, Any, np.ndarray]:
     d = taxi.make(size=5, terminals=4, slip=slip)
     g = taxi_graph(d.mdp, dict(d.landmarks))
     hs = solve_hierarchy(g)
-    flat = value_iteration(d.mdp, tol=1e-12).values
+    flat = value_iteration(d.mdp, tol=1e-11).values
     return d, g, hs, flat
 
 

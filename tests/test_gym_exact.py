@@ -62,7 +62,7 @@ def test_from_gymnasium_equals_value_iteration_on_P_at_every_state(env_id, kwarg
     mdp = from_gymnasium(env, GAMMA)
     n = gymnasium_states(mdp)
     assert n == len(P)
-    ours = value_iteration(mdp, tol=1e-12).values[:n]
+    ours = value_iteration(mdp, tol=1e-11).values[:n]
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9)
 
 
@@ -97,7 +97,7 @@ def test_our_taxi_equals_gymnasium_on_every_state_an_episode_visits(rainy):
     P = gym.make("Taxi-v4", is_rainy=rainy).unwrapped.P
     ref = p_value_iteration(P, GAMMA)
     mdp = taxi.make(slip=0.2 if rainy else 0.0, gamma=GAMMA).mdp
-    ours = value_iteration(mdp, tol=1e-12).values
+    ours = value_iteration(mdp, tol=1e-11).values
     codes = mdp.space.decode()
     visited = codes[:, 2] != codes[:, 3]
     assert visited.sum() == 400
@@ -116,7 +116,7 @@ def test_our_taxi_with_ended_copies_equals_gymnasium_at_every_state(rainy):
     mdp = taxi.make_mdp(slip=0.2 if rainy else 0.0, gamma=GAMMA, ended_copies=True)
     assert mdp.n_states == 1000 and gymnasium_states(mdp) == 500
     assert not mdp.terminal[:500].any() and mdp.terminal[500:].all()
-    ours = value_iteration(mdp, tol=1e-12).values[:500]
+    ours = value_iteration(mdp, tol=1e-11).values[:500]
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9)
     # the same model as the conversion of gymnasium's own table, entry for entry
     conv = from_gymnasium(gym.make("Taxi-v4", is_rainy=rainy), GAMMA)

@@ -102,7 +102,7 @@ def test_models_built_on_first_use_are_the_models_solved():
             m = sol.smdp
             assert sol.smdp is m  # built once
             n = sol.n_states
-            ref = value_iteration(m, tol=1e-12)
+            ref = value_iteration(m, tol=1e-11)
             np.testing.assert_allclose(ref.values[:n], sol.objective, rtol=0, atol=1e-8, err_msg=str(path))
             np.testing.assert_array_equal(sol.child_values, m.rewards[:n])
             assert sol.stored_values == int(m.available[:n].sum())

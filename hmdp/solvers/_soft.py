@@ -357,7 +357,8 @@ def soft_value_iteration(
             b = rule.rounded(dmin, dmax, v)  # the last sweep's
             shift, bound, raw = b.shift, b.bound, b.raw
         if tol > 0 and shift != 0.0:
-            v[~prep.terminal] += shift
+            with np.errstate(over="ignore"):  # an overflow is reported by the result, not numpy
+                v[~prep.terminal] += shift
         else:
             bound = raw
         vv = np.empty(S)
