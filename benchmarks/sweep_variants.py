@@ -14,6 +14,7 @@ is checked to give the production kernel's values (exactly; fastmath to rounding
 
 from __future__ import annotations
 
+import argparse
 import os
 import statistics
 import sys
@@ -82,9 +83,14 @@ def _parallel(kern: Callable[..., Any]) -> Callable[..., Any]:
     return par
 
 
-def main() -> int:
-    S = int(float(sys.argv[1])) if len(sys.argv) > 1 else 1_000_000
-    rounds = int(sys.argv[2]) if len(sys.argv) > 2 else 11
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("S", nargs="?", type=lambda x: int(float(x)), default=1_000_000, help="states (1e6)")
+    ap.add_argument("rounds", nargs="?", type=int, default=11, help="interleaved timing rounds (11)")
+    args = ap.parse_args(argv)
+    if args.S < 1 or args.rounds < 1:
+        ap.error(f"S and rounds must be at least 1; got {args.S} and {args.rounds}")
+    S, rounds = args.S, args.rounds
     mdp, _ = random_model(S)
     p = prepare(mdp)
     v = np.random.default_rng(1).random(S)
