@@ -19,7 +19,7 @@ one Adam step. Three variants are measured on the same grid and the same demonst
   numbers as imitation (checked here to 1e-8 on every run).
 * ``ours-disc``: our discounted form, gamma = 0.99, infinite horizon: soft value iteration to its
   stopping rule, then ``occupancy(model, pi, nu_D)`` with the demonstrations' signed start vector
-  ``nu_D`` and ``mu_D`` the demonstration pair counts (DESIGN.md's exact gradient).
+  ``nu_D`` and ``mu_D`` the demonstration pair counts (the exact gradient of ``chirl/_maxent.py``).
 
 After the fixed number of iterations (from the same initialisation) each learned reward is scored by
 its EVD under the true reward: finite horizon for the two finite-horizon learners, discounted
@@ -151,7 +151,7 @@ class OurLearner:
         states, actions = data["demo_states"], data["demo_actions"]
         N = states.shape[0]
         if discounted:
-            # DESIGN.md: mu_D = demo pair counts, nu_D(s) = sum_t [1{s_t = s} - W(s_t, a_t, s)]
+            # chirl/_maxent.py: mu_D = demo pair counts, nu_D(s) = sum_t [1{s_t = s} - W(s_t, a_t, s)]
             pairs_s = states[:, :-1].reshape(-1)
             pairs_a = actions.reshape(-1)
             self.mu_D = np.bincount(pairs_s, minlength=S) / N

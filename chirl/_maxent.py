@@ -3,7 +3,7 @@
 For a state reward ``R`` on a leaf model in weight form ``W`` (``gamma * T`` for a
 primitive action, the discounted exit kernel ``E[gamma^N 1{exit = s'}]`` for a macro
 action), soft value iteration at temperature 1 gives (Ziebart 2008; seed paper,
-appendix; DESIGN.md)
+appendix)
 
     Q(s, a) = R(s) + sum_s' W(s, a, s') V(s'),   V(s) = log sum_a exp Q(s, a),
     pi(a | s) = exp(Q(s, a) - V(s)),             V(s) = R(s) at a terminal state.

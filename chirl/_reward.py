@@ -435,7 +435,7 @@ class ModularReward(RewardModel):
         """Distinct rows of the root's input (``parts`` stacked by rows) and each row's index among them.
 
         Leaves of one task see the same states through different projections, so their feature
-        rows repeat (Taxi 20x20: 3,604 distinct of 6,420); the encoder, the largest module, then
+        rows repeat (Taxi 20x20: 3,604 distinct of 6,408); the encoder, the largest module, then
         runs on the distinct rows only. None when an input needs its gradient or too few rows repeat
         to pay for the gather. Kept per feature tensors (by identity and in-place version), so
         the learner's fixed features are sorted once.

@@ -87,6 +87,8 @@ class TabularEnv(gymnasium.Env[Any, Any]):
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self.invalid_action: InvalidAction = invalid_action
         self.invalid_reward = float(invalid_reward)
+        if not np.isfinite(self.invalid_reward):
+            raise ModelError(f"invalid_reward must be finite; got {invalid_reward!r}")
         self.render_mode = render_mode
         self.observation_space = spaces.Discrete(mdp.n_states)
         self.action_space = spaces.Discrete(mdp.n_actions)
@@ -104,6 +106,11 @@ class TabularEnv(gymnasium.Env[Any, Any]):
         start = None if options is None else options.get("state")
         if start is not None:
             s = self.mdp.state_index(start)
+            if self.mdp.terminal[s]:  # step() would refuse at once: say so where the start is given
+                raise ExecutionError(
+                    f"reset(options={{'state': ...}}): state {s} {self.mdp.space.state(s)} is terminal; "
+                    "an episode cannot start there"
+                )
         else:
             u = self.np_random.random()
             s = int(np.searchsorted(self._cum_initial, u, side="right"))

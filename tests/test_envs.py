@@ -341,3 +341,15 @@ def test_registration_on_plain_import() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "2000"
+
+
+def test_reset_into_a_terminal_state_and_non_finite_invalid_reward_are_refused(taxi_mdp: TabularMDP) -> None:
+    env = make_env(taxi_mdp)
+    term = int(np.flatnonzero(taxi_mdp.terminal)[0])
+    with pytest.raises(ExecutionError, match=f"state {term} .* is terminal; an episode cannot start there"):
+        env.reset(options={"state": term})
+    live = int(np.flatnonzero(~taxi_mdp.terminal)[0])
+    assert env.reset(options={"state": live})[0] == live
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ModelError, match="invalid_reward must be finite"):
+            make_env(taxi_mdp, invalid_action="stay", invalid_reward=bad)

@@ -1,7 +1,7 @@
 """What every IRL task shares: results, the learner's absorbing model, policies of learned rewards.
 
-Three rules keep an experiment measuring the learner rather than the task (DESIGN.md,
-"Experiments must measure the learner"):
+Three rules keep an experiment measuring the learner rather than the task (docs/chirl.md,
+section 7):
 
 1. Contexts that differ in the true reward share one model: the dynamics and the episode ends
    never tell the learner which context it is in.

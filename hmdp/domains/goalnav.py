@@ -28,7 +28,7 @@ state's destination), 0 elsewhere (``domain.state_reward``; per destination on t
 In the flat ``TabularMDP`` (whose terminal states have value 0) the +5 is paid on
 arrival: ``mdp.rewards[s, a] = 5 * P(goal | s, a)``. So a solve of ``mdp`` gives
 ``V_flat(s) = E[gamma^(N - 1)] * 5`` for a non-terminal start, ``N`` the arrival step,
-while the state-reward convention of DESIGN.md (``V = E[R(s_0) + gamma R(s_1) + ...]``,
+while the state-reward convention of the soft solvers' ``rewards=`` (``V = E[R(s_0) + gamma R(s_1) + ...]``,
 a terminal state's value its own reward: what ``soft_value_iteration(mdp,
 rewards=state_reward)`` uses) gives ``V(s) = gamma * V_flat(s)`` on non-terminal states
 and ``5`` on goal states. Both rank policies the same.

@@ -48,7 +48,8 @@ off the road.
 - +1 for passing through the junction: the border cells of the intended exit arm in a correct
   lane (the vehicle leaves the map on the road of its intention) pay +1 instead of 0.
 
-A terminal state's value is its own reward (DESIGN.md), so the +1 counts once. In the flat
+A terminal state's value is its own reward (the soft solvers' ``rewards=`` convention), so the
++1 counts once. In the flat
 ``TabularMDP`` of a context (:meth:`JctNavDomain.mdp_for`, whose terminal states have value 0)
 that reward is paid on arrival: ``rewards[s, a] = R(s) + gamma * sum_{s' terminal} T(s, a, s') R(s')``,
 so ``value_iteration(domain.mdp_for(c))`` gives exactly the state-reward values of

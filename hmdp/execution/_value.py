@@ -16,7 +16,7 @@ choice probabilities) and ``r`` the expected reward per node,
 which is solved exactly (a sparse direct solve, :func:`hmdp.solvers.policy_evaluation`
 on a one-action SMDP) over the nodes reachable from the start states. The value of a
 start state ``s`` is ``v(s, (root,))`` (0 where the root is terminal). This is the
-quantity EVD needs (DESIGN.md, "EVD"): no Monte Carlo. For the policy of
+quantity EVD needs (:mod:`chirl.metrics`): no Monte Carlo. For the policy of
 :func:`hmdp.solvers.solve_hierarchy` it equals the solver's root value, because the
 solver models a call exactly as the executor runs it (Dietterich 2000, section 4: the
 MAXQ value of a hierarchical policy is its expected return under call and return).

@@ -5,7 +5,7 @@
 already in ``W``, so ``mu(s)`` counts discounted expected visits of ``s``. Terminal
 states have empty rows: each arrival into one is counted once and nothing
 continues from it. ``start`` may be any real vector (a signed ``nu_D`` in CHIRL's
-gradient, DESIGN.md): ``mu`` is linear in it.
+gradient, :mod:`chirl._maxent`): ``mu`` is linear in it.
 
 Finite horizon (a policy of shape (H, S, A), e.g. from
 ``soft_value_iteration(..., horizon=H)``): ``D_0 = start``,
