@@ -32,6 +32,17 @@ __all__ = ["add_roads_arguments", "main", "run_roads"]
 DEFAULT_EPOCHS = 20
 
 
+def _threads(text: str) -> int:
+    """``--threads``: an int >= 1 (leave the option out for all cores)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1; got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (leave --threads out for all cores); got {n}")
+    return n
+
+
 def _hyper(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=None, help="Adam step size (default 1e-3, the paper's)")
     p.add_argument("--l1", type=float, default=None, help="L1 weight (default 1e-3, the paper's)")
@@ -71,7 +82,9 @@ def add_roads_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"epochs (default {DEFAULT_EPOCHS})")
     t.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     _hyper(t)
-    t.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all)")
+    t.add_argument(
+        "--threads", type=_threads, default=None, help="torch and numba threads, >= 1 (default: all)"
+    )
     t.add_argument("--out", default=None, help="directory to save the trained model to")
     t.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")

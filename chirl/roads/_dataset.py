@@ -32,11 +32,12 @@ top-down recordings made elsewhere (CARLA)::
 - ``scenes``: N, the number of rows of ``scenes.csv``.
 - ``contexts``: exactly the rule and manoeuvre values above.
 
-``images/``: one RGB PNG per scene (RGBA and grey PNGs are converted to RGB), S x S pixels,
-top-down, ego-centric, heading up. The file names are free; ``scenes.csv`` names them.
+``images/``: one RGB PNG per scene (RGBA and grey PNGs are converted to RGB, 16-bit ones scaled
+to 8 bits by their high byte), S x S pixels, top-down, ego-centric, heading up. The file names are
+free; ``scenes.csv`` names them.
 
-``scenes.csv`` (UTF-8, comma separated, header row, one row per scene in scene order); these
-columns are required and others are ignored:
+``scenes.csv`` (UTF-8, a byte-order mark allowed, comma separated, header row, one row per scene in
+scene order); these columns are required and others are ignored:
 
 - ``scene``: 0, 1, ..., N-1 (the row number);
 - ``image``: the PNG's path relative to DIR with ``/`` separators (no absolute paths, no ``..``);
@@ -246,7 +247,7 @@ def _read_scenes(directory: Path, n: int) -> tuple[tuple[Scene, ...], np.ndarray
     if not file.is_file():
         raise RoadsDataError(f"{file}: missing")
     try:
-        text = file.read_text(encoding="utf-8")
+        text = file.read_text(encoding="utf-8-sig")  # a byte-order mark (Excel's "CSV UTF-8") dropped
     except (OSError, UnicodeDecodeError) as exc:
         raise RoadsDataError(f"{file}: not readable UTF-8 text ({exc})") from exc
     reader = csv.DictReader(io.StringIO(text))
@@ -363,6 +364,25 @@ def _read_layout(
     return meta, scenes, offsets, cells
 
 
+_MODES_16 = ("I;16", "I;16B", "I;16L", "I")  # PIL's modes of a 16-bit grey PNG
+
+
+def _to_rgb(im: Any, file: Path, where: str) -> Any:
+    """8-bit RGB of an opened PNG; a 16-bit grey one scaled to 8 bits (the high byte), not clipped."""
+    from PIL import Image
+
+    if im.mode not in _MODES_16:
+        return im.convert("RGB")  # PIL reads 16-bit RGB(A) and grey + alpha as 8-bit modes already
+    a = np.asarray(im)
+    if a.size and (int(a.min()) < 0 or int(a.max()) > 65535):
+        raise RoadsDataError(
+            f"{where}: {file} is a grey PNG of mode {im.mode} with values {int(a.min())} .. "
+            f"{int(a.max())}, outside the 16-bit range 0 .. 65535"
+        )
+    grey = (a.astype(np.uint32) >> 8).astype(np.uint8)
+    return Image.fromarray(np.ascontiguousarray(np.repeat(grey[:, :, None], 3, axis=2)), "RGB")
+
+
 def _decode_png(file: Path, size: int, *, where: str, resize_to: int | None = None) -> np.ndarray:
     """(S, S, 3) uint8 RGB of one PNG (resized to ``resize_to``); RoadsDataError naming it if broken."""
     from PIL import Image, UnidentifiedImageError
@@ -376,7 +396,7 @@ def _decode_png(file: Path, size: int, *, where: str, resize_to: int | None = No
                 raise RoadsDataError(
                     f"{where}: {file} is {im.size[0]} x {im.size[1]} pixels, not {size} x {size}"
                 )
-            rgb = im.convert("RGB")
+            rgb = _to_rgb(im, file, where)
             if resize_to is not None and resize_to != size:
                 rgb = rgb.resize((resize_to, resize_to), Image.Resampling.LANCZOS)
             return np.asarray(rgb, dtype=np.uint8)

@@ -54,6 +54,7 @@ import torch
 
 from chirl._errors import RoadsError
 from chirl._hierarchy import ContextHierarchy
+from chirl._learner import check_seed
 from chirl.metrics import mhd
 from chirl.roads._nets import DEFAULT_WIDTHS, METHODS, RoadsReward, build_reward
 
@@ -172,8 +173,10 @@ def _images_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
 
 
 def _check_settings(
-    method: str, epochs: int, lr: float, l1: float, l2: float, gamma: float, batch: int
+    method: str, epochs: int, lr: float, l1: float, l2: float, gamma: float, batch: int, seed: Any
 ) -> None:
+    """Refuse bad settings before anything runs (the seed: :func:`chirl._learner.check_seed`)."""
+    check_seed(seed)  # before training: scoring's SeedSequence refuses what torch.manual_seed took
     if method not in TRAIN_METHODS:
         raise RoadsError(f"unknown method {method!r}; methods: {', '.join(TRAIN_METHODS)}")
     if int(epochs) < 0:
@@ -244,7 +247,8 @@ def fit(
     epochs : int
         Passes over the training scenes.
     seed : int
-        Seeds the initialisation and the order of the scenes in each epoch.
+        Seeds the initialisation and the order of the scenes in each epoch: an int in
+        ``[0, 2**64 - 1]`` (:func:`chirl._learner.check_seed`), checked before anything runs.
     lr, l1, l2 : float
         Adam's step size; the regularisation weights (the paper's CARLA values by default).
     gamma : float
@@ -269,7 +273,7 @@ def fit(
     """
     if method == "random":
         raise RoadsError('the random row is a policy, not a reward network: evaluate("random", ...)')
-    _check_settings(method, epochs, lr, l1, l2, gamma, batch_size)
+    _check_settings(method, epochs, lr, l1, l2, gamma, batch_size, seed)
     from chirl.roads._softvi import maxent_gradient
 
     load_kernels()
@@ -403,7 +407,7 @@ def score_scenes(
     samples : int
         Policy paths per scene for the MHD.
     seed : int
-        Seeds the samples (scene ``i``: :func:`sample_seed` ``(seed, i)``).
+        Seeds the samples (scene ``i``: :func:`sample_seed` ``(seed, i)``); an int in ``[0, 2**64 - 1]``.
     batch_size : int
         Images per forward pass.
     max_steps : int
@@ -415,6 +419,7 @@ def score_scenes(
     """
     from chirl.roads._softvi import path_nll, sample_paths, soft_value_iteration
 
+    seed = check_seed(seed)
     load_kernels()
     ds = _load(dataset)
     if int(samples) < 1:
@@ -568,7 +573,7 @@ def train(
     -------
     RoadsResult
     """
-    _check_settings(method, epochs, lr, l1, l2, gamma, batch_size)
+    _check_settings(method, epochs, lr, l1, l2, gamma, batch_size, seed)
     ds = _load(dataset)
     train_idx = _scene_subset(ds.indices("train"), scenes)
     test_idx = _scene_subset(ds.indices("test"), scenes)

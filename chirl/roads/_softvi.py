@@ -424,7 +424,7 @@ def _torch_soft_vi(r: Any, gamma: float, tol: float, max_iter: int, v0: Any) -> 
             if it % every == 0 or it == max_iter:
                 res = (vn - v).abs().amax(dim=(1, 2))
                 v = vn
-                if bool((res < tol).all()):
+                if bool(((res < tol) | ~torch.isfinite(res)).all()):  # overflowed grids cannot recover
                     break
             else:
                 v = vn
@@ -454,7 +454,7 @@ def _torch_occupancy(
             if it % every == 0 or it == max_iter:
                 res = (dn - d).abs().amax(dim=(1, 2))
                 d = dn
-                if bool((res < tol).all()):
+                if bool(((res < tol) | ~torch.isfinite(res)).all()):  # diverged grids cannot recover
                     break
             else:
                 d = dn
@@ -542,7 +542,52 @@ def _prepare(x: Any, name: str, ndim: int, backend: str, like: Any = None) -> An
     return arr
 
 
-def _report(what: str, converged: np.ndarray, residual: np.ndarray, iterations: int, tol: float) -> None:
+def _check_log_policy(lp: np.ndarray, name: str = "log_policy") -> None:
+    """Refuse NaN or ``+inf`` entries (as :func:`occupancy`), and cells whose 8 moves are all ``-inf``."""
+    _finite(lp, name, allow_neg_inf=True)
+    dead = ~np.isfinite(lp).any(axis=1)  # [B, H, W]: every move -inf, pi(. | s) sums to 0
+    if dead.any():
+        b, i, j = (int(k) for k in np.argwhere(dead)[0])
+        raise ConfigError(
+            f"{name} has {int(dead.sum())} cell(s) where every move has log-probability -inf (no move "
+            f"possible), the first grid {b} cell ({i}, {j}); each cell needs a finite log pi(a | s)"
+        )
+
+
+def _nonfinite_grids(x: Any) -> np.ndarray:
+    """[B] bool: the grids of ``x`` ([B, ...], numpy or torch) holding NaN or an infinity."""
+    if _is_tensor(x):
+        torch = _torch()
+        return (~torch.isfinite(x)).flatten(1).any(dim=1).cpu().numpy()
+    return ~np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1)
+
+
+def _grid_list(bad: np.ndarray) -> str:
+    idx = np.flatnonzero(bad)
+    return ", ".join(map(str, idx[:10].tolist())) + (" ..." if idx.size > 10 else "")
+
+
+def _overflow_message(rewards: Any, bad: np.ndarray, gamma: float) -> str:
+    rmax = float(rewards.abs().max()) if _is_tensor(rewards) else float(np.abs(rewards).max())
+    return (
+        f"the soft values of {int(bad.sum())} of {bad.size} grids overflowed float64 (grids "
+        f"{_grid_list(bad)}; max |reward| {rmax:.3g}, gamma {gamma}): the rewards are too large for the "
+        "discount (|r| / (1 - gamma) must stay below ~1.8e308): rescale them"
+    )
+
+
+def _report(
+    what: str,
+    converged: np.ndarray,
+    residual: np.ndarray,
+    iterations: int,
+    tol: float,
+    overflow: str | None = None,
+) -> None:
+    """Log grids that did not converge; ``overflow``: why some went non-finite (logged instead)."""
+    if overflow is not None:
+        logger.warning("%s: %s; reported as not converged (residual nan)", what, overflow)
+        return
     if not converged.all():
         bad = np.flatnonzero(~converged)
         logger.warning(
@@ -618,8 +663,16 @@ def soft_value_iteration(
         log_policy = np.empty((B, 8, *r.shape[1:]))
         _log_policy_kernel(r, v, g, MOVES, log_policy)
         iterations = int(its.max())
+    # values beyond float64 (inf, then NaN in the policy): the numba kernel's residual is undefined
+    # there (it came out as 0, "converged"), so every backend reports such grids here
+    bad = _nonfinite_grids(v) | _nonfinite_grids(log_policy)
+    overflow = None
+    if bad.any():
+        residual = residual.copy()
+        residual[bad] = np.nan
+        overflow = _overflow_message(r, bad, g)
     converged = residual < tol_f
-    _report("soft value iteration", converged, residual, iterations, tol_f)
+    _report("soft value iteration", converged, residual, iterations, tol_f, overflow)
     return GridSolution(v, log_policy, iterations, converged, residual)
 
 
@@ -671,7 +724,17 @@ def occupancy(
         residual = np.zeros(B)
         _occupancy_kernel(lp, st, g, tol_f, n_iter, d, its, residual)
         iterations = int(its.max())
-    _report("occupancy", residual < tol_f, residual, iterations, tol_f)
+    bad = _nonfinite_grids(d)  # diverged: the numba kernel's residual is undefined there (it read 0)
+    overflow = None
+    if bad.any():
+        residual = residual.copy()
+        residual[bad] = np.nan
+        overflow = (
+            f"D of {int(bad.sum())} of {bad.size} grids diverged to non-finite values (grids "
+            f"{_grid_list(bad)}): the policy exp(log_policy) must sum to at most 1 over the 8 moves "
+            "of each cell (e.g. a GridSolution's log_policy)"
+        )
+    _report("occupancy", residual < tol_f, residual, iterations, tol_f, overflow)
     return d
 
 
@@ -746,6 +809,7 @@ def path_nll(log_policy: Any, paths: Any) -> Any:
     tensor = _is_tensor(log_policy)
     lp = _as_numpy(log_policy, "log_policy")
     _check_grids(lp, "log_policy", 4)
+    _check_log_policy(lp)
     B, _, H, W = lp.shape
     per = _paths_per_grid(paths, B, H, W)
     nll = np.zeros(B)
@@ -821,6 +885,9 @@ def maxent_gradient(
     B, H, W = r.shape
     per = _paths_per_grid(paths, B, H, W)
     sol = soft_value_iteration(r, g, tol=tol, max_iter=max_iter, backend=be)
+    bad = _nonfinite_grids(sol.values) | _nonfinite_grids(sol.log_policy)
+    if bad.any():
+        raise ConfigError(f"maxent_gradient: rewards: {_overflow_message(r, bad, g)}")
     counts, mu = _demo_weights(per, B, H, W, g)
     nll = path_nll(sol.log_policy, per)
     d = occupancy(sol.log_policy, mu, g, tol=occupancy_tol, max_iter=max_iter, backend=be)
@@ -859,6 +926,7 @@ def sample_paths(
     """
     lp = _as_numpy(log_policy, "log_policy")
     _check_grids(lp, "log_policy", 4)
+    _check_log_policy(lp)
     B, _, H, W = lp.shape
     st = np.asarray(starts.detach().cpu().numpy() if _is_tensor(starts) else starts)
     if st.dtype.kind not in "iu":
@@ -874,6 +942,10 @@ def sample_paths(
             raise ConfigError(f"{name} must be >= {low}; actual value: {val}")
     if seed is not None and not isinstance(seed, (np.random.Generator, int, np.integer)):
         raise CHIRLTypeError(f"seed must be a numpy Generator, an int or None; got {type(seed).__name__}")
+    if seed is not None and not isinstance(seed, np.random.Generator):
+        from chirl._learner import check_seed  # imports torch: only here
+
+        seed = check_seed(seed)
     rng = np.random.default_rng(seed)
     cdf = np.cumsum(np.exp(lp), axis=1)
     out: list[list[np.ndarray]] = []
