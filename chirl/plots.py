@@ -11,15 +11,19 @@
   number of repeats per cell), written beside them as ``tables.md``.
 
 Nothing is recomputed: every number is a mean or standard deviation (``ddof=1``; 0 for a single
-repeat) over the rows of a group. ``chirl plot DIR [DIR ...]`` writes every figure the rows
-support, as PNG and SVG. matplotlib is the optional ``plot`` extra; figures are built without
-pyplot, so no display is needed.
+repeat) over the rows of a group. A group is one method with one set of options (the ``options``
+column: its hyper-parameters), so an untuned and a tuned sweep, or the settings of a ``chirl tune``
+grid, are separate lines and columns, never averaged together. ``chirl plot DIR [DIR ...]``
+writes every figure the rows support, as PNG and SVG. matplotlib is the optional ``plot`` extra;
+figures are built without pyplot, so no display is needed.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import io
+import json
 import logging
 import math
 import os
@@ -84,6 +88,15 @@ FIGURES = ("figure4", "figure5a", "figure5b")
 
 DEFAULT_SIZES = {"taxi": 5, "goalnav": 5, "jctnav": 32}  # the domains' default grid sides
 
+#: domains whose sweeps the plots refuse, with the commands that draw them instead
+UNSUPPORTED_DOMAINS = {
+    "roads": (
+        "`chirl roads table DIR [--markdown]` for the NLL table and "
+        "`chirl roads figure DIR --data DATA --out costs.png` for the learned-cost figure "
+        "(docs/driving.md)"
+    ),
+}
+
 METRIC_LABELS = {
     "evd": "EVD",
     "evd_normalized": "EVD / |R*|_1",
@@ -107,8 +120,17 @@ def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, An
     Returns
     -------
     list of dict
-        One dict per row with the columns of :data:`chirl.bench.COLUMNS`; a row present in two
-        sources (same cell) is kept once.
+        One dict per row with the columns of :data:`chirl.bench.COLUMNS`. A row is identified by
+        its cell key (domain, size, method, trajectories, repeat, epochs) and its options: a row
+        present in two sources with the same key and options is the same experiment and is kept
+        once; rows that differ in options are different experiments and are all kept.
+
+    Raises
+    ------
+    PlotError
+        A missing or corrupt results file, or a sweep of a domain the plots do not draw
+        (:data:`UNSUPPORTED_DOMAINS`: a ``chirl roads bench`` sweep), naming the file or
+        directory.
     """
     rows: list[dict[str, Any]] = []
     seen: set[tuple[Any, ...]] = set()
@@ -123,6 +145,13 @@ def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, An
             raise PlotError(str(exc)) from None
         for raw in raws:
             row = typed_row(raw)
+            if row["domain"] in UNSUPPORTED_DOMAINS:
+                where = os.fspath(p)
+                raise PlotError(
+                    f"{where!r} is a sweep of domain {row['domain']!r}, which chirl plot does not draw "
+                    f"(its rows have no EVD and no grid side); use "
+                    f"{UNSUPPORTED_DOMAINS[row['domain']].replace('DIR', where)}"
+                )
             if row["size"] is None:
                 row["size"] = DEFAULT_SIZES.get(row["domain"], 0)
             key = tuple(
@@ -137,17 +166,66 @@ def load_results(sources: Iterable[str | os.PathLike[str]]) -> list[dict[str, An
 
 @dataclass(frozen=True)
 class Series:
-    """One line of a figure: a method's mean and standard deviation of a metric along ``x``."""
+    """One line of a figure: the mean and standard deviation of a metric along ``x``.
+
+    One line is one method with one set of options (the rows' ``options`` column).
+    """
 
     method: str  # method name
     x: np.ndarray  # [n] x values, increasing
     mean: np.ndarray  # [n] mean of the metric over the rows at each x
     std: np.ndarray  # [n] sample standard deviation (ddof=1; 0 for one row)
-    count: np.ndarray  # [n] int: rows at each x
+    count: np.ndarray  # [n] int: rows (repeats) at each x
+    options: str = ""  # the rows' options column (JSON)
+    variant: int = 0  # index of these options among the method's in the rows (0: the first or only)
+
+
+def _parse_options(options: str) -> dict[str, Any]:
+    """Return the options column as a dict (a value that is not a JSON object: one option, ``options``)."""
+    try:
+        parsed = json.loads(options) if options else {}
+    except ValueError:
+        return {"options": options}
+    return parsed if isinstance(parsed, dict) else {"options": options}
+
+
+def _option_value(v: Any) -> str:
+    return v if isinstance(v, str) else json.dumps(v)
+
+
+def _setting_keys(rows: Iterable[Mapping[str, Any]]) -> dict[tuple[str, str], tuple[str, int]]:
+    """Name each (method, options) of the rows: ``(key, variant)``.
+
+    The key is the method name when the rows hold one set of options of that method, else
+    ``"method (k=v, ...)"`` with the options whose values differ between the method's sets
+    (``k=default`` where a set does not give ``k``); ``variant`` numbers a method's sets from 0.
+    """
+    by_method: dict[str, list[str]] = {}
+    for r in rows:
+        opts = by_method.setdefault(r["method"], [])
+        if r["options"] not in opts:
+            opts.append(r["options"])
+    out: dict[tuple[str, str], tuple[str, int]] = {}
+    for m, opts in by_method.items():
+        if len(opts) == 1:
+            out[(m, opts[0])] = (m, 0)
+            continue
+        parsed = [_parse_options(o) for o in opts]
+        names = sorted({k for p in parsed for k in p})
+        differ = [k for k in names if len({json.dumps(p[k]) if k in p else None for p in parsed}) > 1]
+        if not differ:  # the same options written differently: name them by the column itself
+            differ, parsed = ["options"], [{"options": o} for o in opts]
+        for i, (o, p) in enumerate(zip(opts, parsed, strict=True)):
+            parts = [f"{k}={_option_value(p[k])}" if k in p else f"{k}=default" for k in differ]
+            out[(m, o)] = (f"{m} ({', '.join(parts)})", i)
+    return out
 
 
 def series(rows: Sequence[Mapping[str, Any]], metric: str, *, x: str = "trajectories") -> dict[str, Series]:
-    """Mean and standard deviation of ``metric`` per method and ``x`` value (NaN rows skipped).
+    """Mean and standard deviation of ``metric`` per (method, options) and ``x`` value (NaN rows skipped).
+
+    Rows of one method with different options (hyper-parameters) are separate series: they are
+    different experiments, so they are never averaged together.
 
     Parameters
     ----------
@@ -161,27 +239,36 @@ def series(rows: Sequence[Mapping[str, Any]], metric: str, *, x: str = "trajecto
     Returns
     -------
     dict
-        method -> :class:`Series`, in the order methods first appear.
+        key -> :class:`Series`, in the order methods first appear, a method's sets of options in
+        the order they first appear. The key is the method name where the rows hold one set of
+        options of it, else ``"method (k=v, ...)"`` naming the options that differ between its
+        sets (e.g. ``"chirl (l1=0.001, lr=0.05)"``).
     """
-    groups: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    keys = _setting_keys(rows)
+    groups: dict[tuple[str, str], dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
         v = float(r[metric])
+        g = groups[(r["method"], r["options"])]  # also keeps the setting's place in the order
         if math.isfinite(v):
-            groups[r["method"]][int(r[x])].append(v)
-        else:
-            groups[r["method"]]  # keep the method's place in the order
+            g[int(r[x])].append(v)
+    first: dict[str, int] = {}  # method -> rank of its first appearance
+    for m, _o in groups:
+        first.setdefault(m, len(first))
     out = {}
-    for m, by_x in groups.items():
+    for (m, o), by_x in sorted(groups.items(), key=lambda kv: (first[kv[0][0]], keys[kv[0]][1])):
         if not by_x:
             continue
         xs = np.array(sorted(by_x), dtype=np.int64)
         vals = [np.asarray(by_x[int(k)]) for k in xs]
-        out[m] = Series(
+        key, variant = keys[(m, o)]
+        out[key] = Series(
             method=m,
             x=xs,
             mean=np.array([v.mean() for v in vals]),
             std=np.array([v.std(ddof=1) if v.size > 1 else 0.0 for v in vals]),
             count=np.array([v.size for v in vals], dtype=np.int64),
+            options=o,
+            variant=variant,
         )
     return out
 
@@ -238,14 +325,43 @@ def _style(method: str, order: list[str]) -> tuple[str, str]:
     return method, _EXTRA_COLOURS[order.index(method) % len(_EXTRA_COLOURS)]
 
 
+_VARIANT_LINES = ("--", ":", "-.")
+_VARIANT_MARKERS = ("s", "^", "v", "D", "P", "X")
+
+
+def _label(key: str, method: str) -> str:
+    """Display name of a series: the method's label, then the options the key names (if any)."""
+    return METHOD_STYLE.get(method, (method,))[0] + key[len(method) :]
+
+
+def _line_kwargs(s: Series) -> dict[str, Any]:
+    """Line style of a series: the method's first options solid with dots; later ones dashed etc."""
+    if s.variant == 0:
+        return {"marker": "o"}
+    v = s.variant - 1
+    return {
+        "linestyle": _VARIANT_LINES[v % len(_VARIANT_LINES)],
+        "marker": _VARIANT_MARKERS[(v // len(_VARIANT_LINES)) % len(_VARIANT_MARKERS)],
+    }
+
+
 def _draw(
     ax: Axes, data: Mapping[str, Series], *, log_y: bool = False, extra: list[str] | None = None
 ) -> None:
     extra = [] if extra is None else extra
-    for m, s in data.items():
-        label, colour = _style(m, extra)
-        z = 3 if m == "chirl" else 2  # CHIRL on top where lines coincide
-        ax.plot(s.x, s.mean, color=colour, label=label, marker="o", markersize=3, linewidth=1.5, zorder=z)
+    for key, s in data.items():
+        colour = _style(s.method, extra)[1]
+        z = 3 if s.method == "chirl" else 2  # CHIRL on top where lines coincide
+        ax.plot(
+            s.x,
+            s.mean,
+            color=colour,
+            label=_label(key, s.method),
+            markersize=3,
+            linewidth=1.5,
+            zorder=z,
+            **_line_kwargs(s),
+        )
         lo, hi = s.mean - s.std, s.mean + s.std
         if log_y:
             lo = np.where(lo > 0, lo, s.mean * 0.5)  # a band below zero has no place on a log axis
@@ -265,14 +381,24 @@ def _legend(fig: Figure, axes: Iterable[Axes]) -> None:
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    # at most five entries a row: eight methods in one row are wider than a two-panel figure
-    fig.legend(
-        list(handles.values()),
-        list(handles),
-        loc="outside upper center",
-        ncols=min(len(handles), 5),
-        fontsize=8,
-    )
+    # at most five entries a row: eight methods in one row are wider than a two-panel figure; fewer
+    # where the labels name options and five columns would be wider than the figure
+    labels = list(handles)
+    ncols = max(1, min(len(labels), 5))
+    while ncols > 1 and _legend_width(labels, ncols) > _LEGEND_CHARS:
+        ncols -= 1
+    fig.legend(list(handles.values()), labels, loc="outside upper center", ncols=ncols, fontsize=8)
+
+
+#: characters of 8-point legend text (handles and gaps included) that fit across an 8-inch figure
+_LEGEND_CHARS = 130
+
+
+def _legend_width(labels: Sequence[str], ncols: int) -> int:
+    """Rough width in characters of a legend with ``ncols`` columns (filled column by column)."""
+    rows = -(-len(labels) // ncols)
+    columns = [labels[i : i + rows] for i in range(0, len(labels), rows)]
+    return sum(max(len(lab) for lab in col) + 6 for col in columns)  # 6: the handle and the gap
 
 
 def _log2_x(ax: Axes, xs: Iterable[int]) -> None:
@@ -415,7 +541,8 @@ def figure_scaling(
         Data size shown; default the largest one present at every grid side (with one epoch count
         present at every side: the largest such).
     reference : str
-        Method whose time the others are divided by in the annotations (``DeepMaxEntIRL / CHIRL``).
+        Method whose time the others are divided by in the annotations (``DeepMaxEntIRL / CHIRL``);
+        no ratios are written when the rows hold several sets of options of it.
 
     Returns
     -------
@@ -442,7 +569,8 @@ def figure_scaling(
     tm = series(sel, "seconds_per_epoch", x="size")
     _draw(ax_t, tm, log_y=True)
     _draw(ax_e, series(sel, metric, x="size"))
-    ref = tm.get(reference)
+    refs = [s for s in tm.values() if s.method == reference]
+    ref = refs[0] if len(refs) == 1 else None  # several settings of the reference: no one ratio
     if ref is not None:
         ax_t.text(
             0.03,
@@ -453,8 +581,8 @@ def figure_scaling(
             va="top",
             color="0.35",
         )
-        for m, s in tm.items():
-            if m == reference or s.x[-1] != ref.x[-1]:
+        for s in tm.values():
+            if s is ref or s.x[-1] != ref.x[-1]:
                 continue
             ratio = s.mean[-1] / ref.mean[-1]
             ax_t.annotate(
@@ -464,7 +592,7 @@ def figure_scaling(
                 textcoords="offset points",
                 fontsize=7,
                 va="center",
-                color=_style(m, [])[1],
+                color=_style(s.method, [])[1],
             )
     name = DOMAIN_TITLES.get(domain, domain)
     for ax, what in ((ax_t, "training time (s / epoch)"), (ax_e, METRIC_LABELS.get(metric, metric))):
@@ -492,8 +620,9 @@ def _check_formats(formats: str | Sequence[str]) -> list[str]:
     Raises
     ------
     PlotError
-        When there is none, one is not a string, or matplotlib cannot write one; the message lists
-        the formats it can write.
+        When there is none, one is not a string, or matplotlib cannot write one: not among the
+        formats it names (the message lists them), or it fails to write a small test figure in
+        that format to memory (e.g. ``pgf`` without LaTeX).
     """
     items = [formats] if isinstance(formats, str) else list(formats)
     if not items:
@@ -511,17 +640,41 @@ def _check_formats(formats: str | Sequence[str]) -> list[str]:
             f"unknown figure format(s) {', '.join(map(repr, unknown))}; matplotlib writes: "
             f"{', '.join(sorted(supported))}"
         )
+    probe = _mpl().Figure(figsize=(1.0, 1.0))  # every format written once to memory, before any file
+    probe.subplots().plot([0, 1], [0, 1], label="x")
+    probe.legend()
+    for fmt in names:
+        try:
+            _savefig(probe, io.BytesIO(), fmt)
+        except Exception as exc:  # matplotlib's and Pillow's errors vary by format and backend
+            raise PlotError(f"matplotlib cannot write figure format {fmt!r} here: {exc}") from exc
     return names
+
+
+#: ``savefig`` metadata per format: the keys that would make two runs' files differ, cleared. Only
+#: these formats are given metadata; the Pillow formats (jpg, tif, webp, gif, avif) and raw/rgba
+#: refuse the argument, and pgf does not take it.
+_METADATA: dict[str, dict[str, Any]] = {
+    "png": {"Software": None},
+    "svg": {"Date": None},
+    "svgz": {"Date": None},
+    "pdf": {"CreationDate": None},
+}
+
+
+def _savefig(fig: Figure, target: Path | io.BytesIO, fmt: str) -> None:
+    """Write ``fig`` in format ``fmt`` (150 dpi, fixed SVG ids, no timestamps where there are any)."""
+    kwargs: dict[str, Any] = {"metadata": _METADATA[fmt]} if fmt in _METADATA else {}
+    mpl = importlib.import_module("matplotlib")
+    with mpl.rc_context({"svg.hashsalt": "chirl.plots"}):  # no timestamp, fixed ids: same data, same file
+        fig.savefig(target, format=fmt, dpi=150, **kwargs)
 
 
 def _save(fig: Figure, stem: Path, formats: Sequence[str]) -> list[Path]:
     out = []
     for fmt in formats:
         path = stem.with_suffix("." + fmt)
-        meta: dict[str, Any] = {"Date": None} if fmt == "svg" else {"Software": None} if fmt == "png" else {}
-        mpl = importlib.import_module("matplotlib")
-        with mpl.rc_context({"svg.hashsalt": "chirl.plots"}):  # no timestamp, fixed ids: same data, same file
-            fig.savefig(path, dpi=150, metadata=meta)
+        _savefig(fig, path, fmt)
         out.append(path)
     return out
 
@@ -611,14 +764,15 @@ def summary_tables(
 ) -> str:
     """Markdown tables of the rows, one per (domain, grid side) and metric.
 
-    Each table has one line per number of trajectories and one column per method; a cell is
-    ``mean ± sd (n)`` over the ``n`` repeats.
+    Each table has one line per number of trajectories and one column per method (per method and
+    options where the panel holds several sets of options of a method, headed e.g.
+    ``CHIRL (l1=0.001, lr=0.05)``); a cell is ``mean ± sd (n)`` over the ``n`` repeats.
 
     Parameters
     ----------
     rows : sequence of mapping
-        Typed rows (:func:`load_results`); per (domain, size, method) only the largest epoch
-        count is kept, as in the figures.
+        Typed rows (:func:`load_results`); per (domain, size, method, options) only the largest
+        epoch count is kept, as in the figures.
     metrics : sequence of str
         Float columns tabulated (the null rows, which train nothing, are left out of
         ``seconds_per_epoch`` and ``heldout_nll``; a metric no row has is left out).
@@ -637,24 +791,29 @@ def summary_tables(
     out: list[str] = []
     for domain, size in panels:
         sel = _select(rows, domain=domain, size=size)
-        every = sorted({r["method"] for r in sel}, key=lambda m: (order.index(m) if m in order else 99, m))
+        keys = _setting_keys(sel)  # (method, options) -> (column key, variant)
+        every = sorted(
+            keys.items(),
+            key=lambda kv: (order.index(kv[0][0]) if kv[0][0] in order else 99, kv[0][0], kv[1][1]),
+        )
         epochs = sorted({r["epochs"] for r in sel if r["method"] not in NULL_METHODS}) or [0]
         for metric in metrics:
             learned_only = metric in ("seconds_per_epoch", "heldout_nll")
-            methods = [m for m in every if not learned_only or m not in NULL_METHODS]
-            if not any(math.isfinite(r[metric]) for r in sel if r["method"] in methods):
+            columns = [(key, m) for (m, _o), (key, _v) in every if not learned_only or m not in NULL_METHODS]
+            shown = {m for _k, m in columns}
+            if not any(math.isfinite(r[metric]) for r in sel if r["method"] in shown):
                 continue
             by = series(sel, metric)
             title = DOMAIN_TITLES.get(domain, domain)
             ep = "/".join(map(str, epochs))
             out.append(f"### {title} {size}x{size}: {METRIC_LABELS.get(metric, metric)} ({ep} epochs)\n")
-            out.append("| trajectories | " + " | ".join(METHOD_STYLE.get(m, (m,))[0] for m in methods) + " |")
-            out.append("|---" * (len(methods) + 1) + "|")
+            out.append("| trajectories | " + " | ".join(_label(k, m) for k, m in columns) + " |")
+            out.append("|---" * (len(columns) + 1) + "|")
             xs = sorted({int(x) for sr in by.values() for x in sr.x})
             for x in xs:
                 cells = []
-                for m in methods:
-                    sr = by.get(m)
+                for k, _m in columns:
+                    sr = by.get(k)
                     hit = np.flatnonzero(sr.x == x) if sr is not None else np.zeros(0, dtype=np.int64)
                     if sr is None or hit.size == 0:
                         cells.append("")
