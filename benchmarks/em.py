@@ -20,6 +20,7 @@ Usage::
 
     python benchmarks/em.py                       # 16 trajectories per case, 7 repeats (~2 min)
     python benchmarks/em.py --trajectories 8 --repeats 3
+    python benchmarks/em.py --trajectories 16 --repeats 5 --json em.json   # the rows as JSON too
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ for _v in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
@@ -117,7 +119,11 @@ def main() -> None:
     p.add_argument("--trajectories", type=int, default=16)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--warm-epochs", type=int, default=5, help="labelled epochs before timing")
+    p.add_argument("--json", default=None, help="also write the rows, settings and machine as JSON here")
     a = p.parse_args()
+    if a.trajectories < 1 or a.repeats < 1 or a.warm_epochs < 0:
+        p.error("--trajectories and --repeats must be >= 1 and --warm-epochs >= 0")
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     torch.set_num_threads(1)
     tasks = [
         ("taxi 5x5", lambda: TaxiTask(size=5)),
@@ -146,8 +152,19 @@ def main() -> None:
     print(f"forward-backward on the first T steps of those of {n_long} Taxi 10x10 episodes at least T long")
     print("| T | episodes | forward-backward (ms) | per episode (ms) | per step (us) |")
     print("|---:|---:|---:|---:|---:|")
-    for T, k, t in lengths(TaxiTask(size=10), n_long, a.repeats, a.warm_epochs):
+    by_length = lengths(TaxiTask(size=10), n_long, a.repeats, a.warm_epochs)
+    for T, k, t in by_length:
         print(f"| {T} | {k} | {1e3 * t:.2f} | {1e3 * t / k:.2f} | {1e6 * t / (T * k):.1f} |")
+    if a.json:
+        record = {
+            "settings": {"trajectories": a.trajectories, "repeats": a.repeats, "warm_epochs": a.warm_epochs},
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, 1 thread",
+            "load_avg": [load0, os.getloadavg()[0] if hasattr(os, "getloadavg") else None],
+            "cases": rows,  # seconds
+            "lengths": [{"T": T, "episodes": k, "fb_s": t} for T, k, t in by_length],
+        }
+        with open(a.json, "w", encoding="utf-8") as fh:
+            json.dump(record, fh, indent=1)
 
 
 if __name__ == "__main__":
