@@ -334,3 +334,64 @@ def test_names_used_twice_and_reserved(taxi5):
         Subtask("A(1)", children=["north"], terminates=lambda s: True)
     with pytest.raises(TaskGraphError, match=r"unknown subtask 'Nope'"):
         taxi5.graph.subtask("Nope")
+
+
+# ---- deep graphs and values of the wrong type ------------------------------------------------------
+def _line_mdp() -> TabularMDP:
+    """x in 0..3 moved by inc / dec, a flag y flipped by flip; terminal at x = 3, y = b."""
+    space = FactoredSpace([("x", 4), ("y", ["a", "b"])])
+
+    def step(s, a):
+        if a == "inc":
+            return [(1.0, s.replace(x=min(s.x + 1, 3)), -1.0)]
+        if a == "dec":
+            return [(1.0, s.replace(x=max(s.x - 1, 0)), -1.0)]
+        return [(1.0, s.replace(y="b" if s.y == "a" else "a"), -0.5)]
+
+    return TabularMDP.from_step(
+        space, ["inc", "dec", "flip"], step, gamma=0.9, terminal=lambda s: s.x == 3 and s.y == "b"
+    )
+
+
+def _chain(levels: int) -> Subtask:
+    t = Subtask("D0", ["inc", "dec"], lambda s: s.x == 3)
+    for i in range(1, levels):
+        t = Subtask(f"D{i}", [t], lambda s: s.x == 3)
+    return t
+
+
+def test_graphs_deeper_than_the_supported_depth_are_refused_at_build():
+    from hmdp.solvers import solve_hierarchy, value_iteration
+    from hmdp.taskgraph._graph import MAX_DEPTH
+
+    mdp = _line_mdp()
+    ok = TaskGraph(mdp, Subtask("R", [_chain(MAX_DEPTH - 1), "flip"], lambda s: False))
+    hs = solve_hierarchy(ok)  # the deepest graph allowed solves (a recursion error before the limit)
+    s = mdp.space.make(x=0, y="a")
+    # flip first, then inc three times (the larger costs discounted): the flat optimum
+    assert hs.value(s) == pytest.approx(-0.5 - 0.9 * (1 + 0.9 + 0.81))
+    assert hs.value(s) == pytest.approx(value_iteration(mdp, tol=1e-10).values[s.index], abs=1e-8)
+    deep = rf"is {MAX_DEPTH + 1} subtasks deep from 'R'; at most {MAX_DEPTH}"
+    with pytest.raises(TaskGraphError, match=deep):
+        TaskGraph(mdp, Subtask("R", [_chain(MAX_DEPTH), "flip"], lambda s: False))
+
+
+@pytest.mark.parametrize("value", [lambda c: np.full(c.x.shape, "x"), lambda c: None])
+def test_a_vectorized_pseudo_reward_of_the_wrong_type_names_the_subtask(value):
+    mdp = _line_mdp()
+    leaf = Subtask("L", ["inc", "dec"], lambda c: c.x == 3, pseudo_reward=value, vectorized=True)
+    msg = "subtask 'L': vectorized pseudo_reward must return real numbers"
+    with pytest.raises(TaskGraphError, match=msg):
+        TaskGraph(mdp, Subtask("R", [leaf, "flip"], lambda s: False))
+
+
+def test_reward_overrides_that_are_not_numbers_are_refused():
+    from hmdp import ModelTypeError
+    from hmdp.solvers import solve_hierarchy
+
+    leaf = Subtask("L", ["inc", "dec"], lambda s: s.x == 3, abstraction=["x"])  # 4 abstract states
+    g = TaskGraph(_line_mdp(), Subtask("R", [leaf, "flip"], lambda s: False))
+    msg = r"rewards\['L'\] must be real numbers; got an array of dtype <U1"
+    with pytest.raises(ModelTypeError, match=msg):
+        solve_hierarchy(g, rewards={"L": ["a"] * 4})
+    assert solve_hierarchy(g, rewards={"L": [-1.0, -1.0, -1.0, 0.0]}).converged

@@ -116,6 +116,11 @@ def _describe(space: Any, s: int) -> str:
     return f"state {s} {space.state(int(s))!r}"
 
 
+#: deepest chain of nested subtasks a graph may have (root included): the abstraction analysis and
+#: the solver recurse once or twice per level, well within Python's default recursion limit
+MAX_DEPTH = 200
+
+
 class TaskGraph:
     """A MAXQ task graph bound to a flat model.
 
@@ -221,26 +226,40 @@ class TaskGraph:
                     out.append(n)
             kids[name] = out
         order: list[str] = []
-        state: dict[str, int] = {}  # 1 on the stack, 2 done
-        path: list[str] = []
-
-        def visit(n: str) -> None:
-            state[n] = 1
-            path.append(n)
-            for k in kids[n]:
-                if k in self._actions:
-                    continue
-                st = state.get(k, 0)
-                if st == 1:
-                    cyc = [*path[path.index(k) :], k]
-                    raise TaskGraphError(f"subtask {k!r} is part of a cycle: {' -> '.join(cyc)}")
-                if st == 0:
-                    visit(k)
-            path.pop()
-            state[n] = 2
-            order.append(n)
-
-        visit(root.name)
+        state: dict[str, int] = {root.name: 1}  # 1 on the path, 2 done
+        # depth-first, children before parents, with an explicit stack: a graph may be deeper than
+        # Python's recursion limit. path[i] is a subtask on the current path, nxt[i] its next child
+        path: list[str] = [root.name]
+        nxt: list[int] = [0]
+        while path:
+            n, i = path[-1], nxt[-1]
+            if i == len(kids[n]):
+                path.pop()
+                nxt.pop()
+                state[n] = 2
+                order.append(n)
+                continue
+            nxt[-1] = i + 1
+            k = kids[n][i]
+            if k in self._actions:
+                continue
+            st = state.get(k, 0)
+            if st == 1:
+                cyc = [*path[path.index(k) :], k]
+                raise TaskGraphError(f"subtask {k!r} is part of a cycle: {' -> '.join(cyc)}")
+            if st == 0:
+                state[k] = 1
+                path.append(k)
+                nxt.append(0)
+        # the analysis and the solver walk call paths recursively: refuse a graph deeper than they can
+        depth: dict[str, int] = {}
+        for n in order:  # children first
+            depth[n] = 1 + max((depth[k] for k in kids[n] if k in depth), default=0)
+        if depth[root.name] > MAX_DEPTH:
+            raise TaskGraphError(
+                f"the task graph is {depth[root.name]} subtasks deep from {root.name!r}; at most "
+                f"{MAX_DEPTH} levels are supported"
+            )
         return order, kids
 
     # ---- evaluation ------------------------------------------------------------------------------
@@ -300,7 +319,13 @@ class TaskGraph:
                 raise TaskGraphError(
                     f"subtask {t.name!r}: vectorized pseudo_reward raised {type(exc).__name__}: {exc}"
                 ) from exc
-            arr = np.asarray(vals, dtype=np.float64) if np.ndim(vals) else np.full(idx.size, float(vals))
+            try:
+                arr = np.asarray(vals, dtype=np.float64) if np.ndim(vals) else np.full(idx.size, float(vals))
+            except (TypeError, ValueError) as exc:
+                raise TaskGraphError(
+                    f"subtask {t.name!r}: vectorized pseudo_reward must return real numbers; got "
+                    f"{type(vals).__name__} ({exc})"
+                ) from exc
             if arr.shape != idx.shape:
                 raise TaskGraphError(
                     f"subtask {t.name!r}: vectorized pseudo_reward must return shape ({idx.size},) over the "

@@ -210,7 +210,10 @@ def _check_overrides(
         else:
             raise TaskGraphError(f"{what}: unknown subtask or call path {key!r}")
         size = an.projection(task).size
-        arr = np.array(r, dtype=np.float64)
+        raw = np.asarray(r)
+        if raw.dtype.kind not in "biuf":  # strings, objects, complex: not a reward
+            raise ModelTypeError(f"{what}[{key!r}] must be real numbers; got an array of dtype {raw.dtype}")
+        arr = np.array(raw, dtype=np.float64)
         if arr.shape != (size,):
             raise ModelError(
                 f"{what}[{key!r}] must have shape ({size},) (the abstract space of {task.name!r}); "
