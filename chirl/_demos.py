@@ -148,9 +148,11 @@ class Demonstrations:
     trajectories with the executor's call stacks), or :meth:`load`.
 
     Building with leaf problems checks every step against its leaf model (indices, terminal
-    states, available actions) and, from call stacks, that each call returns to a caller that goes
-    on only where its subtask has terminated; :meth:`validate`, which :class:`~chirl.CHIRL` runs,
-    also checks that every step is possible under the leaf model's dynamics.
+    states, available actions, and that the step is possible under the leaf model's dynamics, with
+    the exemptions of :meth:`validate`) and, from call stacks, that each call returns to a caller
+    that goes on only where its subtask has terminated. :meth:`validate`, which
+    :class:`~chirl.CHIRL` runs, repeats these checks on demonstrations built otherwise (directly
+    from segments, or loaded).
 
     Parameters
     ----------
@@ -269,15 +271,17 @@ class Demonstrations:
     def validate(self, problems: Mapping[Context, LeafProblem] | Iterable[LeafProblem]) -> None:
         """Check every segment against its context's leaf problem, its dynamics included.
 
-        Beyond what construction and :meth:`statistics` check (indices in range, no pair at a
-        terminal state, available actions), every step must be possible under the leaf model:
+        Beyond what :meth:`statistics` checks (indices in range, no pair at a terminal state,
+        available actions), every step must be possible under the leaf model:
         ``W(s_t, a_t, s_{t+1}) > 0``, i.e. a primitive action's next state has probability > 0 and a
         macro action ends at an exit its child reaches. Two kinds of pair are exempt from this one
         check: the last pair of a segment that ends at a non-terminal leaf state, when it calls a
         child subtask (an episode truncated inside that call: the child never returned), and the
         pairs of weighted segments, which are expected counts
         (:meth:`chirl.ContextPosterior.demonstrations`) whose next states are placeholders the
-        statistics do not read. :class:`~chirl.CHIRL` runs this check on its demonstrations.
+        statistics do not read. Construction with leaf problems runs this same check;
+        :class:`~chirl.CHIRL` runs it on its demonstrations (which may have been built without
+        problems, or loaded).
 
         Raises
         ------
@@ -294,6 +298,14 @@ class Demonstrations:
                     f"trajectory {s.trajectory}, step {int(s.steps[0])}: no leaf problem for context "
                     f"{s.context.label!r}"
                 )
+        self._check_dynamics(table)
+
+    def _check_dynamics(self, table: Mapping[Context, LeafProblem]) -> None:
+        """Run :func:`_check_segments` with the dynamics on each context's segments, vectorised per context.
+
+        The check of :meth:`validate` (its exemptions included), which construction runs too; every
+        segment's context must be in ``table``.
+        """
         for ctx, segs in self.by_context().items():
             if segs:
                 _check_segments(segs, table[ctx], dynamics=True, macro=self._macro_actions(table[ctx]))
@@ -335,10 +347,19 @@ class Demonstrations:
             Leaf-state indices and leaf-action indices (or names, with ``problems``); each item is
             trajectory ``i`` of the error messages.
         problems : leaf problems, optional
-            When given, action names are resolved and every segment is validated against its leaf.
+            When given, action names are resolved and every segment is validated against its leaf,
+            as by :meth:`validate` (the steps of weighted segments are not checked against the
+            dynamics: their next states are placeholders).
         weights : sequence, optional
             One entry per segment: a float array (n,) of pair weights, a number (every pair of the
             segment), or None (weight 1). Default: unweighted.
+
+        Raises
+        ------
+        DemonstrationError
+            When an item is malformed, a label is not a context, or (with ``problems``) a context has
+            no leaf problem or a segment does not fit its leaf model, a step of probability 0 under
+            it included. The message names the trajectory and step.
         """
         table = problems_by_context(hierarchy, problems) if problems is not None else None
         items = list(segments)
@@ -374,7 +395,10 @@ class Demonstrations:
                     ) from None
                 seg = Segment(seg.context, seg.states, seg.actions, seg.trajectory, seg.steps, arr)
             out.append(seg)
-        return cls(hierarchy, out, n_trajectories=len(out))
+        demos = cls(hierarchy, out, n_trajectories=len(out))
+        if table is not None:
+            demos._check_dynamics(table)
+        return demos
 
     @classmethod
     def from_arrays(
@@ -406,7 +430,8 @@ class Demonstrations:
         ------
         DemonstrationError
             When a label is not a context, a context has no leaf problem or is a task-graph leaf, or a
-            trajectory does not fit its leaf models; the message names the trajectory and step.
+            trajectory does not fit its leaf models (also a step of probability 0 under them); the
+            message names the trajectory and step.
         """
         table = problems_by_context(hierarchy, problems)
         out: list[Segment] = []
@@ -426,7 +451,9 @@ class Demonstrations:
                     steps = np.arange(t0, t + 1, dtype=np.int64)
                     out.append(_make_segment(ctx, states[t0 : t + 1], actions[t0:t], steps, i, prob))
                     t0 = t
-        return cls(hierarchy, out, n_trajectories=n)
+        demos = cls(hierarchy, out, n_trajectories=n)
+        demos._check_dynamics(table)
+        return demos
 
     @classmethod
     def from_stacks(
@@ -459,7 +486,9 @@ class Demonstrations:
             When a stack is empty or not a context, a step does not fit its leaf model (also a step
             of probability 0 under it, such as a child call returning where the child's leaf has no
             exit), or a call returns to a caller that goes on at a state where its subtask has not
-            terminated. The message names the trajectory and step.
+            terminated. The check of the dynamics exempts the last call of a frame that the end of the
+            trajectory cut short (the child never returned; see :meth:`validate`). The message names
+            the trajectory and step.
         """
         table = problems_by_context(hierarchy, problems)
         out: list[Segment] = []
@@ -504,7 +533,9 @@ class Demonstrations:
                     _check_return(seg, prob, states[end])
                 out.append(seg)
         out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
-        return cls(hierarchy, out, n_trajectories=n)
+        demos = cls(hierarchy, out, n_trajectories=n)
+        demos._check_dynamics(table)
+        return demos
 
     @classmethod
     def from_episodes(
@@ -566,7 +597,9 @@ class Demonstrations:
                     _check_return(seg, prob, dec[-1].end_state)
                 out.append(seg)
         out.sort(key=lambda s: (s.trajectory, int(s.steps[0]), len(s.context)))
-        return cls(hierarchy, out, n_trajectories=len(eps))
+        demos = cls(hierarchy, out, n_trajectories=len(eps))
+        demos._check_dynamics(table)
+        return demos
 
     # ---- the imitation library's trajectories -------------------------------------------
     def to_imitation(
@@ -682,7 +715,9 @@ class Demonstrations:
             traj, steps = _imitation_steps(infos, len(acts), i)
             prob = _problem(table, ctx, traj, int(steps[0]))
             segs.append(_make_segment(ctx, list(obs), list(acts), steps, traj, prob, map_states=False))
-        return cls(hierarchy, segs)
+        demos = cls(hierarchy, segs)
+        demos._check_dynamics(table)
+        return demos
 
     # ---- persistence ----------------------------------------------------------------------
     def _segment_arrays(self) -> dict[str, np.ndarray]:

@@ -46,10 +46,12 @@ def leaf_problems(h):
     ]
 
 
+# Nav(R) walks north 0 -> 1 -> 2 -> 3 (its terminal target) and returns; Get, at the passenger
+# (flat 3, abstract 1), picks up: flat 6 (abstract 2, passenger in taxi). Every step has W > 0.
 STACK_TRAJ = (
-    [0, 1, 3, 6],
-    ["north", "north", "pickup"],
-    [("Root", "Get", "Nav(R)"), ("Root", "Get", "Nav(R)"), ("Root", "Get")],
+    [0, 1, 2, 3, 6],
+    ["north", "north", "north", "pickup"],
+    [("Root", "Get", "Nav(R)")] * 3 + [("Root", "Get")],
 )
 
 
@@ -62,20 +64,22 @@ def test_from_stacks_builds_macro_pairs():
     assert get.context.label == "Get"
     np.testing.assert_array_equal(
         get.states, [0, 1, 2]
-    )  # called at flat 0, Nav(R) returned at 3, pickup -> 6
+    )  # called at flat 0, Nav(R) returned at 3 (step 3), pickup -> 6
     np.testing.assert_array_equal(get.actions, [1, 0])  # Nav(R), pickup
-    np.testing.assert_array_equal(get.steps, [0, 2, 3])
+    np.testing.assert_array_equal(get.steps, [0, 3, 4])
     assert nav.context.label == "Get/Nav(R)"
-    np.testing.assert_array_equal(nav.states, [0, 1, 3])
-    np.testing.assert_array_equal(nav.actions, [0, 0])
-    np.testing.assert_array_equal(nav.steps, [0, 1, 2])
+    np.testing.assert_array_equal(nav.states, [0, 1, 2, 3])
+    np.testing.assert_array_equal(nav.actions, [0, 0, 0])
+    np.testing.assert_array_equal(nav.steps, [0, 1, 2, 3])
     # statistics on the leaf: mu_D counts pairs, nu_D subtracts the model's weights W(s_t, a_t, .)
     st = d.statistics(probs[1])
     np.testing.assert_array_equal(st.mu, [1, 1, 0])
     np.testing.assert_allclose(st.nu, [1 - 0.0, 1 - 0.7, -G])
     np.testing.assert_array_equal(st.counts, [[0, 1], [1, 0], [0, 0]])
+    # Nav(R): one pair at each of 0, 1, 2 (north), each sending G onto the next cell; 3 only entered
     st = d.statistics(probs[0])
-    np.testing.assert_allclose(st.nu, [1, 1 - G, -G, 0, 0, 0])
+    np.testing.assert_array_equal(st.mu, [1, 1, 1, 0, 0, 0])
+    np.testing.assert_allclose(st.nu, [1, 1 - G, 1 - G, -G, 0, 0])
 
 
 def test_from_episodes_uses_states_actions_stacks():
@@ -234,6 +238,45 @@ def test_segment_level_errors():
     assert issubclass(DemonstrationError, ValueError)
 
 
+def test_construction_refuses_a_step_the_dynamics_cannot_make():
+    h = taxi_hierarchy()
+    probs = leaf_problems(h)
+    # north moves one cell (s -> s+1): from leaf 1 it reaches leaf 2 only, never 3
+    jump = ([0, 1, 3, 6], ["north", "north", "pickup"], [("Root", "Get", "Nav(R)")] * 2 + [("Root", "Get")])
+    nav_msg = (
+        r"trajectory 1, step 1: action 'north' at leaf state 1 cannot lead to leaf state 3 in context "
+        r"'Get/Nav\(R\)' \(probability 0 under its leaf model, which reaches leaf states 2 from there\)"
+    )
+    with pytest.raises(DemonstrationError, match=nav_msg):
+        Demonstrations.from_stacks(h, [STACK_TRAJ, jump], probs)
+    episodes = [SimpleNamespace(states=x, actions=a, stacks=k) for x, a, k in (STACK_TRAJ, jump)]
+    with pytest.raises(DemonstrationError, match=nav_msg):
+        Demonstrations.from_episodes(h, episodes, probs)
+    with pytest.raises(
+        DemonstrationError,
+        match=r"trajectory 0, step 1: action 'north' at leaf state 1 cannot lead to leaf state 3",
+    ):
+        Demonstrations.from_arrays(h, [([0, 1, 3], ["north", "north"], ["Get/Nav(R)"] * 2)], probs)
+    # Get's pickup far from the passenger (abstract 0) stays at 0: W(0, pickup, 2) = 0
+    pickup_msg = (
+        r"trajectory 0, step 0: action 'pickup' at leaf state 0 cannot lead to leaf state 2 in context 'Get'"
+    )
+    with pytest.raises(DemonstrationError, match=pickup_msg):
+        Demonstrations.from_segments(h, [("Get", [0, 2], ["pickup"])], problems=probs)
+    # the exemptions of validate(): a weighted segment's next states are placeholders, and a call the
+    # end of the trajectory cut short never returned (Get's Nav(R) from abstract 0 "to" abstract 0,
+    # where W(0, Nav(R), 0) = 0, but Nav(R) is still at flat 1 when the trajectory ends)
+    weighted = Demonstrations.from_segments(h, [("Get", [0, 2], ["pickup"])], problems=probs, weights=[0.5])
+    weighted.validate(probs)
+    cut = Demonstrations.from_stacks(h, [([0, 1], ["north"], [("Root", "Get", "Nav(R)")])], probs)
+    np.testing.assert_array_equal(cut.segments[0].states, [0, 0])
+    cut.validate(probs)
+    # without leaf problems nothing is checked at construction; validate() still refuses
+    loose = Demonstrations.from_segments(h, [("Get", [0, 2], [0])])
+    with pytest.raises(DemonstrationError, match=pickup_msg):
+        loose.validate(probs)
+
+
 # ---- corrupt files ------------------------------------------------------------------------------
 def saved_arrays(tmp_path):
     h = taxi_hierarchy()
@@ -265,10 +308,12 @@ def with_changes(arrays, **changes):
             {"seg_trajectory": np.array([0, 0, 1, 2])},
             r"seg_trajectory\[3\] = 2 is not a trajectory index in \[0, 2\)",
         ),
-        ({"seg_length": np.array([0, 2, 1, 3])}, r"segment 0 has length 0; a segment holds 1 to 8 actions"),
+        # the file: two copies of STACK_TRAJ, segments Get (2 pairs, 3 states), Get/Nav(R) (3, 4):
+        # 10 actions, 14 states
+        ({"seg_length": np.array([0, 3, 2, 3])}, r"segment 0 has length 0; a segment holds 1 to 10 actions"),
         (
-            {"seg_length": np.array([1, 2, 1, 1])},
-            r"the segment lengths need 9 entries of 'states'; it has 12",
+            {"seg_length": np.array([1, 3, 2, 2])},
+            r"the segment lengths need 12 entries of 'states'; it has 14",
         ),
         (
             {"seg_length": np.array([1, 2, 1])},
@@ -276,7 +321,7 @@ def with_changes(arrays, **changes):
         ),
         (
             {"actions": np.array([0, 0, 1, 0, 0])},
-            r"the segment lengths need 8 entries of 'actions'; it has 5",
+            r"the segment lengths need 10 entries of 'actions'; it has 5",
         ),
         (
             {"states": np.zeros(10)},
@@ -308,7 +353,7 @@ def test_load_refuses_inconsistent_arrays(tmp_path, changes, match):
 
 def test_load_refuses_truncated_and_corrupt_files(tmp_path):
     good, arrays = saved_arrays(tmp_path)
-    assert Demonstrations.load(good).n_pairs() == 8  # the baseline file is fine
+    assert Demonstrations.load(good).n_pairs() == 10  # the baseline file is fine: 2 x (2 + 3) pairs
     data = good.read_bytes()
     cases = {
         "truncated.npz": data[: len(data) // 2],  # a zip without its central directory
@@ -356,8 +401,8 @@ def test_imitation_round_trip_with_the_fallback_dataclass():
     np.testing.assert_array_equal(get.obs, [0, 1, 2])  # leaf states of Get
     np.testing.assert_array_equal(get.acts, [1, 0])  # Nav(R), pickup
     assert list(get.infos) == [
-        {"context": "Get", "chirl_trajectory": 0, "chirl_step": 0, "chirl_next_step": 2},
-        {"context": "Get", "chirl_trajectory": 0, "chirl_step": 2, "chirl_next_step": 3},
+        {"context": "Get", "chirl_trajectory": 0, "chirl_step": 0, "chirl_next_step": 3},
+        {"context": "Get", "chirl_trajectory": 0, "chirl_step": 3, "chirl_next_step": 4},
     ]
     assert get.terminal and trajs[1].terminal  # Get ends in passenger-in-taxi, Nav(R) on its target
     assert all(t.terminal for t in d.to_imitation())  # without problems: a segment ends where it returned

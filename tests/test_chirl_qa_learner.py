@@ -400,11 +400,13 @@ def test_fit_refuses_a_checkpoint_path_that_is_a_file(goalnav: Any, tmp_path: Pa
 # ---- 5. demonstrations the model cannot produce -------------------------------------------------------
 def test_a_teleport_is_refused_by_validate_and_by_the_learner(nav: Any):
     targets, probs = nav
-    d = Demonstrations.from_arrays(targets, [([4, 5, 15], ["east", "east"], ["target(B)"] * 2)], probs)
     match = (
         r"trajectory 0, step 1: action 'east' at leaf state 5 cannot lead to leaf state 15 in context "
         r"'target\(B\)' \(probability 0 under its leaf model, which reaches leaf states 6 from there\)"
     )
+    with pytest.raises(DemonstrationError, match=match):  # construction runs the check
+        Demonstrations.from_arrays(targets, [([4, 5, 15], ["east", "east"], ["target(B)"] * 2)], probs)
+    d = Demonstrations.from_segments(targets, [("target(B)", [4, 5, 15], [2, 2])])  # unchecked: no leaves
     with pytest.raises(DemonstrationError, match=match):
         d.validate(probs)
     with pytest.raises(DemonstrationError, match=match):
@@ -420,7 +422,9 @@ def test_weighted_segments_are_expected_counts_and_skip_the_dynamics_check(nav: 
     targets, probs = nav
     d = Demonstrations.from_segments(targets, [("target(B)", [0, 15], [2])], problems=probs, weights=[[0.5]])
     d.validate(probs)  # an E-step's macro pairs repeat their start state: their next state is no data
-    plain = Demonstrations.from_segments(targets, [("target(B)", [0, 15], [2])], problems=probs)
+    with pytest.raises(DemonstrationError, match="cannot lead to leaf state 15"):
+        Demonstrations.from_segments(targets, [("target(B)", [0, 15], [2])], problems=probs)
+    plain = Demonstrations.from_segments(targets, [("target(B)", [0, 15], [2])])
     with pytest.raises(DemonstrationError, match="cannot lead to leaf state 15"):
         plain.validate(probs)
 
@@ -537,11 +541,13 @@ def test_the_dynamics_check_is_vectorised(nav: Any):
     t0 = time.perf_counter()
     d.validate(probs)
     assert time.perf_counter() - t0 < 2.0
-    bad = Demonstrations.from_arrays(targets, [*trajs, ([0, 2], ["east"], ["target(dock)"])], probs)
     with pytest.raises(
         DemonstrationError, match=r"trajectory 1000, step 0: action 'east' at leaf state 0 cannot"
     ):
-        bad.validate(probs)
+        Demonstrations.from_arrays(targets, [*trajs, ([0, 2], ["east"], ["target(dock)"])], probs)
+    t0 = time.perf_counter()
+    Demonstrations.from_arrays(targets, trajs, probs)  # construction runs the same check
+    assert time.perf_counter() - t0 < 2.0
 
 
 # ---- 6. from_arrays on task-graph leaves --------------------------------------------------------------
