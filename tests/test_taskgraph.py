@@ -395,3 +395,17 @@ def test_reward_overrides_that_are_not_numbers_are_refused():
     with pytest.raises(ModelTypeError, match=msg):
         solve_hierarchy(g, rewards={"L": ["a"] * 4})
     assert solve_hierarchy(g, rewards={"L": [-1.0, -1.0, -1.0, 0.0]}).converged
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        (["a)", "b"], r"parameter value 'a\)' would name its binding P\(a\)\)"),
+        (["b,c"], r"parameter value 'b,c' would name its binding P\(b,c\)"),
+        ([""], r"parameter value '' would name its binding P\(\)"),
+        ([1, "1"], "print alike, so their bindings would share a name"),
+    ],
+)
+def test_parameter_values_must_give_parseable_unique_binding_names(values, message):
+    with pytest.raises(TaskGraphError, match=message):
+        ParameterizedSubtask("P", ("t", values), ["inc"], lambda s, t: True)

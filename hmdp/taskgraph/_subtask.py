@@ -184,7 +184,9 @@ class Subtask:
         When true (the default) :class:`~hmdp.taskgraph.TaskGraph` refuses the subtask if
         it may run (called on the way from ``mdp.initial``) in a state that cannot reach its
         terminal set under any policy of its primitives: there the solve would return the
-        value of never returning. ``False`` accepts such a subtask (a subtask meant to run for ever).
+        value of never returning. ``False`` accepts such a subtask (one that may run for ever
+        from some states); its terminal set must still be non-empty (the predicate holds at
+        some state, or the MDP has terminal states).
     """
 
     def __init__(
@@ -279,6 +281,19 @@ class ParameterizedSubtask:
             raise TaskGraphError(
                 f"subtask {name!r}: parameter values must be hashable; got {vals!r}"
             ) from None
+        # each binding is named f"{name}({value})": a value must keep that name parseable and unique
+        shown = [str(v) for v in vals]
+        for v, text in zip(vals, shown, strict=True):
+            if not text or any(c in text for c in "()/,"):
+                raise TaskGraphError(
+                    f"subtask {name!r}: parameter value {v!r} would name its binding {name}({text}); "
+                    "values must print as non-empty text without '(', ')', '/', ','"
+                )
+        if len(set(shown)) != len(shown):
+            raise TaskGraphError(
+                f"subtask {name!r}: parameter values {vals!r} print alike, so their bindings would "
+                "share a name"
+            )
         self.parameter: tuple[str, tuple[Hashable, ...]] = (pname, vals)
         self.children: tuple[Any, ...] = _check_children(name, children)
         self.terminates, self.pseudo_reward, self.abstraction, self.vectorized = _check_behaviour(
