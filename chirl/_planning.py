@@ -393,7 +393,9 @@ def evaluate_policy(
     ):
         raise ConfigError(f"start must be a state index in [0, {n_states}); got {start!r}")
     mdp = graph.mdp
-    gen = np.random.default_rng(rng)
+    from chirl.tasks._base import rng_of  # chirl.tasks imports this module
+
+    gen = rng_of(rng)
     ok = 0
     rets, disc, lens = [], [], []
     for _ in range(episodes):

@@ -676,3 +676,13 @@ def test_every_new_error_is_a_chirl_error():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert check_seed(np.int64(5)) == 5
+
+
+@pytest.mark.parametrize("bad", [-1, 2**64])
+def test_task_and_evaluation_rngs_go_through_the_seed_check(bad):
+    from chirl._errors import ConfigError
+    from chirl.tasks._base import rng_of
+
+    with pytest.raises(ConfigError, match=r"rng must be an int in \[0, 2\*\*64 - 1\]"):
+        rng_of(bad)
+    assert rng_of(7).integers(1 << 30) == np.random.default_rng(7).integers(1 << 30)

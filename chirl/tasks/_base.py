@@ -107,7 +107,9 @@ def rng_of(rng: int | np.random.Generator | None) -> np.random.Generator:
         return rng
     if rng is not None and (isinstance(rng, bool) or not isinstance(rng, (int, np.integer))):
         raise CHIRLTypeError(f"rng must be an int seed, a numpy Generator or None; got {type(rng).__name__}")
-    return np.random.default_rng(rng)
+    from chirl._learner import check_seed  # the one seed check (numpy's and torch's range)
+
+    return np.random.default_rng(None if rng is None else check_seed(rng, "rng"))
 
 
 def check_count(n: object, what: str, lo: int = 1) -> int:
