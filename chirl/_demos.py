@@ -260,7 +260,8 @@ class Demonstrations:
         ------
         DemonstrationError
             When a segment does not fit the leaf model (state or action out of range, a pair at a
-            terminal state or with an unavailable action, a step of probability 0 under the model).
+            terminal state or with an unavailable action). Steps of probability 0 under the model
+            are refused at construction (with leaf problems) and by :meth:`validate`.
         """
         ctx = self.hierarchy.context(problem.context)
         segs = [s for s in self.segments if s.context == ctx]
