@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from chirl._checks import SEED_MAX, check_seed
 from chirl._demos import Demonstrations
 from chirl._errors import CheckpointError, CHIRLError, CHIRLTypeError, ConfigError, DemonstrationError
 from chirl._hierarchy import Context, ContextHierarchy
@@ -93,39 +94,6 @@ class TrainingResult:
 
 
 Evaluator = Callable[["CHIRL"], float | Mapping[str, float]]
-
-#: the largest seed: numpy's ``SeedSequence`` takes any int >= 0, ``torch.manual_seed`` ints below 2**64
-SEED_MAX = 2**64 - 1
-
-
-def check_seed(seed: Any, name: str = "seed") -> int:
-    """Return ``seed`` as an int in ``[0, SEED_MAX]``, the seeds numpy and torch both take.
-
-    A seed reaches ``numpy.random.default_rng`` (the learner's context sampling, the tasks' expert
-    trajectories and evaluation episodes) and ``torch.manual_seed`` (the reward network's
-    initialisation): numpy refuses negative seeds, torch seeds of 2**64 and above.
-
-    Parameters
-    ----------
-    seed : int
-        A Python or numpy integer (not a bool).
-    name : str
-        The argument's name in the messages.
-
-    Raises
-    ------
-    CHIRLTypeError
-        When ``seed`` is not an integer (a float, a string, a bool).
-    ConfigError
-        When it is outside ``[0, 2**64 - 1]``.
-    """
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral):
-        raise CHIRLTypeError(f"{name} must be an int in [0, 2**64 - 1]; got {seed!r} ({type(seed).__name__})")
-    if not 0 <= int(seed) <= SEED_MAX:
-        raise ConfigError(
-            f"{name} must be an int in [0, 2**64 - 1] (the seeds numpy and torch both take); got {int(seed)}"
-        )
-    return int(seed)
 
 
 def _mapping(options: Mapping[str, Any] | None, what: str) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from chirl._checks import check_count, check_tol, rng_of
 from chirl._errors import CHIRLTypeError, ConfigError, ContextError
 from chirl._hierarchy import Context
 from chirl._maxent import state_reward_model
@@ -47,22 +48,6 @@ __all__ = [
 
 #: relative tolerance within which two Q values are a tie (value iteration runs to 1e-10)
 TIE_TOLERANCE = 1e-8
-
-
-def _check_count(n: object, what: str) -> int:
-    """Return ``n`` as an int >= 1, or a ConfigError naming ``what``."""
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < 1:
-        raise ConfigError(f"{what} must be an int >= 1; got {n!r}")
-    return int(n)
-
-
-def _check_tol(tol: object) -> float:
-    """Return ``tol`` as a finite float > 0, or a CHIRLError."""
-    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.integer, np.floating)):
-        raise CHIRLTypeError(f"tol must be a number > 0; got {tol!r}")
-    if not (np.isfinite(tol) and tol > 0):
-        raise ConfigError(f"tol must be finite and > 0; got {tol!r}")
-    return float(tol)
 
 
 def optimal_policy(model: SMDP, reward: np.ndarray, *, tol: float = 1e-10) -> np.ndarray:
@@ -249,7 +234,7 @@ def plan(
     """
     from hmdp.solvers import solve_hierarchy, value_iteration
 
-    tol = _check_tol(tol)
+    tol = check_tol(tol)
     if not isinstance(rewards, Mapping):
         raise CHIRLTypeError(
             f"rewards must be a mapping context (or label) -> array; got {type(rewards).__name__}"
@@ -385,16 +370,14 @@ def evaluate_policy(
     from hmdp import ExecutionError
     from hmdp.execution import evaluate, execute
 
-    episodes = _check_count(episodes, "episodes")
-    max_steps = _check_count(max_steps, "max_steps")
+    episodes = check_count(episodes, "episodes")
+    max_steps = check_count(max_steps, "max_steps")
     n_states = int(graph.mdp.n_states)
     if start is not None and (
         isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= int(start) < n_states
     ):
         raise ConfigError(f"start must be a state index in [0, {n_states}); got {start!r}")
     mdp = graph.mdp
-    from chirl.tasks._base import rng_of  # chirl.tasks imports this module
-
     gen = rng_of(rng)
     ok = 0
     rets, disc, lens = [], [], []

@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from chirl._checks import check_tol
 from chirl._errors import CHIRLTypeError, ConfigError
 from chirl._maxent import DemoStatistics, _as_smdp, demo_statistics, state_reward_model
-from chirl._planning import _check_tol, optimal_policy
+from chirl._planning import optimal_policy
 from chirl._problems import LeafProblem
 from hmdp import SMDP, ModelError, TabularMDP
 
@@ -176,7 +177,7 @@ def _evd(
 
     if sum(x is not None for x in (policy, learned_reward, values)) != 1:
         raise ConfigError(f"{where}give exactly one of policy=, learned_reward=, values=")
-    tol = _check_tol(tol)
+    tol = check_tol(tol)
     m = _as_smdp(model)
     if true_reward is None:
         true_m, is_state = m, False
@@ -310,7 +311,7 @@ def nll(
     from hmdp.solvers import soft_value_iteration
 
     m = _as_smdp(model)
-    tol = _check_tol(tol)
+    tol = check_tol(tol)
     r = _float_array(rewards, "rewards", (m.n_states,), "")
     _check_finite(r, "rewards", "")
     if isinstance(demonstrations, DemoStatistics):

@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from chirl._checks import check_seed
 from chirl._errors import CHIRLTypeError, ConfigError
-from chirl._learner import check_seed
 from chirl.baselines import METHODS as LEARNERS
 from chirl.baselines import make_learner
 from chirl.tasks import CONSTANTS, OPTIONS, TaskCache
@@ -138,7 +138,7 @@ def train(
         Training epochs.
     seed : int
         Seeds the expert trajectories, the network initialisation and the evaluation episodes; an
-        int in ``[0, 2**64 - 1]`` (:func:`chirl._learner.check_seed`).
+        int in ``[0, 2**64 - 1]`` (:func:`chirl._checks.check_seed`).
     lr, l1, l2 : float, optional
         Default: the paper's values for the domain (appendix table). ``lr`` must be > 0, ``l1`` and
         ``l2`` >= 0, for every method (a null row, which trains nothing, checks them too).

@@ -3,7 +3,7 @@
 - soft VI and occupancy report values beyond float64 as not converged on every backend (the numba
   kernel's residual read 0 there), and ``maxent_gradient`` names the rewards;
 - ``path_nll`` and ``sample_paths`` refuse the log-policies ``occupancy`` refuses;
-- seeds are checked up front (:func:`chirl._learner.check_seed`) by train, fit, scoring and sampling;
+- seeds are checked up front (:func:`chirl._checks.check_seed`) by train, fit, scoring and sampling;
 - a 16-bit grey PNG is scaled to 8 bits, a ``scenes.csv`` with a byte-order mark is read;
 - ``chirl roads train --threads`` below 1 is an argparse error.
 """

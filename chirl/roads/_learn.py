@@ -52,9 +52,9 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from chirl._checks import check_seed
 from chirl._errors import RoadsError
 from chirl._hierarchy import ContextHierarchy
-from chirl._learner import check_seed
 from chirl.metrics import mhd
 from chirl.roads._nets import DEFAULT_WIDTHS, METHODS, RoadsReward, build_reward
 
@@ -175,7 +175,7 @@ def _images_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
 def _check_settings(
     method: str, epochs: int, lr: float, l1: float, l2: float, gamma: float, batch: int, seed: Any
 ) -> None:
-    """Refuse bad settings before anything runs (the seed: :func:`chirl._learner.check_seed`)."""
+    """Refuse bad settings before anything runs (the seed: :func:`chirl._checks.check_seed`)."""
     check_seed(seed)  # before training: scoring's SeedSequence refuses what torch.manual_seed took
     if method not in TRAIN_METHODS:
         raise RoadsError(f"unknown method {method!r}; methods: {', '.join(TRAIN_METHODS)}")
@@ -248,7 +248,7 @@ def fit(
         Passes over the training scenes.
     seed : int
         Seeds the initialisation and the order of the scenes in each epoch: an int in
-        ``[0, 2**64 - 1]`` (:func:`chirl._learner.check_seed`), checked before anything runs.
+        ``[0, 2**64 - 1]`` (:func:`chirl._checks.check_seed`), checked before anything runs.
     lr, l1, l2 : float
         Adam's step size; the regularisation weights (the paper's CARLA values by default).
     gamma : float

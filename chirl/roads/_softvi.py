@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 from numba import njit, prange
 
+from chirl._checks import rng_of
 from chirl._errors import CHIRLTypeError, ConfigError
 from hmdp.solvers._openmp import start_numba_threads
 
@@ -940,13 +941,7 @@ def sample_paths(
             raise CHIRLTypeError(f"{name} must be an int; actual value: {val!r}")
         if val < low:
             raise ConfigError(f"{name} must be >= {low}; actual value: {val}")
-    if seed is not None and not isinstance(seed, (np.random.Generator, int, np.integer)):
-        raise CHIRLTypeError(f"seed must be a numpy Generator, an int or None; got {type(seed).__name__}")
-    if seed is not None and not isinstance(seed, np.random.Generator):
-        from chirl._learner import check_seed  # imports torch: only here
-
-        seed = check_seed(seed)
-    rng = np.random.default_rng(seed)
+    rng = rng_of(seed, "seed")
     cdf = np.cumsum(np.exp(lp), axis=1)
     out: list[list[np.ndarray]] = []
     for b in range(B):

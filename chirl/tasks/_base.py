@@ -32,8 +32,9 @@ from typing import Any, ClassVar
 import numpy as np
 import scipy.sparse as sp
 
+from chirl._checks import check_count, rng_of
 from chirl._demos import Demonstrations
-from chirl._errors import CHIRLTypeError, ConfigError
+from chirl._errors import ConfigError
 from chirl._hierarchy import Context, ContextHierarchy
 from chirl._planning import TIE_TOLERANCE, optimal_policy
 from chirl._problems import LeafProblem
@@ -99,24 +100,6 @@ class ExpertTrajectories:
     def n_pairs(self) -> int:
         """Total number of primitive steps."""
         return int(sum(a.shape[0] for a in self.actions))
-
-
-def rng_of(rng: int | np.random.Generator | None) -> np.random.Generator:
-    """Return a numpy Generator from a seed, a Generator or None."""
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is not None and (isinstance(rng, bool) or not isinstance(rng, (int, np.integer))):
-        raise CHIRLTypeError(f"rng must be an int seed, a numpy Generator or None; got {type(rng).__name__}")
-    from chirl._learner import check_seed  # the one seed check (numpy's and torch's range)
-
-    return np.random.default_rng(None if rng is None else check_seed(rng, "rng"))
-
-
-def check_count(n: object, what: str, lo: int = 1) -> int:
-    """``n`` as an int >= ``lo``, or a :class:`CHIRLError` naming ``what``."""
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < lo:
-        raise ConfigError(f"{what} must be an int >= {lo}; got {n!r}")
-    return int(n)
 
 
 def absorbing_model(mdp: TabularMDP, terminal: np.ndarray | None = None) -> SMDP:

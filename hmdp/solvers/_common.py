@@ -45,7 +45,7 @@ plus ``2 u max |V|`` for the difference ``d`` and the final shift, with ``u = 2^
 ``gamma_n = n u / (1 - n u)`` and ``k`` the longest row (:func:`rounding_error`; the soft
 backup adds its log-sum-exp's rounding). The solvers add it once the exact-arithmetic bound
 meets ``tol`` (one pass over ``V``), and stop without convergence, saying so, when the
-floor is half of ``tol`` or more: at gamma = 0.999 with ``|V|`` near 1,000 it is about 1e-9.
+floor is half of ``tol`` or more: at gamma = 0.999 with ``|V|`` near 1,000 it is about 1e-8.
 
 Undiscounted rows (``rho_hi = 1``, gamma = 1 with proper termination): no
 contraction modulus exists. The solvers then stop when ``||d||_inf * n' <= tol``,
@@ -871,15 +871,18 @@ def sweep_bound(
     v: np.ndarray | None = None,
     temperature: float = 0.0,
     r_abs: float | None = None,
+    rho: tuple[float, float] | None = None,
 ) -> SweepBound:
     """Return the two-sided bound of a sweep with ``d`` in ``[dmin, dmax]``; rounded with ``v``.
 
     Without ``v`` the bound is that of exact arithmetic (a cheap per-sweep test); the
-    solvers stop only on the rounded one.
+    solvers stop only on the rounded one. ``rho``: ``(rho_lo, rho_hi)`` of a fixed policy's
+    rows instead of the model's (policy evaluation).
     """
     if not np.isfinite(dmin):
         return SweepBound(0.0, 0.0, 0.0, 0.0, 0.0)
-    lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi)
+    rho_lo, rho_hi = (prep.rho_lo, prep.rho_hi) if rho is None else rho
+    lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi)
     exact = (hi - lo) / 2
     if v is None:
         return SweepBound(0.5 * lo + 0.5 * hi, exact, max(abs(lo), abs(hi)), 0.0, exact)
@@ -887,9 +890,19 @@ def sweep_bound(
     # rounded interval around it gives the bound
     shift = 0.5 * lo + 0.5 * hi
     delta = rounding_error(prep, v, max(abs(dmin), abs(dmax)), temperature, r_abs)
-    lo, hi = macqueen(dmin, dmax, prep.rho_lo, prep.rho_hi, delta)
+    lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi, delta)
     bound = max(hi - shift, shift - lo)
-    return SweepBound(shift, bound, max(abs(lo), abs(hi)), delta / (1.0 - prep.rho_hi), exact)
+    return SweepBound(shift, bound, max(abs(lo), abs(hi)), delta / (1.0 - rho_hi), exact)
+
+
+def certificate(res: float, steps: float, delta: float) -> SweepBound:
+    """Return the gamma = 1 certificate ``(||d|| + delta) * n' + delta`` (module docstring), no shift.
+
+    ``res = ||d||_inf`` of the sweep, ``steps = n'`` the policy's expected further steps (inf
+    where it is improper), ``delta`` the sweep's rounding (0: the exact-arithmetic part).
+    """
+    b = (res + delta) * steps + delta
+    return SweepBound(0.0, b, b, delta * (steps + 1.0), res * steps)
 
 
 class StopRule:

@@ -31,6 +31,7 @@ from hmdp.solvers._common import (
     Prepared,
     StopRule,
     SweepBound,
+    certificate,
     check_choice,
     check_policy,
     check_proper,
@@ -144,9 +145,7 @@ class _Sweeper:
                 self.steps_estimate *= 2.0
                 return _NO_BOUND, "", np.inf
             self.steps_estimate = n
-            delta = rounding_error(p, v, res)
-            cert = (res + delta) * n + delta
-            b, status = settle(SweepBound(0.0, cert, cert, delta * (n + 1.0), res * n), tol)
+            b, status = settle(certificate(res, n, rounding_error(p, v, res)), tol)
             return b, status, b.bound
         return _NO_BOUND, "", np.inf
 
@@ -337,7 +336,6 @@ def _vi_gauss_seidel(
             K.gs_sweep(*prep.hard_args, v, v_old, nb, dabs)
             res = float(dabs.max())
         if not sw.undiscounted:
-            # ||V' - V*|| <= (rho ||V' - V|| + delta) / (1 - rho) with delta the sweep's rounding
             # ||V' - V*|| <= (rho ||V' - V|| + delta) / (1 - rho), delta the sweep's rounding
             exact = c * res
             rounded = functools.partial(_gs_rounded, prep, v, res, exact)
@@ -482,11 +480,10 @@ def _evaluate_iterative(
         exact = _policy_bound(prep, v, dmin, dmax, rho_lo, rho_hi, steps, rounded=False)
         rounded = functools.partial(_policy_bound, prep, v, dmin, dmax, rho_lo, rho_hi, steps, rounded=True)
         b, status = rule.decide(exact, rounded)
-        if tol > 0:
-            if status:
-                if status == "met":
-                    v[~prep.terminal] += b.shift
-                return v, it, b.bound, status == "met", b.floor if status == "floor" else 0.0
+        if status:
+            if status == "met":
+                v[~prep.terminal] += b.shift
+            return v, it, b.bound, status == "met", b.floor if status == "floor" else 0.0
     if max_iter > 0:
         b = _policy_bound(prep, v, dmin, dmax, rho_lo, rho_hi, steps, rounded=True)
     if tol > 0 and np.isfinite(b.bound):
@@ -505,17 +502,11 @@ def _policy_bound(
     rounded: bool,
 ) -> SweepBound:
     """Bound on ``v + shift - v_pi`` after a policy sweep (``v' - v_pi = sum_k P^k d`` exactly)."""
+    if rho_hi < UNDISCOUNTED:
+        return sweep_bound(prep, dmin, dmax, v if rounded else None, rho=(rho_lo, rho_hi))
     res = max(abs(dmin), abs(dmax))
     delta = rounding_error(prep, v, res) if rounded else 0.0
-    if rho_hi < UNDISCOUNTED:
-        lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi)
-        exact, shift = (hi - lo) / 2, 0.5 * lo + 0.5 * hi  # the exact midpoint, as in sweep_bound
-        lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi, delta)
-        bound = max(hi - shift, shift - lo)
-        return SweepBound(shift, bound, max(abs(lo), abs(hi)), delta / (1.0 - rho_hi), exact)
-    n = steps if steps is not None else np.inf
-    b = (res + delta) * n + delta
-    return SweepBound(0.0, b, b, delta * (n + 1.0), res * n)
+    return certificate(res, steps if steps is not None else np.inf, delta)
 
 
 # ---- policy iteration --------------------------------------------------------------------------

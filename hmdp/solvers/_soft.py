@@ -32,7 +32,7 @@ from hmdp.solvers._common import (
     UNDISCOUNTED,
     Prepared,
     StopRule,
-    SweepBound,
+    certificate,
     cheap_lu,
     check_choice,
     check_tol,
@@ -343,9 +343,9 @@ def soft_value_iteration(
                             bound = raw = np.inf
                         else:
                             delta = rounding_error(prep, v, res, temp, rule.r_abs)
-                            bound = raw = (res + delta) * n_steps + delta
-                            _, status = settle(SweepBound(0.0, bound, bound, delta * (n_steps + 1), res), tol)
-                            stalled = delta * (n_steps + 1) if status == "floor" else 0.0
+                            cert, status = settle(certificate(res, n_steps, delta), tol)
+                            bound = raw = cert.bound
+                            stalled = cert.floor if status == "floor" else 0.0
                 if callback is not None:
                     callback(it, float(bound))
                 if tol > 0 and bound <= tol:
@@ -460,9 +460,10 @@ def _policy_iteration(
             if n_steps is None:
                 bound = np.inf
             else:
-                delta = rounding_error(prep, tv_, res, temp, rule.r_abs)
-                bound = (res + delta) * n_steps + delta
-                _, status = settle(SweepBound(0.0, bound, bound, delta * (n_steps + 1), res), tol)
+                b, status = settle(
+                    certificate(res, n_steps, rounding_error(prep, tv_, res, temp, rule.r_abs)), tol
+                )
+                bound = b.bound
         if callback is not None:
             callback(it, float(bound))
         if tol > 0 and bound <= tol:
@@ -471,7 +472,7 @@ def _policy_iteration(
             v[nonterm] += shift
             break
         if status == "floor":
-            stalled = b.floor if not undiscounted else bound
+            stalled = b.floor
             v = tv_.copy()
             break
         if factor is None or not res <= CHORD_RATE * prev_res:
