@@ -105,6 +105,17 @@ def test_a_reported_bound_holds_against_extended_precision(seed, S, A, k, gamma,
         assert res.error_bound <= tol
 
 
+@pytest.mark.parametrize("solver", sorted(SOLVERS))
+def test_a_span_converging_model_far_from_its_values_keeps_its_bound(solver):
+    # no terminal state, gamma 0.999: the two-sided bound extrapolates by ~1,000 |d| after two
+    # sweeps, so the rounding of the row sums rho (not only of the sweep) must widen it
+    # (found by the property above: 3.9e-11 true error under a reported 1.0e-11)
+    mdp = random_model(7901, 2, 1, 0.999, 2)
+    res = SOLVERS[solver](mdp, 1e-6)
+    assert res.converged
+    assert true_error(res.values, reference(mdp), ~mdp.terminal) <= res.error_bound <= 1e-6
+
+
 def test_gamma_0999_no_longer_claims_what_float64_cannot_give():
     # a model where the bound without the rounding term read 0.0 at a true error of ~4e-10
     mdp = random_model(1, 20, 3, 0.999, 20)

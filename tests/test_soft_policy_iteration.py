@@ -60,11 +60,14 @@ def test_policy_iteration_matches_dense_reference(data, model, kind, temperature
     rewards = {"model": None, "state": rng.normal(size=S), "pair": rng.normal(size=(S, A))}[kind]
     d, V, Q, PI = _reference(model, rewards, temperature)
     values0 = rng.normal(size=S) * 10 if warm else None
+    # 1e-10 per unit of |V|: an absolute 1e-10 on values near 1,400 at gamma 0.99 is under float64's
+    # rounding floor, which the bound counts (docs/guide.md)
+    tol = 1e-10 * _scale(V)
     res = soft_value_iteration(
-        model, rewards=rewards, temperature=temperature, tol=1e-10, method="policy-iteration", values0=values0
+        model, rewards=rewards, temperature=temperature, tol=tol, method="policy-iteration", values0=values0
     )
-    assert res.converged and res.error_bound <= 1e-10
-    atol = 1e-10 + 1e-12 * _scale(V)
+    assert res.converged and res.error_bound <= tol
+    atol = tol + 1e-12 * _scale(V)
     np.testing.assert_allclose(res.values, V, rtol=0, atol=atol)
     live = ~d.terminal
     np.testing.assert_allclose(res.q[live], Q[live], rtol=0, atol=atol)

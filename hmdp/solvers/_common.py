@@ -835,6 +835,17 @@ def rounding_error(
     return _delta(prep, v_abs + d_abs, temperature, r_abs)
 
 
+def rho_slack(prep: Prepared, rho: float) -> float:
+    """How far the true row sums of ``gamma * T`` may lie outside the computed ``[rho_lo, rho_hi]``.
+
+    Each weight is a rounded product and each row sum a rounded sum of at most ``k`` of them, so the
+    sums are exact to ``gamma_{k+2} rho``. The two-sided bound's coefficient ``rho / (1 - rho)``
+    moves by that over ``(1 - rho)^2``: at gamma 0.999 with ``|d|`` near 1 (a model that converges
+    by its span, far from ``V*``) that is 4e-10, more than the sweep's own rounding.
+    """
+    return _rounding_stats(prep)[0] * rho
+
+
 def floor_estimate(prep: Prepared, temperature: float = 0.0, r_abs: float | None = None) -> float:
     """Return the rounding floor at ``|V| = max |r| / (1 - max row weight) + max |tv|``.
 
@@ -890,7 +901,8 @@ def sweep_bound(
     # rounded interval around it gives the bound
     shift = 0.5 * lo + 0.5 * hi
     delta = rounding_error(prep, v, max(abs(dmin), abs(dmax)), temperature, r_abs)
-    lo, hi = macqueen(dmin, dmax, rho_lo, rho_hi, delta)
+    eps = rho_slack(prep, rho_hi)  # the row sums rho_lo / rho_hi are themselves rounded
+    lo, hi = macqueen(dmin, dmax, rho_lo - eps, rho_hi + eps, delta)
     bound = max(hi - shift, shift - lo)
     return SweepBound(shift, bound, max(abs(lo), abs(hi)), delta / (1.0 - rho_hi), exact)
 

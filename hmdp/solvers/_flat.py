@@ -48,6 +48,7 @@ from hmdp.solvers._common import (
     policy_rho,
     policy_solve,
     prepare,
+    rho_slack,
     rounding_error,
     settle,
     sweep_bound,
@@ -359,15 +360,16 @@ def _vi_gauss_seidel(
         elif callback is not None:
             callback(it, float(bound))
     if not sw.undiscounted and np.isfinite(res):
-        floor = rounding_error(prep, v, res) / (1.0 - rho)
-        bound = c * res + floor
+        bound = _gs_rounded(prep, v, res, c * res).bound
     return v, it, res, bound, False, 0.0
 
 
 def _gs_rounded(prep: Prepared, v: np.ndarray, res: float, exact: float) -> SweepBound:
     """Return the rounded contraction bound of a Gauss-Seidel sweep (``exact = rho / (1 - rho) * res``)."""
-    floor = rounding_error(prep, v, res) / (1.0 - prep.rho_hi)
-    return SweepBound(0.0, exact + floor, exact + floor, floor, exact)
+    rho = prep.rho_hi + rho_slack(prep, prep.rho_hi)
+    floor = rounding_error(prep, v, res) / (1.0 - rho)
+    bound = rho / (1.0 - rho) * res + floor
+    return SweepBound(0.0, bound, bound, floor, exact)
 
 
 # ---- policy evaluation -------------------------------------------------------------------------
@@ -600,7 +602,10 @@ def _exact_bound(prep: Prepared, v: np.ndarray, q: np.ndarray, policy: np.ndarra
     if prep.rho_hi >= UNDISCOUNTED:
         n = future_steps(prep, _onehot(prep, policy))
         return (res + delta) * (n if n is not None else np.inf) + delta
-    lo, hi = macqueen(float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo, prep.rho_hi, delta)
+    eps = rho_slack(prep, prep.rho_hi)
+    lo, hi = macqueen(
+        float(d[nonterm].min()), float(d[nonterm].max()), prep.rho_lo - eps, prep.rho_hi + eps, delta
+    )
     return max(abs(lo), abs(hi))
 
 
